@@ -4,9 +4,12 @@
     python benchmarks/dp.py --no-ablation     # without the L_e ablation (three runs fewer)
 
 Sections of the output:
-- ``step_time``: milliseconds per local step of client 0, non-private
+- ``step_time``: milliseconds per local step of client 0 (the interval between consecutive
+  steps, so per-round work is excluded and reported apart), non-private
   (``fedskill.client.local_update``, a batch of ``federation.batch_size`` segments) and DP
   (``PrivateTrainer``), as medians over interleaved one-epoch repeats, and their ratio.
+  Both on the DP run's model (``dp.hidden``); the non-private step is also timed on the
+  non-private run's own, wider model.
   DP is timed twice: with the configured expected batch, and with a batch of as many
   trajectories as hold ``federation.batch_size`` segments on average (like for like).
   A DP step includes everything: Poisson sampling, batching, per-unit gradients,
@@ -17,7 +20,8 @@ Sections of the output:
   moves in the final projection, and the local Jaccard relative to the non-private run.
 - ``evidence_ablation``: non-private runs that differ only in L_e, on the objective and
   batches of the DP mode (trajectories, per-unit means, plaintext aggregation): the
-  paper's batch-minimum L_e, the per-unit replacement used under DP, and l2 = 0.
+  paper's batch-minimum L_e, the per-unit replacement used under DP (at the paper's
+  weight and at ``dp.evidence_weight``), and l2 = 0.
 """
 from __future__ import annotations
 
@@ -36,7 +40,7 @@ import torch
 from torch.func import vmap
 
 from fedskill.client import Client, LocalUpdate, local_update, round_generators
-from fedskill.config import Config, override
+from fedskill.config import Config, dp_loss_settings, override
 from fedskill.data.segments import UnitBatch, trajectory_batch
 from fedskill.dp_client import PrivateTrainer, _unit_objective, data_independent_loss
 from fedskill.federation import LocalTrainer, federated_round
@@ -51,7 +55,12 @@ from privacy.aggregation import PlaintextAggregator
 
 
 def step_time(config: Config, repeats: int) -> dict:
-    """Interleaved one-epoch local updates of client 0: non-private, DP, DP like for like."""
+    """Interleaved one-epoch local updates of client 0: non-private, DP, DP like for like.
+
+    A step's time is the interval between consecutive ``on_step`` calls, so it holds one
+    whole step and nothing of the round around it. The per-round work of a DP client (the
+    budget guard's PRV evaluation) is reported apart, as ``dp_guard_ms`` per round.
+    """
     one_epoch = override(config, {"federation.local_epochs": 1})
     federation = build_federation(one_epoch)
     client = federation.clients[0]
@@ -61,26 +70,39 @@ def step_time(config: Config, repeats: int) -> dict:
         "dp": PrivateTrainer(client, one_epoch),
         "dp_like_for_like": PrivateTrainer(client, override(one_epoch, {"dp.expected_batch_units": like_for_like})),
     }
+    # The non-private run's own model (dp.hidden does not apply to it).
+    non_private = build_federation(dataclasses.replace(one_epoch, dp=dataclasses.replace(one_epoch.dp, epsilon=None)))
     runs: dict[str, Callable[[int, Callable[[float], None]], object]] = {
         "non_private": lambda r, on_step: local_update(
             client, federation.model, federation.server.shared, one_epoch, r, on_step
+        ),
+        "non_private_own_model": lambda r, on_step: local_update(
+            client, non_private.model, non_private.server.shared, one_epoch, r, on_step
         ),
         **{
             kind: (lambda r, on_step, t=trainer: t.local_update(federation.model, federation.server.shared, r, on_step))
             for kind, trainer in trainers.items()
         },
     }
-    ms: dict[str, list[float]] = {kind: [] for kind in runs}
+    intervals: dict[str, list[float]] = {kind: [] for kind in runs}
+    guard_ms: list[float] = []
     for repeat in range(repeats + 1):  # the first pass warms up (vmap tracing, allocator)
         for kind, run in runs.items():
-            steps: list[float] = []
-            start = time.perf_counter()
-            run(repeat, steps.append)
-            ms[kind].append(1000 * (time.perf_counter() - start) / len(steps))
-    median = {kind: statistics.median(values[1:]) for kind, values in ms.items()}
+            stamps: list[float] = []
+            run(repeat, lambda loss: stamps.append(time.perf_counter()))
+            if repeat:
+                intervals[kind].extend(1000 * np.diff(stamps))
+        start = time.perf_counter()
+        trainers["dp"].engine.check_round()  # a new history each round: a fresh PRV evaluation
+        guard_ms.append(1000 * (time.perf_counter() - start))
+    median = {kind: statistics.median(values) for kind, values in intervals.items()}
     return {
+        "policy_hidden": federation.model.policy.layers[0].out_features,
         "non_private_ms": round(median["non_private"], 2),
         "non_private_segments_per_step": config.federation.batch_size,
+        "non_private_own_model_ms": round(median["non_private_own_model"], 2),
+        "non_private_own_model_policy_hidden": non_private.model.policy.layers[0].out_features,
+        "dp_ratio_to_non_private_own_model": round(median["dp"] / median["non_private_own_model"], 3),
         "dp_ms": round(median["dp"], 2),
         "dp_ratio": round(median["dp"] / median["non_private"], 3),
         "dp_expected_units_per_step": config.dp.expected_batch_units,
@@ -88,6 +110,7 @@ def step_time(config: Config, repeats: int) -> dict:
         "dp_like_for_like_ms": round(median["dp_like_for_like"], 2),
         "dp_like_for_like_ratio": round(median["dp_like_for_like"] / median["non_private"], 3),
         "dp_like_for_like_units_per_step": like_for_like,
+        "dp_guard_ms": round(statistics.median(guard_ms[1:]), 1),
         "repeats": repeats,
     }
 
@@ -149,18 +172,19 @@ def _unit_losses(model: FedSkillModel, config, batch: UnitBatch) -> torch.Tensor
     return vmap(one, randomness="different")(batch.windows, batch.actions, batch.step_mask)
 
 
-EVIDENCE = {
-    # name: (weight of L_e inside the per-unit loss, weight of the paper's batch-minimum L_e)
-    "coupled (paper)": (0.0, 1.0),
-    "per-unit (DP mode)": (1.0, 0.0),
-    "none (l2 = 0)": (0.0, 0.0),
+EVIDENCE: dict[str, Callable[[Config], tuple[float, float]]] = {
+    # name: config -> (weight of the per-unit L_e, weight of the paper's batch-minimum L_e)
+    "coupled (paper), l2 = loss.l2": lambda c: (0.0, c.loss.l2),
+    "per-unit, l2 = loss.l2": lambda c: (c.loss.l2, 0.0),
+    "per-unit, l2 = dp.evidence_weight (DP mode)": lambda c: (dp_loss_settings(c).l2, 0.0),
+    "none (l2 = 0)": lambda c: (0.0, 0.0),
 }
 
 
 def ablation_trainer(client: Client, config: Config, evidence: str, batch_units: int) -> LocalTrainer:
     """Non-private LocalUpdate on the DP mode's objective and unit batches, L_e varied."""
-    per_unit_weight, coupled_weight = EVIDENCE[evidence]
-    unit_config = dataclasses.replace(config.loss, l2=per_unit_weight * config.loss.l2)
+    per_unit_weight, coupled_weight = EVIDENCE[evidence](config)
+    unit_config = dataclasses.replace(config.loss, l2=per_unit_weight)
     k = config.model.prototypes
 
     def update(model, global_shared, round_index, on_step) -> LocalUpdate:
@@ -177,7 +201,7 @@ def ablation_trainer(client: Client, config: Config, evidence: str, batch_units:
                 loss = _unit_losses(model, unit_config, batch).sum() / batch_units
                 if coupled_weight:
                     distance = last_step(model(batch.windows).distance, batch)
-                    loss = loss + config.loss.l2 * evidence_loss(distance, batch.segment_mask) / k
+                    loss = loss + coupled_weight * evidence_loss(distance, batch.segment_mask) / k
                 loss = loss + data_independent_loss(model, config.loss, 0.0, [])
                 optimizer.zero_grad()
                 loss.backward()

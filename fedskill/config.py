@@ -87,9 +87,12 @@ class DPConfig:
     max_grad_norm: float = 1.0  # clipping norm C of one unit's gradient
     privacy_unit: str = "trajectory"  # trajectory | segment (a weaker guarantee)
     expected_batch_units: float = 256.0  # Poisson sampling rate = this / the client's units
-    # Adam's step under DP-SGD: clipped, noised gradients want a larger one than the
-    # non-private default (measured sweep in docs/dp.md). None: federation.lr.
-    lr: float | None = 0.03
+    # Where DP-SGD wants other values than non-private training (measured sweep in
+    # docs/dp.md); None keeps the non-private setting. Read through ``dp_model_settings``
+    # and ``dp_loss_settings``, and ``lr`` by the DP trainer.
+    lr: float | None = 0.03  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
+    hidden: int | None = 64  # policy width (None: model.hidden); fewer weights take less total noise
+    evidence_weight: float | None = 0.5  # l2 of the per-unit L_e (None: loss.l2); it pulls weaker than the batch minimum
     accountant: str = "prv"  # prv (tight, agrees with a PLD audit) | rdp (a looser bound)
 
 
@@ -103,6 +106,20 @@ class Config:
     secagg: SecAggConfig = field(default_factory=SecAggConfig)
     dp: DPConfig = field(default_factory=DPConfig)
 
+
+
+def dp_model_settings(config: Config) -> ModelConfig:
+    """The model a run trains: ``model``, with ``dp.hidden`` as the policy width in a DP run."""
+    if config.dp.epsilon is None or config.dp.hidden is None:
+        return config.model
+    return dataclasses.replace(config.model, hidden=config.dp.hidden)
+
+
+def dp_loss_settings(config: Config) -> LossConfig:
+    """The DP trainer's loss weights: ``loss``, with ``dp.evidence_weight`` as l2 when set."""
+    if config.dp.evidence_weight is None:
+        return config.loss
+    return dataclasses.replace(config.loss, l2=config.dp.evidence_weight)
 
 # Range checks, one per key that has one: (predicate, what the value must be).
 _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
@@ -144,6 +161,8 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "dp.privacy_unit": (lambda v: v in ("trajectory", "segment"), "one of trajectory, segment"),
     "dp.expected_batch_units": (lambda v: v >= 1, "at least 1"),
     "dp.lr": (lambda v: v > 0, "positive"),
+    "dp.hidden": (lambda v: v >= 1, "at least 1"),
+    "dp.evidence_weight": (lambda v: v >= 0, "non-negative"),
     "dp.accountant": (lambda v: v in ("prv", "rdp"), "one of prv, rdp"),
 }
 

@@ -16,6 +16,8 @@ The loss in DP mode (design section 6: every data-dependent term a sum of per-un
     l(u) = mean_{steps of u} CE  +  l1 mean_{segments of u} min_i ||r - p_i||^2
            +  l2 / k * sum_i min_{segments s of u} ||p_i - r_s||^2
 
+with l2 = ``dp.evidence_weight`` (``dp_loss_settings``).
+
 B is the *expected* number of units per batch, a constant. l(u) is the mean-reduction
 loss of the paper (without L_d) on a batch made of u alone; each term is normalised by
 u's own counts, which depend on u only. The paper's L_e takes, for each prototype, the
@@ -34,7 +36,7 @@ import numpy as np
 import torch
 
 from fedskill.client import Client, LocalUpdate, round_generators
-from fedskill.config import Config, LossConfig
+from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
 from fedskill.losses import clustering_loss, diversity_loss, evidence_loss, imitation_loss, last_step
 from fedskill.model import FedSkillModel
@@ -161,7 +163,7 @@ class PrivateTrainer:
             torch.optim.Adam(model.parameters(), lr=dp.lr if dp.lr is not None else fed.lr),
             partial(data_independent_loss, model, config.loss, proximal, anchor),
         )
-        objective = partial(_unit_objective, config.loss)
+        objective = partial(_unit_objective, dp_loss_settings(config))
         model.train()
         losses = []
         for _ in range(engine.plan.steps_per_round):

@@ -12,7 +12,7 @@ from functools import partial
 import numpy as np
 import torch
 
-from fedskill.config import Config
+from fedskill.config import Config, dp_loss_settings
 from fedskill.data.segments import SegmentSet
 from fedskill.dp_client import PRIVACY_UNITS, _unit_objective
 from fedskill.model import FedSkillModel
@@ -26,7 +26,7 @@ def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config:
         return False, f"only {n_units} units: too few to compare two disjoint batches"
     rng = np.random.default_rng(config.seed)
     unit, *others = rng.choice(n_units, size=7, replace=False)
-    objective = partial(_unit_objective, config.loss)
+    objective = partial(_unit_objective, dp_loss_settings(config))
     gradients = []
     for companions in (others[:3], others[3:]):
         index = np.array([*companions, unit])

@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from fedskill.client import Client, LocalUpdate, local_update
-from fedskill.config import Config, config_to_dict, load_config, save_config
+from fedskill.config import Config, config_to_dict, dp_model_settings, load_config, save_config
 from fedskill.data.gridworld import N_ACTIONS, Expert, generate_gridworld
 from fedskill.data.references import WindowBayesPredictor, oracle_action_probs
 from fedskill.data.segments import segment_trajectories
@@ -71,7 +71,7 @@ def build_federation(config: Config) -> Federation:
         raise RunDirError(f"{len(train)} training trajectories cannot be shared by {n} clients")
     m = config.data.segment_length
     torch.manual_seed(config.seed)
-    model = FedSkillModel(config.model, m, trajectories[0].states.shape[1], N_ACTIONS)
+    model = FedSkillModel(dp_model_settings(config), m, trajectories[0].states.shape[1], N_ACTIONS)
     # Round 0 starts every client, and the clustering, from the server's initial P^g.
     initial = model.prototypes.detach().double().numpy()
     clients = [

@@ -19,8 +19,11 @@ RAW = {
     "data": {"n_trajectories": 300},
     "model": {"prototypes": 6},
     "federation": {"clients": 2, "rounds": 4, "local_epochs": 1, "clusters": 6},
-    "dp": {"epsilon": TARGET, "delta": 1e-3, "expected_batch_units": 4.5},
+    # A narrow policy: these tests are about privacy, not accuracy.
+    "dp": {"epsilon": TARGET, "delta": 1e-3, "expected_batch_units": 4.5, "hidden": 16},
 }
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture
@@ -144,3 +147,19 @@ def test_dp_needs_a_target_and_mean_reduction(any_noise):
     config, _, client = _setup(loss={"reduction": "sum"})
     with pytest.raises(ValueError, match="reduction"):
         PrivateTrainer(client, config)
+
+
+def test_the_dp_evidence_weight_is_the_one_the_private_update_uses(any_noise):
+    updates = []
+    for weight in (None, 5.0):  # None: loss.l2, as in non-private training
+        config, federation, client = _setup(dp={"evidence_weight": weight})
+        updates.append(_trainer(config, client).local_update(federation.model, federation.server.shared, 0))
+    assert not np.allclose(updates[0].prototypes, updates[1].prototypes)
+
+
+def test_the_dp_policy_width_applies_to_dp_runs_only():
+    widths = {}
+    for epsilon in (None, TARGET):
+        _, federation, _ = _setup(dp={"epsilon": epsilon, "hidden": 16}, model={"hidden": 24})
+        widths[epsilon] = federation.model.policy.layers[0].out_features
+    assert widths == {None: 24, TARGET: 16}

@@ -19,6 +19,8 @@ LOSS = LossConfig()
 SEGMENTS = segment_trajectories(generate_gridworld(40, seed=1), 8)
 LENGTHS = np.diff(SEGMENTS.unit_offsets)
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def _model() -> FedSkillModel:
     torch.manual_seed(0)

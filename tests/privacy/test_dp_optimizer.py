@@ -10,6 +10,8 @@ from privacy.dp.optimizer import SecureDPOptimizer
 
 KEY = b"t" * 32
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 class TwoOutputs(nn.Module):
     """Like the FedSkill prototype layer: a bare parameter used twice, two outputs read by
