@@ -45,4 +45,6 @@ dp:
   privacy_unit: trajectory   # trajectory | segment (weaker)
   expected_batch_units: 256.0  # Poisson rate = this / the client's units
   lr: 0.03               # Adam step under DP-SGD; null = federation.lr
+  hidden: 64             # policy width under DP-SGD; null = model.hidden
+  evidence_weight: 0.5   # l2 of the per-unit L_e under DP-SGD; null = loss.l2
   accountant: prv        # prv | rdp
