@@ -13,3 +13,23 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+class Interrupt(Exception):
+    """Raised from a training callback to stop a run the way a crash would."""
+
+
+@pytest.fixture
+def train_interrupted_after_first_round():
+    """Train ``config`` into ``run_dir`` and stop it by an exception after round 0."""
+    from fedskill.train import train
+
+    def run(config, run_dir) -> None:
+        def stop(report):
+            if report.round == 0:
+                raise Interrupt
+
+        with pytest.raises(Interrupt):
+            train(config, run_dir, progress=False, on_round=stop)
+
+    return run

@@ -18,25 +18,15 @@ SMALL_DP = {
 }
 
 
-class Interrupt(Exception):
-    pass
-
-
 def _dp_rounds(run):
     return [e for e in read_entries(run / "ledger.jsonl") if e["kind"] == "dp_round"]
 
 
-def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(tmp_path):
+def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(tmp_path, train_interrupted_after_first_round):
     config = config_from_dict(SMALL_DP)
     straight = train(config, prepare_run_dir(config, tmp_path / "a"), progress=False)
-
-    def stop(report):
-        if report.round == 0:
-            raise Interrupt
-
     resumed_dir = prepare_run_dir(config, tmp_path / "b")
-    with pytest.raises(Interrupt):
-        train(config, resumed_dir, progress=False, on_round=stop)
+    train_interrupted_after_first_round(config, resumed_dir)
     after_first = {e["client"]: e["total_steps"] for e in _dp_rounds(resumed_dir)}
     assert main(["train", "--resume", str(resumed_dir), "--no-progress"]) == 0
     resumed = json.loads((resumed_dir / "metrics.json").read_text())

@@ -23,10 +23,6 @@ def _config(**federation):
     return config_from_dict(raw)
 
 
-class Interrupt(Exception):
-    pass
-
-
 def _final_checkpoint(run_dir: Path) -> dict:
     return torch.load(sorted((run_dir / "checkpoints").glob("round_*.pt"))[-1], weights_only=True)
 
@@ -53,17 +49,11 @@ def test_short_federated_run_beats_the_majority_action(tmp_path):
 
 
 @pytest.mark.parametrize("aggregation", ["cluster", "average"])
-def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, aggregation):
+def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, aggregation, train_interrupted_after_first_round):
     config = _config(prototype_aggregation=aggregation)
     straight = train(config, prepare_run_dir(config, tmp_path / "a"), progress=False)
-
-    def stop_after_first(report):
-        if report.round == 0:
-            raise Interrupt
-
     interrupted = prepare_run_dir(config, tmp_path / "b")
-    with pytest.raises(Interrupt):
-        train(config, interrupted, progress=False, on_round=stop_after_first)
+    train_interrupted_after_first_round(config, interrupted)
     assert not (interrupted / "metrics.json").exists()
     assert main(["train", "--resume", str(interrupted), "--no-progress"]) == 0
     resumed = json.loads((interrupted / "metrics.json").read_text())
