@@ -32,12 +32,12 @@ import math
 import statistics
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
-from torch.func import vmap
 
 from fedskill.client import Client, LocalUpdate, local_update, round_generators
 from fedskill.config import Config, dp_loss_settings, override
@@ -50,6 +50,7 @@ from fedskill.projection import Projection, project_prototypes
 from fedskill.train import Federation, build_federation, evaluate, prepare_run_dir, train
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator
+from privacy.dp.grad_sample import per_unit_losses
 
 # --- step time ---------------------------------------------------------------------------
 
@@ -86,7 +87,7 @@ def step_time(config: Config, repeats: int) -> dict:
     }
     intervals: dict[str, list[float]] = {kind: [] for kind in runs}
     guard_ms: list[float] = []
-    for repeat in range(repeats + 1):  # the first pass warms up (vmap tracing, allocator)
+    for repeat in range(repeats + 1):  # the first pass warms up (allocator, caches)
         for kind, run in runs.items():
             stamps: list[float] = []
             run(repeat, lambda loss: stamps.append(time.perf_counter()))
@@ -165,11 +166,8 @@ def run_train(config: Config) -> dict:
 
 def _unit_losses(model: FedSkillModel, config, batch: UnitBatch) -> torch.Tensor:
     """The DP mode's per-unit losses (U,), differentiable as usual (one backward for all)."""
-
-    def one(*unit):
-        return _unit_objective(config, model, *(t.unsqueeze(0) for t in unit))
-
-    return vmap(one, randomness="different")(batch.windows, batch.actions, batch.step_mask)
+    tensors = (batch.windows, batch.actions, batch.step_mask)
+    return per_unit_losses(model(batch.windows), partial(_unit_objective, config), tensors)
 
 
 EVIDENCE: dict[str, Callable[[Config], tuple[float, float]]] = {

@@ -83,9 +83,14 @@ def data_independent_loss(
     return loss
 
 
-def _unit_objective(config: LossConfig, forward, windows, actions, step_mask) -> torch.Tensor:
-    """``per_unit_gradients``'s view: one unit's tensors in, its scalar loss out."""
-    return unit_loss(forward(windows), UnitBatch(windows, actions, step_mask), config)
+def _unit_objective(config: LossConfig, output, windows, actions, step_mask) -> torch.Tensor:
+    """``per_unit_gradients``'s view: one unit's output and tensors in, its scalar loss out."""
+    return unit_loss(output, UnitBatch(windows, actions, step_mask), config)
+
+
+# The FedSkill parameters outside an nn.Linear, with the axes between the unit axis and
+# the parameter in a (U, S, ...) batch: P broadcasts against (U, S, m, k, h) distances.
+PER_UNIT_COPIES = {"prototype_layer.prototypes": 1}
 
 
 # --- the trainer ---------------------------------------------------------------------------
@@ -168,7 +173,9 @@ class PrivateTrainer:
         losses = []
         for _ in range(engine.plan.steps_per_round):
             batch = self.unit.batch(self.client.train_segments, engine.sample_units())
-            grads, unit_losses = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask))
+            grads, unit_losses = per_unit_gradients(
+                model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES
+            )
             set_grad_samples(model, grads)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)

@@ -14,7 +14,7 @@ import torch
 
 from fedskill.config import Config, dp_loss_settings
 from fedskill.data.segments import SegmentSet
-from fedskill.dp_client import PRIVACY_UNITS, _unit_objective
+from fedskill.dp_client import PER_UNIT_COPIES, PRIVACY_UNITS, _unit_objective
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
 
@@ -31,7 +31,7 @@ def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config:
     for companions in (others[:3], others[3:]):
         index = np.array([*companions, unit])
         batch = unit_kind.batch(segments, index)
-        grads, _ = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask))
+        grads, _ = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES)
         gradients.append({name: value[-1] for name, value in grads.items()})
     worst = max(float((gradients[0][n] - gradients[1][n]).abs().max()) for n in gradients[0])
     scale = max(float(g.abs().max()) for g in gradients[0].values())

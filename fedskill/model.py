@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 from torch.nn import functional as F
+from torch.utils._pytree import register_dataclass
 
 from fedskill.config import ModelConfig
 
@@ -26,6 +27,10 @@ class ModelOutput:
     representation: torch.Tensor  # r, (..., h)
     distance: torch.Tensor  # ||r - p_i||^2, (..., k)
     similarity: torch.Tensor  # the weights that combine prototypes into e, (..., k)
+
+
+# A pytree, so that DP-SGD can slice it per unit (privacy.dp.grad_sample).
+register_dataclass(ModelOutput)
 
 
 class SegmentEncoder(nn.Module):
@@ -54,7 +59,8 @@ class PrototypeLayer(nn.Module):
         self.tau = tau
 
     def distances(self, representation: torch.Tensor) -> torch.Tensor:
-        diff = representation.unsqueeze(-2) - self.prototypes
+        # unsqueeze(-3): a per-unit copy of P, (U, 1, k, h) in DP-SGD, broadcasts too.
+        diff = representation.unsqueeze(-2) - self.prototypes.unsqueeze(-3)
         return (diff * diff).sum(-1)
 
     def forward(self, representation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

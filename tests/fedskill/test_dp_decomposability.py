@@ -10,7 +10,7 @@ from opacus import GradSampleModule
 from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
 from fedskill.data.segments import UnitBatch, segment_trajectories
-from fedskill.dp_client import PRIVACY_UNITS, _unit_objective, data_independent_loss, unit_loss
+from fedskill.dp_client import PER_UNIT_COPIES, PRIVACY_UNITS, _unit_objective, data_independent_loss, unit_loss
 from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
@@ -27,9 +27,8 @@ def _model() -> FedSkillModel:
     return FedSkillModel(ModelConfig(prototypes=5), 8, SEGMENTS.windows.shape[-1], N_ACTIONS)
 
 
-def _term(term, forward, windows, actions, step_mask):
+def _term(term, output, windows, actions, step_mask):
     unit = UnitBatch(windows, actions, step_mask)
-    output = forward(windows)
     distance = last_step(output.distance, unit)
     return {
         "imitation": lambda: imitation_loss(output, unit),
@@ -66,7 +65,9 @@ def test_a_units_gradient_ignores_its_batch_companions(privacy_unit, objective):
     grads = []
     for index in (first, second):
         batch = make_batch(SEGMENTS, index)
-        g, _ = per_unit_gradients(model, OBJECTIVES[objective], (batch.windows, batch.actions, batch.step_mask))
+        g, _ = per_unit_gradients(
+            model, OBJECTIVES[objective], (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES
+        )
         position = int(np.flatnonzero(index == unit)[0])
         grads.append({name: value[position] for name, value in g.items()})
     if privacy_unit == "trajectory":
@@ -102,3 +103,22 @@ def test_the_dp_loss_of_a_single_unit_is_the_papers_mean_reduced_loss_on_that_un
     output = model(batch.windows)
     ours = unit_loss(output, batch, LOSS) + data_independent_loss(model, LOSS, 0.0, [])
     torch.testing.assert_close(ours, fedskill_loss(output, batch, model.prototypes, LOSS).total)
+
+
+@pytest.mark.parametrize("privacy_unit", sorted(PRIVACY_UNITS))
+def test_per_unit_gradients_equal_autograd_on_each_unit_alone(privacy_unit):
+    """The one-backward per-unit gradients of the real model and DP loss, padded
+    trajectory batches included, against an ordinary backward on each unit by itself."""
+    model = _model()
+    index = _batches(privacy_unit)[2]
+    batch = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, index)
+    objective = OBJECTIVES["full DP loss"]
+    grads, losses = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES)
+    for position, unit in enumerate(index):
+        alone = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, np.array([unit]))
+        model.zero_grad()
+        loss = objective(model(alone.windows), alone.windows, alone.actions, alone.step_mask)
+        loss.backward()
+        torch.testing.assert_close(losses[position], loss.detach())
+        for name, p in model.named_parameters():
+            torch.testing.assert_close(grads[name][position], p.grad, rtol=1e-5, atol=1e-7)

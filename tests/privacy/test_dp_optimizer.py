@@ -26,8 +26,11 @@ class TwoOutputs(nn.Module):
         return self.head(x * self.centre).squeeze(-1), (x - self.centre).pow(2).sum(-1)
 
 
-def unit_loss(forward, x, y):
-    prediction, distance = forward(x)
+COPIES = {"centre": 0}  # the bare parameter, (U, 3) per unit; head is an nn.Linear
+
+
+def unit_loss(output, x, y):
+    prediction, distance = output
     return ((prediction - y) ** 2).sum() + 0.1 * distance.sum()
 
 
@@ -43,10 +46,10 @@ def _model() -> TwoOutputs:
 
 def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
     model, (x, y) = _model(), _data(5)
-    grads, losses = per_unit_gradients(model, unit_loss, (x, y))
+    grads, losses = per_unit_gradients(model, unit_loss, (x, y), COPIES)
     for u in range(5):
         model.zero_grad()
-        loss = unit_loss(model, x[u : u + 1], y[u : u + 1])
+        loss = unit_loss(model(x[u : u + 1]), x[u : u + 1], y[u : u + 1])
         loss.backward()
         assert losses[u].item() == pytest.approx(loss.item())
         for name, p in model.named_parameters():
@@ -54,7 +57,7 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
 
 
 def test_an_empty_batch_gives_empty_gradients():
-    grads, losses = per_unit_gradients(_model(), unit_loss, (torch.zeros(0, 3), torch.zeros(0)))
+    grads, losses = per_unit_gradients(_model(), unit_loss, (torch.zeros(0, 3), torch.zeros(0)), COPIES)
     assert losses.shape == (0,) and grads["centre"].shape == (0, 3)
 
 
@@ -67,7 +70,7 @@ def _step(model, x, y, *, sigma=0.0, clip=0.5, batch=4.0, extra=None, key=KEY):
         random=SecureRandom(key),
         data_independent_loss=extra,
     )
-    grads, _ = per_unit_gradients(model, unit_loss, (x, y))
+    grads, _ = per_unit_gradients(model, unit_loss, (x, y), COPIES)
     set_grad_samples(model, grads)
     before = [p.detach().clone() for p in model.parameters()]
     optimizer.step()
@@ -108,3 +111,24 @@ def test_an_empty_poisson_sample_is_a_noise_only_step_from_the_csprng():
     noise = SecureRandom(KEY).gaussian_noise(sum(sizes), 2.0 * 0.5) / 4.0
     flat = torch.cat([m.flatten() for m in moved]).double().numpy()
     np.testing.assert_allclose(flat, noise, rtol=1e-5, atol=1e-7)
+
+
+class SharedLayer(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.layer = nn.Linear(3, 3)
+
+    def forward(self, x):
+        return self.layer(self.layer(x)).sum(-1), x.sum(-1)
+
+
+def test_a_parameter_without_a_per_unit_rule_is_refused():
+    x, y = _data(3)
+    with pytest.raises(ValueError, match="centre"):
+        per_unit_gradients(_model(), unit_loss, (x, y))  # the bare parameter, without a copy
+
+
+def test_a_linear_layer_called_twice_is_refused():
+    x, y = _data(3)
+    with pytest.raises(ValueError, match="more than once"):
+        per_unit_gradients(SharedLayer(), unit_loss, (x, y))
