@@ -107,7 +107,6 @@ class Config:
     dp: DPConfig = field(default_factory=DPConfig)
 
 
-
 def dp_model_settings(config: Config) -> ModelConfig:
     """The model a run trains: ``model``, with ``dp.hidden`` as the policy width in a DP run."""
     if config.dp.epsilon is None or config.dp.hidden is None:
@@ -120,6 +119,7 @@ def dp_loss_settings(config: Config) -> LossConfig:
     if config.dp.evidence_weight is None:
         return config.loss
     return dataclasses.replace(config.loss, l2=config.dp.evidence_weight)
+
 
 # Range checks, one per key that has one: (predicate, what the value must be).
 _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {

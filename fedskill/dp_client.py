@@ -93,6 +93,15 @@ def _unit_objective(config: LossConfig, output, windows, actions, step_mask) -> 
 PER_UNIT_COPIES = {"prototype_layer.prototypes": 1}
 
 
+def unit_gradients(
+    model: FedSkillModel, config: LossConfig, batch: UnitBatch
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
+    clips and noises, and what the start-up self-test checks."""
+    tensors = (batch.windows, batch.actions, batch.step_mask)
+    return per_unit_gradients(model, partial(_unit_objective, config), tensors, PER_UNIT_COPIES)
+
+
 # --- the trainer ---------------------------------------------------------------------------
 
 
@@ -168,14 +177,12 @@ class PrivateTrainer:
             torch.optim.Adam(model.parameters(), lr=dp.lr if dp.lr is not None else fed.lr),
             partial(data_independent_loss, model, config.loss, proximal, anchor),
         )
-        objective = partial(_unit_objective, dp_loss_settings(config))
+        loss_config = dp_loss_settings(config)
         model.train()
         losses = []
         for _ in range(engine.plan.steps_per_round):
             batch = self.unit.batch(self.client.train_segments, engine.sample_units())
-            grads, unit_losses = per_unit_gradients(
-                model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES
-            )
+            grads, unit_losses = unit_gradients(model, loss_config, batch)
             set_grad_samples(model, grads)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)

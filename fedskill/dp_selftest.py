@@ -7,16 +7,13 @@ result goes into the ledger, where the audit reads it.
 """
 from __future__ import annotations
 
-from functools import partial
 
 import numpy as np
-import torch
 
 from fedskill.config import Config, dp_loss_settings
 from fedskill.data.segments import SegmentSet
-from fedskill.dp_client import PER_UNIT_COPIES, PRIVACY_UNITS, _unit_objective
+from fedskill.dp_client import PRIVACY_UNITS, unit_gradients
 from fedskill.model import FedSkillModel
-from privacy.dp.grad_sample import per_unit_gradients
 
 
 def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config: Config) -> tuple[bool, str]:
@@ -26,12 +23,11 @@ def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config:
         return False, f"only {n_units} units: too few to compare two disjoint batches"
     rng = np.random.default_rng(config.seed)
     unit, *others = rng.choice(n_units, size=7, replace=False)
-    objective = partial(_unit_objective, dp_loss_settings(config))
+    loss_config = dp_loss_settings(config)
     gradients = []
     for companions in (others[:3], others[3:]):
         index = np.array([*companions, unit])
-        batch = unit_kind.batch(segments, index)
-        grads, _ = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES)
+        grads, _ = unit_gradients(model, loss_config, unit_kind.batch(segments, index))
         gradients.append({name: value[-1] for name, value in grads.items()})
     worst = max(float((gradients[0][n] - gradients[1][n]).abs().max()) for n in gradients[0])
     scale = max(float(g.abs().max()) for g in gradients[0].values())
