@@ -46,8 +46,8 @@ from fedskill.dp_client import PrivateTrainer, _unit_objective, data_independent
 from fedskill.federation import LocalTrainer, federated_round
 from fedskill.losses import evidence_loss, last_step
 from fedskill.model import FedSkillModel
-from fedskill.projection import Projection, project_prototypes
-from fedskill.train import Federation, build_federation, evaluate, prepare_run_dir, train
+from fedskill.projection import Projection
+from fedskill.train import build_federation, evaluate, load_latest_checkpoint, prepare_run_dir, project_clients, train
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator
 from privacy.dp.grad_sample import per_unit_losses
@@ -128,16 +128,6 @@ def _projection_distance(projections: dict[int, Projection]) -> float:
     return round(float(np.mean([p.distance.mean() for p in projections.values()])), 5)
 
 
-def _project(federation: Federation) -> dict[int, Projection]:
-    set_shared_vector(federation.model, federation.server.shared)
-    projections = {}
-    for client in federation.clients:
-        with torch.no_grad():
-            federation.model.prototypes.copy_(torch.from_numpy(client.prototypes))
-        projections[client.id] = project_prototypes(federation.model, client.train_segments)
-    return projections
-
-
 def run_train(config: Config) -> dict:
     """``fedskill-secure train`` with ``config``, in a fresh run directory."""
     run_dir = Path(tempfile.mkdtemp(prefix="dp-bench-")) / "run"
@@ -146,13 +136,10 @@ def run_train(config: Config) -> dict:
     seconds = time.perf_counter() - start
     # The final projection again, from the last checkpoint (train keeps it client-side).
     federation = build_federation(config)
-    state = torch.load(sorted((run_dir / "checkpoints").glob("round_*.pt"))[-1], weights_only=True)
-    federation.server.shared = state["shared"].numpy()
-    for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
-        client.prototypes = prototypes
+    load_latest_checkpoint(run_dir, federation)
     result = {
         "metrics": _average(metrics),
-        "projection_sq_distance": _projection_distance(_project(federation)),
+        "projection_sq_distance": _projection_distance(project_clients(federation)),
         "seconds": round(seconds, 1),
     }
     if "privacy" in metrics:
@@ -220,7 +207,7 @@ def run_ablation(config: Config, evidence: str, batch_units: int) -> dict:
     for round_index in range(config.federation.rounds):
         federated_round(round_index, federation.server, federation.clients, trainers, federation.model,
                         config, aggregator)
-    projections = _project(federation)
+    projections = project_clients(federation)
     return {
         "metrics": _average(evaluate(federation, projections)),
         "projection_sq_distance": _projection_distance(projections),

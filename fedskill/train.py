@@ -358,14 +358,23 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
     return report
 
 
-def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Projection]:
-    """Algorithm 2, once per client, after the last round; its output stays on the client."""
+def project_clients(federation: Federation) -> dict[int, Projection]:
+    """Algorithm 2 for every client: its prototypes onto its own training segments, under
+    the global model."""
     set_shared_vector(federation.model, federation.server.shared)
     projections = {}
     for client in federation.clients:
         with torch.no_grad():
             federation.model.prototypes.copy_(torch.from_numpy(client.prototypes))
-        projection = project_prototypes(federation.model, client.train_segments)
+        projections[client.id] = project_prototypes(federation.model, client.train_segments)
+    return projections
+
+
+def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Projection]:
+    """Algorithm 2, once per client, after the last round; its output stays on the client."""
+    projections = project_clients(federation)
+    for client in federation.clients:
+        projection = projections[client.id]
         last_steps = client.train_segments.step_mask.sum(1) - 1
         windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
         recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds - 1)
@@ -373,5 +382,4 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
             windows, projection.usage, recorder.client_dir(client.id) / "prototypes.png",
             f"client {client.id}: projected prototypes (share of its training segments)",
         )
-        projections[client.id] = projection
     return projections
