@@ -12,6 +12,7 @@ from audit.ledger import LEDGER_FILE, PrivacyLedger, entry_hash, read_entries, s
 from audit.run_dir import open_run
 
 REPO = Path(__file__).resolve().parents[2]
+CHILD_ENV = {**os.environ, "PYTHONPATH": str(REPO)}  # child processes import this checkout
 
 
 def _chain(run: Path):
@@ -122,17 +123,25 @@ while True:  # large entries make a kill in the middle of a write likely
 """
 
 
-def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_entry(tmp_path):
-    path = tmp_path / LEDGER_FILE
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+def _child(command: list[str], **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(command, cwd=REPO, env=CHILD_ENV, **kwargs)
+
+
+def _sigkill_once_written(child: subprocess.Popen, ledger: Path, lines: int, timeout: float) -> None:
+    """SIGKILL ``child`` as soon as ``ledger`` holds ``lines`` lines (or after ``timeout``)."""
     try:
-        deadline = time.monotonic() + 20
-        while (not path.exists() or path.read_bytes().count(b"\n") < 20) and time.monotonic() < deadline:
+        deadline = time.monotonic() + timeout
+        while (not ledger.exists() or ledger.read_bytes().count(b"\n") < lines) and time.monotonic() < deadline:
             time.sleep(0.01)
     finally:
         child.send_signal(signal.SIGKILL)
         child.wait()
     assert child.returncode == -signal.SIGKILL
+
+
+def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_entry(tmp_path):
+    path = tmp_path / LEDGER_FILE
+    _sigkill_once_written(_child([sys.executable, "-c", CHILD, str(path)]), path, lines=20, timeout=20)
     scan = scan_ledger(path)
     status = verify_chain(scan)
     assert status.intact, status.broken
@@ -154,21 +163,13 @@ def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resum
     )
     run = tmp_path / "run"
     command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--out", str(run), "--no-progress"]
-    child = subprocess.Popen(command, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ledger = run / LEDGER_FILE
-    try:
-        deadline = time.monotonic() + 120
-        while (not ledger.exists() or ledger.read_bytes().count(b"\n") < 6) and time.monotonic() < deadline:
-            time.sleep(0.01)
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
-    assert child.returncode == -signal.SIGKILL
+    child = _child(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _sigkill_once_written(child, ledger, lines=6, timeout=120)
     status = verify_chain(scan_ledger(ledger))
     assert status.intact and status.verified >= 6
     resume = subprocess.run([sys.executable, "-m", "fedskill.cli", "train", "--resume", str(run), "--no-progress"],
-                            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True)
+                            cwd=REPO, env=CHILD_ENV, capture_output=True, text=True)
     assert resume.returncode == 0, resume.stderr
     chain = next(r for r in run_checks(open_run(run)) if r.name == "chain")
     assert chain.passed, chain

@@ -27,6 +27,7 @@ from privacy.clustering import (
 from privacy.clustering import gmm as gmm_module
 from privacy.clustering import kmeans as kmeans_module
 from privacy.clustering.kmeans import nearest_centroid
+from privacy.secagg import SecureAggregator
 
 
 @dataclass(frozen=True)
@@ -458,14 +459,17 @@ def test_centroid_error_bound_refuses_noise_that_could_flip_a_count():
 # --------------------------------------------------------------- through real secure aggregation
 
 
+def _secure_case(seed: int, max_abs_statistic):
+    """A uniform case and a real secure aggregator whose range holds its statistics."""
+    prototypes, init = uniform_case(seed)
+    k, dim = prototypes[0].shape
+    aggregator = SecureAggregator(threshold=1.0, clip=max_abs_statistic(k, dim, 1.0), bits=64)
+    return prototypes, init, np.concatenate(prototypes), aggregator
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_kmeans_through_secure_aggregation_equals_sklearn_within_the_quantization_bound(seed):
-    from privacy.secagg import SecureAggregator
-
-    prototypes, init = uniform_case(seed)
-    union = np.concatenate(prototypes)
-    k, dim = prototypes[0].shape
-    aggregator = SecureAggregator(threshold=1.0, clip=max_abs_kmeans_statistic(k, dim, 1.0), bits=64)
+    prototypes, init, union, aggregator = _secure_case(seed, max_abs_kmeans_statistic)
     result = secure_kmeans(kmeans_clients(prototypes), aggregator, init, max_iter=100)
     reference = sklearn_kmeans(union, init, max_iter=100)
     sum_error = aggregator.quantization_bound(len(prototypes))
@@ -477,12 +481,7 @@ def test_kmeans_through_secure_aggregation_equals_sklearn_within_the_quantizatio
 
 @pytest.mark.parametrize("seed", range(2))
 def test_gmm_through_secure_aggregation_equals_sklearn_em(seed):
-    from privacy.secagg import SecureAggregator
-
-    prototypes, init = uniform_case(seed)
-    union = np.concatenate(prototypes)
-    k, dim = prototypes[0].shape
-    aggregator = SecureAggregator(threshold=1.0, clip=max_abs_gmm_statistic(k, dim, 1.0), bits=64)
+    prototypes, init, union, aggregator = _secure_case(seed, max_abs_gmm_statistic)
     result = secure_gmm(gmm_clients(prototypes), aggregator, init, tol=1e-6, max_iter=60)
     reference = sklearn_gmm(union, init, spread_variance(union, init), tol=1e-6, max_iter=60)
     assert result.n_iter == reference.n_iter_
