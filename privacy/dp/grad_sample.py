@@ -8,7 +8,8 @@ from one of two rules:
 - **nn.Linear layers**, each called once per forward: the gradient of the weight for unit
   u is the sum, over u's rows, of the outer product of the layer's output gradient and
   its input (Opacus's Linear grad sampler, summed within the unit instead of per row);
-  the bias gets the output gradient summed within the unit.
+  the bias gets the output gradient summed within the unit. A layer the forward does not
+  call has a zero gradient for every unit.
 - **every other parameter** (``per_unit_copies``): the forward runs with a per-unit copy
   of it, of shape (U, 1, ..., *shape), so that autograd hands back each unit's gradient
   directly, whatever the number of places the parameter is used in. This is what Opacus's
@@ -84,23 +85,27 @@ def per_unit_gradients(
         for hook in hooks:
             hook.remove()
 
+    called = [name for name in linears if name in captured]
     with torch.enable_grad():
         losses = per_unit_losses(output, unit_loss, batch)
-        targets = [captured[name][1] for name in linears] + list(copies.values())
+        targets = [captured[name][1] for name in called] + list(copies.values())
         backprops = torch.autograd.grad(losses.sum(), targets, allow_unused=True)
 
-    grads: dict[str, torch.Tensor] = {}
-    for (name, layer), backprop in zip(linears.items(), backprops):
-        activation = captured[name][0]
+    # A layer the forward never called, or whose output the loss never reads, has a zero
+    # gradient for every unit.
+    grads = {name: p.new_zeros((n_units, *p.shape)) for name, p in params.items()}
+    for name, backprop in zip(called, backprops):
         if backprop is None:
-            backprop = activation.new_zeros((*activation.shape[:-1], layer.out_features))
+            continue
+        activation, layer = captured[name][0], linears[name]
         if layer.weight.requires_grad:
             grads[f"{name}.weight"] = torch.einsum("u...o,u...i->uoi", backprop, activation)
         if layer.bias is not None and layer.bias.requires_grad:
             grads[f"{name}.bias"] = backprop.reshape(n_units, -1, layer.out_features).sum(1)
-    for (name, copy), backprop in zip(copies.items(), backprops[len(linears) :]):
-        grads[name] = (torch.zeros_like(copy) if backprop is None else backprop).reshape(n_units, *params[name].shape)
-    return {name: grads[name] for name in params}, losses.detach()
+    for name, backprop in zip(copies, backprops[len(called) :]):
+        if backprop is not None:
+            grads[name] = backprop.reshape(n_units, *params[name].shape)
+    return grads, losses.detach()
 
 
 def per_unit_losses(output: Any, unit_loss: UnitLoss, batch: Sequence[torch.Tensor]) -> torch.Tensor:

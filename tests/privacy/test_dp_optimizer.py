@@ -132,3 +132,22 @@ def test_a_linear_layer_called_twice_is_refused():
     x, y = _data(3)
     with pytest.raises(ValueError, match="more than once"):
         per_unit_gradients(SharedLayer(), unit_loss, (x, y))
+
+
+class UnusedLayer(TwoOutputs):
+    """A trainable nn.Linear that this forward never calls (e.g. a head for another mode)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.spare = nn.Linear(3, 2)
+
+
+def test_a_linear_layer_the_forward_never_calls_gets_zero_gradients():
+    torch.manual_seed(0)
+    model, (x, y) = UnusedLayer(), _data(4)
+    grads, _ = per_unit_gradients(model, unit_loss, (x, y), COPIES)
+    assert torch.count_nonzero(grads["spare.weight"]) == 0 and grads["spare.weight"].shape == (4, 2, 3)
+    assert torch.count_nonzero(grads["spare.bias"]) == 0 and grads["spare.bias"].shape == (4, 2)
+    model.zero_grad()
+    unit_loss(model(x[:1]), x[:1], y[:1]).backward()
+    torch.testing.assert_close(grads["head.weight"][0], model.head.weight.grad)
