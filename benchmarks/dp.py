@@ -99,6 +99,7 @@ def step_time(config: Config, repeats: int) -> dict:
     median = {kind: statistics.median(values) for kind, values in intervals.items()}
     return {
         "policy_hidden": federation.model.policy.layers[0].out_features,
+        "policy_activation": type(federation.model.policy.layers[1]).__name__,
         "non_private_ms": round(median["non_private"], 2),
         "non_private_segments_per_step": config.federation.batch_size,
         "non_private_own_model_ms": round(median["non_private_own_model"], 2),

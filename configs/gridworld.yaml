@@ -10,6 +10,7 @@ model:
   prototypes: 20         # k
   dim: 4                 # h
   hidden: 128
+  activation: relu       # the policy's nonlinearity: relu | tanh
   hard_selection: false  # true: Gumbel-Softmax hard skill selection
   gumbel_tau: 1.0
 loss:
@@ -46,5 +47,6 @@ dp:
   expected_batch_units: 256.0  # Poisson rate = this / the client's units
   lr: 0.03               # Adam step under DP-SGD; null = federation.lr
   hidden: 64             # policy width under DP-SGD; null = model.hidden
+  activation: tanh       # policy nonlinearity under DP-SGD; null = model.activation
   evidence_weight: 0.5   # l2 of the per-unit L_e under DP-SGD; null = loss.l2
   accountant: prv        # prv | rdp

@@ -33,6 +33,7 @@ class ModelConfig:
     prototypes: int = 20  # k
     dim: int = 4  # h, the number of encoder kernels
     hidden: int = 128  # width of the policy MLP's two hidden layers
+    activation: str = "relu"  # the policy MLP's nonlinearity: relu | tanh (fedskill.model.ACTIVATIONS)
     hard_selection: bool = False  # Gumbel-Softmax hard skill selection instead of soft combination
     gumbel_tau: float = 1.0
 
@@ -92,6 +93,7 @@ class DPConfig:
     # and ``dp_loss_settings``, and ``lr`` by the DP trainer.
     lr: float | None = 0.03  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
     hidden: int | None = 64  # policy width (None: model.hidden); fewer weights take less total noise
+    activation: str | None = "tanh"  # policy nonlinearity (None: model.activation); bounded, it suits clipping
     evidence_weight: float | None = 0.5  # l2 of the per-unit L_e (None: loss.l2); it pulls weaker than the batch minimum
     accountant: str = "prv"  # prv (tight, agrees with a PLD audit) | rdp (a looser bound)
 
@@ -108,10 +110,13 @@ class Config:
 
 
 def dp_model_settings(config: Config) -> ModelConfig:
-    """The model a run trains: ``model``, with ``dp.hidden`` as the policy width in a DP run."""
-    if config.dp.epsilon is None or config.dp.hidden is None:
+    """The model a run trains: ``model``, with ``dp.hidden`` and ``dp.activation`` as the
+    policy's width and nonlinearity in a DP run (where set)."""
+    dp = config.dp
+    if dp.epsilon is None:
         return config.model
-    return dataclasses.replace(config.model, hidden=config.dp.hidden)
+    changes = {"hidden": dp.hidden, "activation": dp.activation}
+    return dataclasses.replace(config.model, **{k: v for k, v in changes.items() if v is not None})
 
 
 def dp_loss_settings(config: Config) -> LossConfig:
@@ -129,6 +134,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "model.prototypes": (lambda v: v >= 1, "at least 1"),
     "model.dim": (lambda v: v >= 1, "at least 1"),
     "model.hidden": (lambda v: v >= 1, "at least 1"),
+    "model.activation": (lambda v: v in ("relu", "tanh"), "one of relu, tanh"),
     "model.gumbel_tau": (lambda v: v > 0, "positive"),
     "loss.l1": (lambda v: v >= 0, "non-negative"),
     "loss.l2": (lambda v: v >= 0, "non-negative"),
@@ -162,6 +168,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "dp.expected_batch_units": (lambda v: v >= 1, "at least 1"),
     "dp.lr": (lambda v: v > 0, "positive"),
     "dp.hidden": (lambda v: v >= 1, "at least 1"),
+    "dp.activation": (lambda v: v in ("relu", "tanh"), "one of relu, tanh"),
     "dp.evidence_weight": (lambda v: v >= 0, "non-negative"),
     "dp.accountant": (lambda v: v in ("prv", "rdp"), "one of prv, rdp"),
 }

@@ -74,16 +74,21 @@ class PrototypeLayer(nn.Module):
         return similarity @ self.prototypes, distance, similarity
 
 
+# The policy's nonlinearity (``model.activation``, ``dp.activation``); the paper leaves it open.
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
 class ContextualPolicy(nn.Module):
     """pi_theta(a | e_t, s_t): a 3-layer MLP on the concatenation of skill and state."""
 
-    def __init__(self, dim: int, state_dim: int, hidden: int, n_actions: int) -> None:
+    def __init__(self, dim: int, state_dim: int, hidden: int, n_actions: int, activation: str) -> None:
         super().__init__()
+        nonlinearity = ACTIVATIONS[activation]
         self.layers = nn.Sequential(
             nn.Linear(dim + state_dim, hidden),
-            nn.ReLU(),
+            nonlinearity(),
             nn.Linear(hidden, hidden),
-            nn.ReLU(),
+            nonlinearity(),
             nn.Linear(hidden, n_actions),
         )
 
@@ -98,7 +103,7 @@ class FedSkillModel(nn.Module):
         self.prototype_layer = PrototypeLayer(
             config.prototypes, config.dim, config.hard_selection, config.gumbel_tau
         )
-        self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions)
+        self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions, config.activation)
 
     @property
     def prototypes(self) -> nn.Parameter:

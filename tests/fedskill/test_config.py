@@ -33,6 +33,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("modle:\n  dim: 3\n", "unknown key 'modle'"),
         ("federation: 3\n", "'federation' must be a mapping"),
         ("federation:\n  algorithm: fedsgd\n", "one of fedavg, fedprox"),
+        ("dp:\n  activation: sigmoid\n", "'dp.activation' must be one of relu, tanh, got 'sigmoid'"),
         ("data: [1, 2\n", "malformed YAML at line"),
         ("- 1\n- 2\n", "the top level must be a mapping"),
     ],

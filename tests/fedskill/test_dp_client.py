@@ -5,6 +5,7 @@ import dp_accounting
 import numpy as np
 import pytest
 import torch
+from torch import nn
 from dp_accounting import pld, rdp
 
 from fedskill.config import config_from_dict
@@ -157,9 +158,18 @@ def test_the_dp_evidence_weight_is_the_one_the_private_update_uses(any_noise):
     assert not np.allclose(updates[0].prototypes, updates[1].prototypes)
 
 
-def test_the_dp_policy_width_applies_to_dp_runs_only():
-    widths = {}
+def test_the_dp_policy_width_and_activation_apply_to_dp_runs_only():
+    policies = {}
     for epsilon in (None, TARGET):
-        _, federation, _ = _setup(dp={"epsilon": epsilon, "hidden": 16}, model={"hidden": 24})
-        widths[epsilon] = federation.model.policy.layers[0].out_features
-    assert widths == {None: 24, TARGET: 16}
+        _, federation, _ = _setup(
+            dp={"epsilon": epsilon, "hidden": 16, "activation": "tanh"}, model={"hidden": 24, "activation": "relu"}
+        )
+        layers = federation.model.policy.layers
+        policies[epsilon] = (layers[0].out_features, type(layers[1]), type(layers[3]))
+    assert policies == {None: (24, nn.ReLU, nn.ReLU), TARGET: (16, nn.Tanh, nn.Tanh)}
+
+
+def test_dp_settings_left_unset_keep_the_model_settings():
+    _, federation, _ = _setup(dp={"hidden": None, "activation": None}, model={"hidden": 24, "activation": "relu"})
+    layers = federation.model.policy.layers
+    assert (layers[0].out_features, type(layers[1])) == (24, nn.ReLU)
