@@ -126,6 +126,9 @@ def dp_loss_settings(config: Config) -> LossConfig:
     return dataclasses.replace(config.loss, l2=config.dp.evidence_weight)
 
 
+# The names of fedskill.model.ACTIVATIONS (that module imports this one, not the reverse).
+_ACTIVATION_RULE = (lambda v: v in ("relu", "tanh"), "one of relu, tanh")
+
 # Range checks, one per key that has one: (predicate, what the value must be).
 _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "data.n_trajectories": (lambda v: v >= 10, "at least 10"),
@@ -134,7 +137,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "model.prototypes": (lambda v: v >= 1, "at least 1"),
     "model.dim": (lambda v: v >= 1, "at least 1"),
     "model.hidden": (lambda v: v >= 1, "at least 1"),
-    "model.activation": (lambda v: v in ("relu", "tanh"), "one of relu, tanh"),
+    "model.activation": _ACTIVATION_RULE,
     "model.gumbel_tau": (lambda v: v > 0, "positive"),
     "loss.l1": (lambda v: v >= 0, "non-negative"),
     "loss.l2": (lambda v: v >= 0, "non-negative"),
@@ -168,7 +171,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "dp.expected_batch_units": (lambda v: v >= 1, "at least 1"),
     "dp.lr": (lambda v: v > 0, "positive"),
     "dp.hidden": (lambda v: v >= 1, "at least 1"),
-    "dp.activation": (lambda v: v in ("relu", "tanh"), "one of relu, tanh"),
+    "dp.activation": _ACTIVATION_RULE,
     "dp.evidence_weight": (lambda v: v >= 0, "non-negative"),
     "dp.accountant": (lambda v: v in ("prv", "rdp"), "one of prv, rdp"),
 }

@@ -5,7 +5,8 @@ import pytest
 import yaml
 
 from fedskill.cli import main
-from fedskill.config import Config, ConfigError, config_to_dict, load_config
+from fedskill.config import Config, ConfigError, config_from_dict, config_to_dict, load_config
+from fedskill.model import ACTIVATIONS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -81,3 +82,11 @@ def test_partial_config_keeps_defaults(tmp_path):
     config = load_config(_write(tmp_path, "federation:\n  rounds: 2\n  lr: 1\n"))
     assert config.federation.rounds == 2 and config.federation.lr == 1.0
     assert config_to_dict(config)["model"] == config_to_dict(Config())["model"]
+
+
+def test_the_config_accepts_exactly_the_models_activations():
+    for name in ACTIVATIONS:
+        config = config_from_dict({"model": {"activation": name}, "dp": {"activation": name}})
+        assert (config.model.activation, config.dp.activation) == (name, name)
+    with pytest.raises(ConfigError, match=f"must be one of {', '.join(ACTIVATIONS)}, got 'gelu'"):
+        config_from_dict({"model": {"activation": "gelu"}})
