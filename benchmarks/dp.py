@@ -2,12 +2,16 @@
 
     python benchmarks/dp.py                   # everything, in one process
     python benchmarks/dp.py --no-ablation     # without the L_e ablation (three runs fewer)
+    python benchmarks/dp.py --step-time-only  # the step_time section alone
 
 Sections of the output:
 - ``step_time``: milliseconds per local step of client 0 (the interval between consecutive
   steps, so per-round work is excluded and reported apart), non-private
   (``fedskill.client.local_update``, a batch of ``federation.batch_size`` segments) and DP
-  (``PrivateTrainer``), as medians over interleaved one-epoch repeats, and their ratio.
+  (``PrivateTrainer``), as medians over interleaved one-epoch repeats, and their ratio;
+  ``dp_like_for_like_ratio_paired`` is the ratio within each repeat, whose kinds run
+  seconds apart, so that the machine's speed drifting between repeats cancels (median,
+  min and max over the repeats).
   Both on the DP run's model (``dp.hidden``); the non-private step is also timed on the
   non-private run's own, wider model.
   DP is timed twice: with the configured expected batch, and with a batch of as many
@@ -32,7 +36,6 @@ import math
 import statistics
 import tempfile
 import time
-from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -41,16 +44,14 @@ import torch
 
 from fedskill.client import Client, LocalUpdate, local_update, round_generators
 from fedskill.config import Config, dp_loss_settings, override
-from fedskill.data.segments import UnitBatch, trajectory_batch
-from fedskill.dp_client import PrivateTrainer, _unit_objective, data_independent_loss
+from fedskill.data.segments import trajectory_batch
+from fedskill.dp_client import PrivateTrainer, data_independent_loss, unit_losses
 from fedskill.federation import LocalTrainer, federated_round
 from fedskill.losses import evidence_loss, last_step
-from fedskill.model import FedSkillModel
 from fedskill.projection import Projection
 from fedskill.train import build_federation, evaluate, load_latest_checkpoint, prepare_run_dir, project_clients, train
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator
-from privacy.dp.grad_sample import per_unit_losses
 
 # --- step time ---------------------------------------------------------------------------
 
@@ -86,17 +87,23 @@ def step_time(config: Config, repeats: int) -> dict:
         },
     }
     intervals: dict[str, list[float]] = {kind: [] for kind in runs}
+    repeat_medians: dict[str, list[float]] = {kind: [] for kind in runs}
     guard_ms: list[float] = []
+    kinds = list(runs)
     for repeat in range(repeats + 1):  # the first pass warms up (allocator, caches)
-        for kind, run in runs.items():
+        for kind in kinds[repeat % len(kinds) :] + kinds[: repeat % len(kinds)]:  # rotated: no kind always first
             stamps: list[float] = []
-            run(repeat, lambda loss: stamps.append(time.perf_counter()))
+            runs[kind](repeat, lambda loss: stamps.append(time.perf_counter()))
             if repeat:
                 intervals[kind].extend(1000 * np.diff(stamps))
+                repeat_medians[kind].append(statistics.median(1000 * np.diff(stamps)))
         start = time.perf_counter()
         trainers["dp"].engine.check_round()  # a new history each round: a fresh PRV evaluation
         guard_ms.append(1000 * (time.perf_counter() - start))
     median = {kind: statistics.median(values) for kind, values in intervals.items()}
+    # The same ratio within each repeat (its kinds run seconds apart), so that the
+    # machine's speed drifting between repeats cancels; the median over repeats and range.
+    paired = [dp / plain for dp, plain in zip(repeat_medians["dp_like_for_like"], repeat_medians["non_private"])]
     return {
         "policy_hidden": federation.model.policy.layers[0].out_features,
         "policy_activation": type(federation.model.policy.layers[1]).__name__,
@@ -112,6 +119,9 @@ def step_time(config: Config, repeats: int) -> dict:
         "dp_like_for_like_ms": round(median["dp_like_for_like"], 2),
         "dp_like_for_like_ratio": round(median["dp_like_for_like"] / median["non_private"], 3),
         "dp_like_for_like_units_per_step": like_for_like,
+        "dp_like_for_like_ratio_paired": {
+            "median": round(statistics.median(paired), 3), "min": round(min(paired), 3), "max": round(max(paired), 3)
+        },
         "dp_guard_ms": round(statistics.median(guard_ms[1:]), 1),
         "repeats": repeats,
     }
@@ -152,12 +162,6 @@ def run_train(config: Config) -> dict:
 # --- the L_e ablation (non-private) --------------------------------------------------------
 
 
-def _unit_losses(model: FedSkillModel, config, batch: UnitBatch) -> torch.Tensor:
-    """The DP mode's per-unit losses (U,), differentiable as usual (one backward for all)."""
-    tensors = (batch.windows, batch.actions, batch.step_mask)
-    return per_unit_losses(model(batch.windows), partial(_unit_objective, config), tensors)
-
-
 EVIDENCE: dict[str, Callable[[Config], tuple[float, float]]] = {
     # name: config -> (weight of the per-unit L_e, weight of the paper's batch-minimum L_e)
     "coupled (paper), l2 = loss.l2": lambda c: (0.0, c.loss.l2),
@@ -184,9 +188,10 @@ def ablation_trainer(client: Client, config: Config, evidence: str, batch_units:
             order = rng.permutation(client.train_segments.n_trajectories)
             for start in range(0, len(order), batch_units):
                 batch = trajectory_batch(client.train_segments, order[start : start + batch_units])
-                loss = _unit_losses(model, unit_config, batch).sum() / batch_units
+                output = model(batch.windows)
+                loss = unit_losses(output, batch, unit_config).sum() / batch_units
                 if coupled_weight:
-                    distance = last_step(model(batch.windows).distance, batch)
+                    distance = last_step(output.distance, batch)
                     loss = loss + coupled_weight * evidence_loss(distance, batch.segment_mask) / k
                 loss = loss + data_independent_loss(model, config.loss, 0.0, [])
                 optimizer.zero_grad()
@@ -219,8 +224,9 @@ def run_ablation(config: Config, evidence: str, batch_units: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--epsilons", type=float, nargs="+", default=[8.0, 1.0])
-    parser.add_argument("--repeats", type=int, default=5, help="timed epochs per kind of step")
+    parser.add_argument("--repeats", type=int, default=15, help="timed epochs per kind of step")
     parser.add_argument("--no-ablation", action="store_true", help="skip the three L_e ablation runs")
+    parser.add_argument("--step-time-only", action="store_true", help="only the step_time section (about a minute)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -230,6 +236,9 @@ def main() -> None:
         "config": {"federation": dataclasses.asdict(base.federation), "dp": dataclasses.asdict(dp_base.dp)},
         "step_time": step_time(dp_base, args.repeats),
     }
+    if args.step_time_only:
+        print(json.dumps(result["step_time"], indent=2))
+        return
     runs = {"non_private": run_train(base)}
     for epsilon in args.epsilons:
         runs[f"epsilon_{epsilon:g}"] = run_train(override(base, {"dp.epsilon": epsilon}))

@@ -38,11 +38,18 @@ import torch
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.losses import clustering_loss, diversity_loss, evidence_loss, imitation_loss, last_step
-from fedskill.model import FedSkillModel
+from fedskill.losses import (
+    clustering_loss,
+    diversity_loss,
+    imitation_loss,
+    last_step,
+    per_unit_sum,
+    unit_evidence_loss,
+)
+from fedskill.model import FedSkillModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan, default_delta
-from privacy.dp.grad_sample import per_unit_gradients, set_grad_samples
+from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
 
 
 @dataclass(frozen=True)
@@ -60,15 +67,15 @@ PRIVACY_UNITS: dict[str, PrivacyUnit] = {
 # --- the decomposable loss -----------------------------------------------------------------
 
 
-def unit_loss(output, unit: UnitBatch, config: LossConfig) -> torch.Tensor:
-    """l(u) for a batch holding one unit: its L_im + l1 L_c + l2 L_e, mean-reduced over
-    the unit's own steps, segments and the k prototypes."""
-    distance = last_step(output.distance, unit)
-    mask = unit.segment_mask
+def unit_losses(output: ModelOutput, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
+    """l(u) for every unit u of the batch, shape (U,): its L_im + l1 L_c + l2 L_e, each
+    mean-reduced over the unit's own steps, segments and the k prototypes."""
+    distance = last_step(output.distance, batch)
+    mask = batch.segment_mask
     return (
-        imitation_loss(output, unit) / unit.step_mask.sum()
-        + config.l1 * clustering_loss(distance, mask) / mask.sum()
-        + config.l2 * evidence_loss(distance, mask) / distance.shape[-1]
+        imitation_loss(output, batch) / per_unit_sum(batch.step_mask)
+        + config.l1 * clustering_loss(distance, mask) / per_unit_sum(mask)
+        + config.l2 * unit_evidence_loss(distance, mask) / distance.shape[-1]
     )
 
 
@@ -83,14 +90,9 @@ def data_independent_loss(
     return loss
 
 
-def _unit_objective(config: LossConfig, output, windows, actions, step_mask) -> torch.Tensor:
-    """``per_unit_gradients``'s view: one unit's output and tensors in, its scalar loss out."""
-    return unit_loss(output, UnitBatch(windows, actions, step_mask), config)
-
-
-# The FedSkill parameters outside an nn.Linear, with the axes between the unit axis and
-# the parameter in a (U, S, ...) batch: P broadcasts against (U, S, m, k, h) distances.
-PER_UNIT_COPIES = {"prototype_layer.prototypes": 1}
+def _unit_losses_of_tensors(config: LossConfig, output, windows, actions, step_mask) -> torch.Tensor:
+    """``per_unit_gradients``'s view: the output and the batch's tensors in, (U,) out."""
+    return unit_losses(output, UnitBatch(windows, actions, step_mask), config)
 
 
 def unit_gradients(
@@ -99,7 +101,27 @@ def unit_gradients(
     """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
     clips and noises, and what the start-up self-test checks."""
     tensors = (batch.windows, batch.actions, batch.step_mask)
-    return per_unit_gradients(model, partial(_unit_objective, config), tensors, PER_UNIT_COPIES)
+    return per_unit_gradients(model, partial(_unit_losses_of_tensors, config), tensors)
+
+
+@register_grad_sampler(PrototypeLayer)
+def prototype_grad_sample(
+    layer: PrototypeLayer, representation: torch.Tensor, outputs: list, grads: list
+) -> dict[str, torch.Tensor]:
+    """P's per-unit gradient, through both places the layer uses it (e = sim^T P and
+    d_i = ||r - p_i||^2), summed over the unit's rows:
+
+        dl/dP = sum_rows sim (dl/de)^T  -  2 sum_rows (dl/dd_i) (r - p_i)
+
+    dl/dd is the distances' whole gradient, the path through the softmax included."""
+    skill_grad, distance_grad, _ = grads
+    similarity = outputs[2].detach()
+    prototypes = layer.prototypes.detach()
+    n_units, k = len(representation), len(prototypes)
+    through_skill = torch.einsum("u...k,u...h->ukh", similarity, skill_grad)
+    pull = torch.einsum("u...k,u...h->ukh", distance_grad, representation)
+    weight = distance_grad.reshape(n_units, -1, k).sum(1)
+    return {"prototypes": through_skill - 2 * (pull - weight[..., None] * prototypes)}
 
 
 # --- the trainer ---------------------------------------------------------------------------

@@ -2,6 +2,10 @@
 
 All terms are sums, not means, as in the paper: L_im sums over every step of every
 segment, L_c over segments, L_e over prototypes, L_d over ordered prototype pairs.
+L_im and L_c are returned per unit (shape (U,), the batch's term is their sum), because
+DP-SGD needs each unit's share (``fedskill.dp_client``); the paper's L_e takes a minimum
+over the whole batch and has no per-unit share, so DP mode replaces it with
+``unit_evidence_loss``.
 The paper writes L_im = sum pi_E log pi_theta; with pi_E the expert's (one-hot) action it
 is the log-likelihood, and minimising the objective means minimising its negation, the
 cross-entropy. We implement the cross-entropy.
@@ -33,16 +37,21 @@ def last_step(values: torch.Tensor, batch: UnitBatch) -> torch.Tensor:
     return values.gather(2, index).squeeze(2)
 
 
+def per_unit_sum(values: torch.Tensor) -> torch.Tensor:
+    """(U, ...) -> (U,): the sum over everything but the unit axis."""
+    return values.flatten(1).sum(1)
+
+
 def imitation_loss(output: ModelOutput, batch: UnitBatch) -> torch.Tensor:
-    """L_im: cross-entropy of the expert's action at every real step."""
+    """L_im per unit (U,): cross-entropy of the expert's action at every real step."""
     log_probs = F.log_softmax(output.logits, dim=-1)
     picked = log_probs.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
-    return -(picked * batch.step_mask).sum()
+    return -per_unit_sum(picked * batch.step_mask)
 
 
 def clustering_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
-    """L_c: each segment representation is pulled to its nearest prototype."""
-    return (segment_distance.min(-1).values * segment_mask).sum()
+    """L_c per unit (U,): each segment representation is pulled to its nearest prototype."""
+    return per_unit_sum(segment_distance.min(-1).values * segment_mask)
 
 
 def evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
@@ -51,8 +60,18 @@ def evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) ->
     The minimum runs over the whole batch, so this term couples units: it is not allowed
     under DP-SGD (design section 6), which uses a decomposable replacement.
     """
-    masked = segment_distance.masked_fill(~segment_mask.unsqueeze(-1), float("inf"))
-    return masked.flatten(0, -2).min(0).values.sum()
+    return _unreal_segments_at_infinity(segment_distance, segment_mask).flatten(0, -2).min(0).values.sum()
+
+
+def unit_evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
+    """DP mode's L_e per unit (U,): each prototype is pulled to its nearest segment
+    representation *in the unit*, so a unit's term reads only the unit."""
+    return _unreal_segments_at_infinity(segment_distance, segment_mask).min(1).values.sum(-1)
+
+
+def _unreal_segments_at_infinity(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
+    """(U, S, k) distances with the empty segment slots (padding) at +inf: never a minimum."""
+    return segment_distance.masked_fill(~segment_mask.unsqueeze(-1), float("inf"))
 
 
 def diversity_loss(prototypes: torch.Tensor, d_min: float) -> torch.Tensor:
@@ -70,8 +89,8 @@ def fedskill_loss(
     """L = L_im + l1 L_c + l2 L_e + l3 L_d."""
     segment_distance = last_step(output.distance, batch)
     mask = batch.segment_mask
-    imitation = imitation_loss(output, batch)
-    clustering = clustering_loss(segment_distance, mask)
+    imitation = imitation_loss(output, batch).sum()
+    clustering = clustering_loss(segment_distance, mask).sum()
     evidence = evidence_loss(segment_distance, mask)
     diversity = diversity_loss(prototypes, config.d_min)
     if config.reduction == "mean":

@@ -59,8 +59,7 @@ class PrototypeLayer(nn.Module):
         self.tau = tau
 
     def distances(self, representation: torch.Tensor) -> torch.Tensor:
-        # unsqueeze(-3): a per-unit copy of P, (U, 1, k, h) in DP-SGD, broadcasts too.
-        diff = representation.unsqueeze(-2) - self.prototypes.unsqueeze(-3)
+        diff = representation.unsqueeze(-2) - self.prototypes
         return (diff * diff).sum(-1)
 
     def forward(self, representation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

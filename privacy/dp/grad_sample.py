@@ -1,138 +1,144 @@
 """Per-unit gradients in one forward and one backward over the whole batch.
 
-A unit (a trajectory, or a segment) is a slice of the batch's leading axis; its loss
-``unit_loss(output, *unit)`` reads only its own slice of the model's output. The loss is
-summed over units and differentiated once. Each parameter's per-unit gradient then comes
-from one of two rules:
+A unit (a trajectory, or a segment) is a slice of the batch's leading axis.
+``unit_losses(output, *batch)`` returns every unit's loss, shape (U,), entry u computed
+from u's slice alone. The losses are summed and differentiated once, with respect to the
+*outputs* of every layer that holds a trainable parameter; each layer's grad sampler then
+turns its input and its output gradients into per-unit gradients of its own parameters,
+by summing within each unit the contributions of the unit's rows (axes 1.. of the
+layer's tensors). This is Opacus's grad-sampler design (one function per layer type, in
+a registry), with two changes:
 
-- **nn.Linear layers**, each called once per forward: the gradient of the weight for unit
-  u is the sum, over u's rows, of the outer product of the layer's output gradient and
-  its input (Opacus's Linear grad sampler, summed within the unit instead of per row);
-  the bias gets the output gradient summed within the unit. A layer the forward does not
-  call has a zero gradient for every unit.
-- **every other parameter** (``per_unit_copies``): the forward runs with a per-unit copy
-  of it, of shape (U, 1, ..., *shape), so that autograd hands back each unit's gradient
-  directly, whatever the number of places the parameter is used in. This is what Opacus's
-  ``GradSampleModule`` cannot do: its hooks see only a layer's *first* output
-  (``forward_output[0]`` in ``capture_backprops_hook``), and the FedSkill prototype layer
-  returns the skill embedding *and* the distances that L_c and L_e read, through one bare
-  ``nn.Parameter`` used twice. The int is the number of singleton axes between the unit
-  axis and the parameter's shape, so that the copy broadcasts like the parameter does.
+- a unit has many rows (a trajectory has all its segments' steps), so a sampler sums
+  within the unit instead of returning one gradient per row;
+- a sampler receives the gradients of *every* tensor its layer returns. Opacus's hooks
+  see only a layer's first output (``forward_output[0]`` in ``capture_backprops_hook``),
+  and the FedSkill prototype layer returns the skill embedding *and* the distances that
+  L_c and L_e read, through one bare ``nn.Parameter`` used twice.
 
-A parameter that follows neither rule is refused. Both rules are exact only if a unit's
-rows never influence another unit's loss (a decomposable loss); for a loss that is not,
-they would silently compute something else, which is why every DP run checks
-decomposability on its own data before training (``fedskill.dp_selftest``) and the tests
-compare against autograd on each unit alone. The results go to ``p.grad_sample``, where
-Opacus's ``DPOptimizer`` reads them for clipping and noising.
+``nn.Linear`` has a sampler here; a model registers its own layers' samplers with
+``register_grad_sampler`` (FedSkill's prototype layer: ``fedskill.dp_client``). A
+trainable parameter whose layer has no sampler is refused, and so is a sampled layer
+called twice in one forward (its hook would see only one of the calls).
+
+Both halves are exact only if a unit's rows never influence another unit's loss (a
+decomposable loss); for a loss that is not, this computes something else without any
+error, which is why every DP run checks decomposability on its own data before training
+(``fedskill.dp_selftest``) and the tests compare against autograd on each unit alone.
+The results go to ``p.grad_sample``, where Opacus's ``DPOptimizer`` reads them for
+clipping and noising.
 
 Why not ``torch.func.vmap(grad(...))`` over units, which is exact for any module by
 construction: it costs a fixed ~5 ms per call on this model, which made a DP step 2.1x a
-non-private one (docs/dp.md). The loss alone is still vmapped (no parameters inside, so
-its backward is an ordinary batched one).
+non-private one (docs/dp.md).
 """
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import nn
-from torch.func import functional_call, vmap
-from torch.utils._pytree import tree_flatten, tree_unflatten
+from torch.utils._pytree import tree_flatten
 
-# unit_loss(output, *unit_tensors) -> scalar, for one unit. ``output`` is the module's
-# output on the batch's first tensor, sliced to the unit; every tensor keeps a leading
-# axis of size 1 (the unit is a batch of one), so batch-shaped loss code runs unchanged.
-UnitLoss = Callable[..., torch.Tensor]
+# unit_losses(output, *batch) -> (U,): the module's output on batch[0] and the batch's
+# tensors in, each unit's loss out.
+UnitLosses = Callable[..., torch.Tensor]
+
+# sampler(layer, input, outputs, output_gradients) -> {parameter name: (U, *shape)}.
+# ``input`` is the layer's first positional input; ``outputs`` are the tensors it returned
+# (flattened as a pytree) and ``output_gradients`` their gradients, zero where the loss
+# does not read them. Names are the layer's own (``weight``, not ``policy.0.weight``).
+GradSampler = Callable[[nn.Module, torch.Tensor, list, list], dict[str, torch.Tensor]]
+
+GRAD_SAMPLERS: dict[type[nn.Module], GradSampler] = {}
+
+
+def register_grad_sampler(layer_type: type[nn.Module]) -> Callable[[GradSampler], GradSampler]:
+    """Decorator: ``sampler`` computes per-unit gradients for layers of ``layer_type``."""
+
+    def register(sampler: GradSampler) -> GradSampler:
+        GRAD_SAMPLERS[layer_type] = sampler
+        return sampler
+
+    return register
+
+
+@register_grad_sampler(nn.Linear)
+def linear_grad_sample(layer: nn.Linear, activation: torch.Tensor, outputs: list, grads: list) -> dict[str, torch.Tensor]:
+    """Opacus's Linear grad sampler, summed over each unit's rows: the weight's gradient
+    is the sum of outer products of output gradient and input; the bias's, the sum of
+    output gradients."""
+    (backprop,) = grads
+    result = {"weight": torch.einsum("u...o,u...i->uoi", backprop, activation)}
+    if layer.bias is not None:
+        result["bias"] = backprop.reshape(len(backprop), -1, layer.out_features).sum(1)
+    return result
 
 
 def per_unit_gradients(
-    module: nn.Module,
-    unit_loss: UnitLoss,
-    batch: Sequence[torch.Tensor],
-    per_unit_copies: Mapping[str, int] | None = None,
+    module: nn.Module, unit_losses: UnitLosses, batch: Sequence[torch.Tensor]
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Gradients of ``unit_loss`` for each unit (axis 0 of every tensor in ``batch``);
-    the module is called once, on ``batch[0]``.
+    """Gradients of each unit's loss (axis 0 of every tensor in ``batch``); the module is
+    called once, on ``batch[0]``.
 
     Returns ({parameter name: (U, *shape)}, per-unit losses (U,)). An empty batch gives
     empty gradients, which ``DPOptimizer`` turns into a noise-only step.
     """
-    copies_axes = dict(per_unit_copies or {})
     params = {name: p for name, p in module.named_parameters() if p.requires_grad}
-    linears = _linear_layers(module)
-    covered = {f"{layer}.{kind}" for layer, m in linears.items() for kind in ("weight", "bias") if getattr(m, kind) is not None}
-    uncovered = sorted(set(params) - covered - set(copies_axes))
+    layers = _sampled_layers(module)
+    covered = {f"{name}.{kind}" for name, layer in layers.items() for kind, _ in layer.named_parameters(recurse=False)}
+    uncovered = sorted(set(params) - covered)
     if uncovered:
-        raise ValueError(f"no per-unit gradient rule for {uncovered}: not in an nn.Linear, not in per_unit_copies")
+        raise ValueError(f"no per-unit gradient rule for {uncovered}: their layer's type has no registered grad sampler")
     n_units = batch[0].shape[0]
     if n_units == 0:
         empty = {name: p.new_zeros((0, *p.shape)) for name, p in params.items()}
         return empty, batch[0].new_zeros(0)
 
-    copies = {
-        name: params[name].detach().reshape(1, *[1] * axes, *params[name].shape)
-        .expand(n_units, *[1] * axes, *params[name].shape).clone().requires_grad_()
-        for name, axes in copies_axes.items()
-    }
-    captured: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
-    hooks = [m.register_forward_hook(partial(_capture, captured, name)) for name, m in linears.items()]
+    captured: dict[str, tuple[torch.Tensor, list]] = {}
+    hooks = [layer.register_forward_hook(partial(_capture, captured, name)) for name, layer in layers.items()]
     try:
         with torch.enable_grad():
-            output = functional_call(module, copies, (batch[0],))
+            losses = unit_losses(module(batch[0]), *batch)
     finally:
         for hook in hooks:
             hook.remove()
+    if losses.shape != (n_units,):
+        raise ValueError(f"unit_losses must return one loss per unit, shape ({n_units},); got {tuple(losses.shape)}")
 
-    called = [name for name in linears if name in captured]
-    with torch.enable_grad():
-        losses = per_unit_losses(output, unit_loss, batch)
-        targets = [captured[name][1] for name in called] + list(copies.values())
-        backprops = torch.autograd.grad(losses.sum(), targets, allow_unused=True)
-
-    # A layer the forward never called, or whose output the loss never reads, has a zero
-    # gradient for every unit.
-    grads = {name: p.new_zeros((n_units, *p.shape)) for name, p in params.items()}
-    for name, backprop in zip(called, backprops):
-        if backprop is None:
-            continue
-        activation, layer = captured[name][0], linears[name]
-        if layer.weight.requires_grad:
-            grads[f"{name}.weight"] = torch.einsum("u...o,u...i->uoi", backprop, activation)
-        if layer.bias is not None and layer.bias.requires_grad:
-            grads[f"{name}.bias"] = backprop.reshape(n_units, -1, layer.out_features).sum(1)
-    for name, backprop in zip(copies, backprops[len(called) :]):
-        if backprop is not None:
-            grads[name] = backprop.reshape(n_units, *params[name].shape)
-    return grads, losses.detach()
+    called = [name for name in layers if name in captured]  # the others: zero for every unit
+    targets = [t for name in called for t in captured[name][1] if t.requires_grad]
+    backprops = iter(torch.autograd.grad(losses.sum(), targets, allow_unused=True))
+    grads: dict[str, torch.Tensor] = {}
+    for name in called:
+        activation, outputs = captured[name]
+        output_grads = [next(backprops) if t.requires_grad else None for t in outputs]
+        if all(g is None for g in output_grads):
+            continue  # the loss reads nothing this layer returned
+        output_grads = [torch.zeros_like(t) if g is None else g for t, g in zip(outputs, output_grads)]
+        layer = layers[name]
+        for kind, grad in GRAD_SAMPLERS[type(layer)](layer, activation, outputs, output_grads).items():
+            grads[f"{name}.{kind}"] = grad
+    # Only trainable parameters are returned; one the loss never reached is zero for every unit.
+    return {
+        name: grads[name] if name in grads else p.new_zeros((n_units, *p.shape)) for name, p in params.items()
+    }, losses.detach()
 
 
-def per_unit_losses(output: Any, unit_loss: UnitLoss, batch: Sequence[torch.Tensor]) -> torch.Tensor:
-    """Each unit's loss (U,), differentiable as usual: ``unit_loss`` vmapped over the
-    units' slices of ``output`` (any pytree of tensors) and of ``batch``."""
-    leaves, spec = tree_flatten(output)
-
-    def loss_of_one(unit_leaves: list[torch.Tensor], *unit: torch.Tensor) -> torch.Tensor:
-        sliced = tree_unflatten([leaf.unsqueeze(0) for leaf in unit_leaves], spec)
-        return unit_loss(sliced, *(t.unsqueeze(0) for t in unit))
-
-    return vmap(loss_of_one)(leaves, *batch)
-
-
-def _linear_layers(module: nn.Module) -> dict[str, nn.Linear]:
-    """The nn.Linear layers that hold a trainable parameter, by module name."""
+def _sampled_layers(module: nn.Module) -> dict[str, nn.Module]:
+    """The layers that hold a trainable parameter and have a grad sampler, by module name."""
     return {
         name: m
         for name, m in module.named_modules()
-        if isinstance(m, nn.Linear) and any(p.requires_grad for p in m.parameters(recurse=False))
+        if type(m) in GRAD_SAMPLERS and any(p.requires_grad for p in m.parameters(recurse=False))
     }
 
 
-def _capture(captured: dict[str, Any], name: str, layer: nn.Module, inputs: tuple, output: torch.Tensor) -> None:
+def _capture(captured: dict[str, Any], name: str, layer: nn.Module, inputs: tuple, output: Any) -> None:
     if name in captured:
         raise ValueError(f"{name} is called more than once per forward: its per-unit gradient would be wrong")
-    captured[name] = (inputs[0].detach(), output)
+    captured[name] = (inputs[0].detach(), [t for t in tree_flatten(output)[0] if isinstance(t, torch.Tensor)])
 
 
 def set_grad_samples(module: nn.Module, grads: dict[str, torch.Tensor]) -> None:

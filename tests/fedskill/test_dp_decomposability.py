@@ -10,8 +10,8 @@ from opacus import GradSampleModule
 from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
 from fedskill.data.segments import UnitBatch, segment_trajectories
-from fedskill.dp_client import PER_UNIT_COPIES, PRIVACY_UNITS, _unit_objective, data_independent_loss, unit_loss
-from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step
+from fedskill.dp_client import PRIVACY_UNITS, _unit_losses_of_tensors, data_independent_loss, unit_losses
+from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step, unit_evidence_loss
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
 
@@ -33,7 +33,7 @@ def _term(term, output, windows, actions, step_mask):
     return {
         "imitation": lambda: imitation_loss(output, unit),
         "clustering": lambda: clustering_loss(distance, unit.segment_mask),
-        "evidence": lambda: evidence_loss(distance, unit.segment_mask),
+        "evidence": lambda: unit_evidence_loss(distance, unit.segment_mask),
     }[term]()
 
 
@@ -41,7 +41,7 @@ OBJECTIVES = {
     "imitation": partial(_term, "imitation"),
     "clustering": partial(_term, "clustering"),
     "evidence (per unit)": partial(_term, "evidence"),
-    "full DP loss": partial(_unit_objective, LOSS),
+    "full DP loss": partial(_unit_losses_of_tensors, LOSS),
 }
 
 
@@ -65,9 +65,7 @@ def test_a_units_gradient_ignores_its_batch_companions(privacy_unit, objective):
     grads = []
     for index in (first, second):
         batch = make_batch(SEGMENTS, index)
-        g, _ = per_unit_gradients(
-            model, OBJECTIVES[objective], (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES
-        )
+        g, _ = per_unit_gradients(model, OBJECTIVES[objective], (batch.windows, batch.actions, batch.step_mask))
         position = int(np.flatnonzero(index == unit)[0])
         grads.append({name: value[position] for name, value in g.items()})
     if privacy_unit == "trajectory":
@@ -101,7 +99,7 @@ def test_the_dp_loss_of_a_single_unit_is_the_papers_mean_reduced_loss_on_that_un
     model = _model()
     batch = PRIVACY_UNITS["trajectory"].batch(SEGMENTS, np.array([int(np.argmax(LENGTHS))]))
     output = model(batch.windows)
-    ours = unit_loss(output, batch, LOSS) + data_independent_loss(model, LOSS, 0.0, [])
+    ours = unit_losses(output, batch, LOSS)[0] + data_independent_loss(model, LOSS, 0.0, [])
     torch.testing.assert_close(ours, fedskill_loss(output, batch, model.prototypes, LOSS).total)
 
 
@@ -113,11 +111,11 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone(privacy_unit):
     index = _batches(privacy_unit)[2]
     batch = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, index)
     objective = OBJECTIVES["full DP loss"]
-    grads, losses = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask), PER_UNIT_COPIES)
+    grads, losses = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask))
     for position, unit in enumerate(index):
         alone = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, np.array([unit]))
         model.zero_grad()
-        loss = objective(model(alone.windows), alone.windows, alone.actions, alone.step_mask)
+        (loss,) = objective(model(alone.windows), alone.windows, alone.actions, alone.step_mask)
         loss.backward()
         torch.testing.assert_close(losses[position], loss.detach())
         for name, p in model.named_parameters():

@@ -14,6 +14,7 @@ from fedskill.losses import (
     fedskill_loss,
     imitation_loss,
     last_step,
+    unit_evidence_loss,
 )
 from fedskill.model import ModelOutput
 
@@ -38,10 +39,10 @@ R = torch.tensor([[[[9.0, 9.0], [0.0, 1.0]]], [[[2.0, 0.0], [7.0, 7.0]]]])
 LOGITS = torch.log(torch.tensor([[[[0.5, 0.5], [0.25, 0.75]]], [[[0.1, 0.9], [0.5, 0.5]]]]))
 
 
-def test_imitation_loss_is_cross_entropy_over_real_steps():
+def test_imitation_loss_is_cross_entropy_over_real_steps_per_unit():
     out = _output(R, P, LOGITS)
-    expected = -(math.log(0.5) + math.log(0.75) + math.log(0.9))  # padding step excluded
-    assert imitation_loss(out, _batch()).item() == pytest.approx(expected)
+    expected = [-(math.log(0.5) + math.log(0.75)), -math.log(0.9)]  # padding step excluded
+    assert imitation_loss(out, _batch()).tolist() == pytest.approx(expected)
 
 
 def test_last_step_picks_each_segments_last_real_step():
@@ -52,7 +53,7 @@ def test_clustering_loss_sums_each_segments_nearest_prototype_distance():
     out = _output(R, P, LOGITS)
     d = last_step(out.distance, _batch())
     # (0,1): distances 1 and 2 -> 1; (2,0): distances 4 and 1 -> 1.
-    assert clustering_loss(d, _batch().segment_mask).item() == pytest.approx(2.0)
+    assert clustering_loss(d, _batch().segment_mask).tolist() == pytest.approx([1.0, 1.0])
 
 
 def test_evidence_loss_sums_each_prototypes_nearest_segment_distance():
@@ -62,10 +63,18 @@ def test_evidence_loss_sums_each_prototypes_nearest_segment_distance():
     assert evidence_loss(d, _batch().segment_mask).item() == pytest.approx(2.0)
 
 
-def test_evidence_loss_ignores_empty_segment_slots():
+def test_the_per_unit_evidence_loss_takes_each_prototypes_nearest_segment_in_the_unit():
+    out = _output(R, P, LOGITS)
+    d = last_step(out.distance, _batch())
+    # Each unit has one segment: (0,1) is at 1 and 2 from p1 and p2; (2,0) at 4 and 1.
+    assert unit_evidence_loss(d, _batch().segment_mask).tolist() == pytest.approx([3.0, 5.0])
+
+
+@pytest.mark.parametrize("loss", [evidence_loss, unit_evidence_loss])
+def test_evidence_losses_ignore_empty_segment_slots(loss):
     d = torch.tensor([[[0.5, 3.0], [0.0, 0.0]]])  # the second slot is padding
     mask = torch.tensor([[True, False]])
-    assert evidence_loss(d, mask).item() == pytest.approx(3.5)
+    assert loss(d, mask).sum().item() == pytest.approx(3.5)
 
 
 def test_diversity_loss_penalises_close_ordered_pairs():

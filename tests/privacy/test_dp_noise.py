@@ -20,7 +20,10 @@ def test_gaussian_noise_has_the_requested_standard_deviation():
     assert SecureRandom().gaussian_noise(5, 0.0).tolist() == [0.0] * 5
 
 
-def test_standard_normals_of_odd_length():
+def test_standard_normals_are_normal_and_of_any_length():
+    # Directly, not only through gaussian_noise, whose sum of four draws would hide a bad one.
+    z = SecureRandom(bytes(32)).normal(200_000)
+    assert z.dtype == np.float64 and stats.kstest(z, "norm").pvalue > 1e-4
     assert SecureRandom().normal(7).shape == (7,)
 
 

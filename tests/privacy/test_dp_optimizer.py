@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 import torch
+from opacus.optimizers import DPOptimizer
 from torch import nn
 
-from privacy.dp.grad_sample import per_unit_gradients, set_grad_samples
+from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
 from privacy.dp.noise import SecureRandom
 from privacy.dp.optimizer import SecureDPOptimizer
 
@@ -13,25 +14,41 @@ KEY = b"t" * 32
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-class TwoOutputs(nn.Module):
-    """Like the FedSkill prototype layer: a bare parameter used twice, two outputs read by
-    the loss (Opacus's hooks would see only the first output's gradient)."""
+class Centred(nn.Module):
+    """Like the FedSkill prototype layer: a bare parameter used twice, and two outputs
+    the loss reads (Opacus's hooks would see only the first output's gradient)."""
 
     def __init__(self) -> None:
         super().__init__()
         self.centre = nn.Parameter(torch.tensor([0.5, -1.0, 2.0]))
+
+    def forward(self, x):
+        return x * self.centre, (x - self.centre).pow(2).sum(-1)
+
+
+@register_grad_sampler(Centred)
+def centred_grad_sample(layer, x, outputs, grads):
+    scaled_grad, distance_grad = grads
+    return {
+        "centre": torch.einsum("u...i,u...i->ui", scaled_grad, x)
+        - 2 * torch.einsum("u...,u...i->ui", distance_grad, x - layer.centre.detach())
+    }
+
+
+class TwoOutputs(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.centred = Centred()
         self.head = nn.Linear(3, 1)
 
     def forward(self, x):
-        return self.head(x * self.centre).squeeze(-1), (x - self.centre).pow(2).sum(-1)
+        scaled, distance = self.centred(x)
+        return self.head(scaled).squeeze(-1), distance
 
 
-COPIES = {"centre": 0}  # the bare parameter, (U, 3) per unit; head is an nn.Linear
-
-
-def unit_loss(output, x, y):
+def unit_losses(output, x, y):
     prediction, distance = output
-    return ((prediction - y) ** 2).sum() + 0.1 * distance.sum()
+    return (prediction - y) ** 2 + 0.1 * distance
 
 
 def _data(n: int):
@@ -46,10 +63,10 @@ def _model() -> TwoOutputs:
 
 def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
     model, (x, y) = _model(), _data(5)
-    grads, losses = per_unit_gradients(model, unit_loss, (x, y), COPIES)
+    grads, losses = per_unit_gradients(model, unit_losses, (x, y))
     for u in range(5):
         model.zero_grad()
-        loss = unit_loss(model(x[u : u + 1]), x[u : u + 1], y[u : u + 1])
+        (loss,) = unit_losses(model(x[u : u + 1]), x[u : u + 1], y[u : u + 1])
         loss.backward()
         assert losses[u].item() == pytest.approx(loss.item())
         for name, p in model.named_parameters():
@@ -57,8 +74,8 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
 
 
 def test_an_empty_batch_gives_empty_gradients():
-    grads, losses = per_unit_gradients(_model(), unit_loss, (torch.zeros(0, 3), torch.zeros(0)), COPIES)
-    assert losses.shape == (0,) and grads["centre"].shape == (0, 3)
+    grads, losses = per_unit_gradients(_model(), unit_losses, (torch.zeros(0, 3), torch.zeros(0)))
+    assert losses.shape == (0,) and grads["centred.centre"].shape == (0, 3)
 
 
 def _step(model, x, y, *, sigma=0.0, clip=0.5, batch=4.0, extra=None, key=KEY):
@@ -70,7 +87,7 @@ def _step(model, x, y, *, sigma=0.0, clip=0.5, batch=4.0, extra=None, key=KEY):
         random=SecureRandom(key),
         data_independent_loss=extra,
     )
-    grads, _ = per_unit_gradients(model, unit_loss, (x, y), COPIES)
+    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
     set_grad_samples(model, grads)
     before = [p.detach().clone() for p in model.parameters()]
     optimizer.step()
@@ -81,27 +98,48 @@ def _step(model, x, y, *, sigma=0.0, clip=0.5, batch=4.0, extra=None, key=KEY):
 def test_the_update_is_the_clipped_sum_over_the_expected_batch_size_plus_the_public_term():
     x, y = _data(3)
     model = _model()
-    centre = model.centre.detach().clone()
-    grads, moved = _step(model, x, y, extra=lambda: 0.5 * model.centre.pow(2).sum())
+    centre = model.centred.centre.detach().clone()
+    grads, moved = _step(model, x, y, extra=lambda: 0.5 * model.centred.centre.pow(2).sum())
     names = [name for name, _ in model.named_parameters()]
     norms = torch.stack([torch.cat([grads[n][u].flatten() for n in names]).norm() for u in range(3)])
     factor = (0.5 / (norms + 1e-6)).clamp(max=1.0)
     for name, step in zip(names, moved):
         expected = torch.einsum("u,u...->...", factor, grads[name]) / 4.0
-        if name == "centre":
+        if name == "centred.centre":
             expected = expected + centre  # d/dw of 0.5 ||w||^2, added after noising
         torch.testing.assert_close(step, expected)
+
+
+@pytest.mark.parametrize("n_units", [0, 5])
+def test_clipping_equals_opacus_clip_and_accumulate(n_units):
+    x, y = _data(n_units) if n_units else (torch.zeros(0, 3), torch.zeros(0))
+    model = _model()
+    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+    summed = []
+    for optimizer_type in (SecureDPOptimizer, DPOptimizer):
+        kwargs = {"random": SecureRandom(KEY)} if optimizer_type is SecureDPOptimizer else {}
+        optimizer = optimizer_type(
+            torch.optim.SGD(model.parameters(), lr=1.0), noise_multiplier=0.0, max_grad_norm=0.3,
+            expected_batch_size=4.0, **kwargs,
+        )
+        set_grad_samples(model, {name: g.clone() for name, g in grads.items()})
+        optimizer.clip_and_accumulate()
+        summed.append([p.summed_grad.clone() for p in model.parameters()])
+        optimizer.zero_grad(set_to_none=True)
+    assert any(s.abs().sum() > 0 for s in summed[0]) == bool(n_units)
+    for ours, theirs in zip(*summed):
+        torch.testing.assert_close(ours, theirs)
 
 
 def test_the_data_independent_term_really_changes_the_update():
     x, y = _data(3)
     _, without = _step(_model(), x, y, sigma=1.0)
     model = _model()
-    _, with_term = _step(model, x, y, sigma=1.0, extra=lambda: 3.0 * model.centre.sum())
+    _, with_term = _step(model, x, y, sigma=1.0, extra=lambda: 3.0 * model.centred.centre.sum())
     names = [name for name, _ in model.named_parameters()]
     for name, a, b in zip(names, without, with_term):
         # Same key, same noise: the only difference is the term's gradient, exactly.
-        torch.testing.assert_close(b - a, torch.full_like(a, 3.0) if name == "centre" else torch.zeros_like(a))
+        torch.testing.assert_close(b - a, torch.full_like(a, 3.0) if name == "centred.centre" else torch.zeros_like(a))
 
 
 def test_an_empty_poisson_sample_is_a_noise_only_step_from_the_csprng():
@@ -122,16 +160,28 @@ class SharedLayer(nn.Module):
         return self.layer(self.layer(x)).sum(-1), x.sum(-1)
 
 
-def test_a_parameter_without_a_per_unit_rule_is_refused():
+class Unsampled(Centred):
+    """A layer type without a registered grad sampler (the registry matches exact types)."""
+
+
+def test_a_parameter_whose_layer_has_no_grad_sampler_is_refused():
     x, y = _data(3)
-    with pytest.raises(ValueError, match="centre"):
-        per_unit_gradients(_model(), unit_loss, (x, y))  # the bare parameter, without a copy
+    model = _model()
+    model.centred = Unsampled()
+    with pytest.raises(ValueError, match="centred.centre"):
+        per_unit_gradients(model, unit_losses, (x, y))
 
 
 def test_a_linear_layer_called_twice_is_refused():
     x, y = _data(3)
     with pytest.raises(ValueError, match="more than once"):
-        per_unit_gradients(SharedLayer(), unit_loss, (x, y))
+        per_unit_gradients(SharedLayer(), unit_losses, (x, y))
+
+
+def test_a_loss_that_is_not_one_value_per_unit_is_refused():
+    x, y = _data(3)
+    with pytest.raises(ValueError, match=r"one loss per unit, shape \(3,\); got \(\)"):
+        per_unit_gradients(_model(), lambda output, x, y: unit_losses(output, x, y).sum(), (x, y))
 
 
 class UnusedLayer(TwoOutputs):
@@ -145,9 +195,9 @@ class UnusedLayer(TwoOutputs):
 def test_a_linear_layer_the_forward_never_calls_gets_zero_gradients():
     torch.manual_seed(0)
     model, (x, y) = UnusedLayer(), _data(4)
-    grads, _ = per_unit_gradients(model, unit_loss, (x, y), COPIES)
+    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
     assert torch.count_nonzero(grads["spare.weight"]) == 0 and grads["spare.weight"].shape == (4, 2, 3)
     assert torch.count_nonzero(grads["spare.bias"]) == 0 and grads["spare.bias"].shape == (4, 2)
     model.zero_grad()
-    unit_loss(model(x[:1]), x[:1], y[:1]).backward()
+    unit_losses(model(x[:1]), x[:1], y[:1]).sum().backward()
     torch.testing.assert_close(grads["head.weight"][0], model.head.weight.grad)
