@@ -37,14 +37,14 @@ import torch
 
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
-from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
+from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch, typical_row_width
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
     imitation_loss,
     last_step,
-    per_unit_sum,
-    unit_evidence_loss,
+    nearest_segment_distance,
+    per_row_sum,
 )
 from fedskill.model import FedSkillModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
@@ -59,7 +59,11 @@ class PrivacyUnit:
 
 
 PRIVACY_UNITS: dict[str, PrivacyUnit] = {
-    "trajectory": PrivacyUnit(lambda s: s.n_trajectories, trajectory_batch),
+    # Rows as wide as a typical trajectory: the rare long one continues in an extra row
+    # instead of padding every row of the batch to its length.
+    "trajectory": PrivacyUnit(
+        lambda s: s.n_trajectories, lambda s, index: trajectory_batch(s, index, typical_row_width(s))
+    ),
     "segment": PrivacyUnit(lambda s: s.n_segments, segment_batch),
 }
 
@@ -72,10 +76,12 @@ def unit_losses(output: ModelOutput, batch: UnitBatch, config: LossConfig) -> to
     mean-reduced over the unit's own steps, segments and the k prototypes."""
     distance = last_step(output.distance, batch)
     mask = batch.segment_mask
+    k = distance.shape[-1]
+    per_unit = batch.per_unit
     return (
-        imitation_loss(output, batch) / per_unit_sum(batch.step_mask)
-        + config.l1 * clustering_loss(distance, mask) / per_unit_sum(mask)
-        + config.l2 * unit_evidence_loss(distance, mask) / distance.shape[-1]
+        per_unit(imitation_loss(output, batch)) / per_unit(per_row_sum(batch.step_mask))
+        + config.l1 * per_unit(clustering_loss(distance, mask)) / per_unit(per_row_sum(mask))
+        + config.l2 * per_unit(nearest_segment_distance(distance, mask), "amin").sum(-1) / k
     )
 
 
@@ -90,9 +96,11 @@ def data_independent_loss(
     return loss
 
 
-def _unit_losses_of_tensors(config: LossConfig, output, windows, actions, step_mask) -> torch.Tensor:
+def _unit_losses_of_tensors(
+    config: LossConfig, output: ModelOutput, windows, actions, step_mask, continues
+) -> torch.Tensor:
     """``per_unit_gradients``'s view: the output and the batch's tensors in, (U,) out."""
-    return unit_losses(output, UnitBatch(windows, actions, step_mask), config)
+    return unit_losses(output, UnitBatch(windows, actions, step_mask, continues), config)
 
 
 def unit_gradients(
@@ -100,8 +108,8 @@ def unit_gradients(
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
     clips and noises, and what the start-up self-test checks."""
-    tensors = (batch.windows, batch.actions, batch.step_mask)
-    return per_unit_gradients(model, partial(_unit_losses_of_tensors, config), tensors)
+    tensors = (batch.windows, batch.actions, batch.step_mask, batch.continues)
+    return per_unit_gradients(model, partial(_unit_losses_of_tensors, config), tensors, batch.continues)
 
 
 @register_grad_sampler(PrototypeLayer)

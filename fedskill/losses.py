@@ -2,10 +2,11 @@
 
 All terms are sums, not means, as in the paper: L_im sums over every step of every
 segment, L_c over segments, L_e over prototypes, L_d over ordered prototype pairs.
-L_im and L_c are returned per unit (shape (U,), the batch's term is their sum), because
-DP-SGD needs each unit's share (``fedskill.dp_client``); the paper's L_e takes a minimum
-over the whole batch and has no per-unit share, so DP mode replaces it with
-``unit_evidence_loss``.
+L_im and L_c are returned per row of the batch (shape (R,), the batch's term is their
+sum; ``UnitBatch.per_unit`` gives each unit's share), because DP-SGD needs each unit's
+share (``fedskill.dp_client``). The paper's L_e takes a minimum over the whole batch and
+has no per-unit share, so DP mode replaces it with a minimum over each unit's own
+segments, from ``nearest_segment_distance``.
 The paper writes L_im = sum pi_E log pi_theta; with pi_E the expert's (one-hot) action it
 is the log-likelihood, and minimising the objective means minimising its negation, the
 cross-entropy. We implement the cross-entropy.
@@ -37,21 +38,21 @@ def last_step(values: torch.Tensor, batch: UnitBatch) -> torch.Tensor:
     return values.gather(2, index).squeeze(2)
 
 
-def per_unit_sum(values: torch.Tensor) -> torch.Tensor:
-    """(U, ...) -> (U,): the sum over everything but the unit axis."""
+def per_row_sum(values: torch.Tensor) -> torch.Tensor:
+    """(R, ...) -> (R,): the sum over everything but the row axis."""
     return values.flatten(1).sum(1)
 
 
 def imitation_loss(output: ModelOutput, batch: UnitBatch) -> torch.Tensor:
-    """L_im per unit (U,): cross-entropy of the expert's action at every real step."""
+    """L_im per row (R,): cross-entropy of the expert's action at every real step."""
     log_probs = F.log_softmax(output.logits, dim=-1)
     picked = log_probs.gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)
-    return -per_unit_sum(picked * batch.step_mask)
+    return -per_row_sum(picked * batch.step_mask)
 
 
 def clustering_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
-    """L_c per unit (U,): each segment representation is pulled to its nearest prototype."""
-    return per_unit_sum(segment_distance.min(-1).values * segment_mask)
+    """L_c per row (R,): each segment representation is pulled to its nearest prototype."""
+    return per_row_sum(segment_distance.min(-1).values * segment_mask)
 
 
 def evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
@@ -63,10 +64,11 @@ def evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) ->
     return _unreal_segments_at_infinity(segment_distance, segment_mask).flatten(0, -2).min(0).values.sum()
 
 
-def unit_evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
-    """DP mode's L_e per unit (U,): each prototype is pulled to its nearest segment
-    representation *in the unit*, so a unit's term reads only the unit."""
-    return _unreal_segments_at_infinity(segment_distance, segment_mask).min(1).values.sum(-1)
+def nearest_segment_distance(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
+    """(R, k): each prototype's distance to the nearest segment representation of each
+    row. DP mode's L_e of a unit is the sum over prototypes of the minimum over the
+    unit's rows, so that a unit's term reads only the unit."""
+    return _unreal_segments_at_infinity(segment_distance, segment_mask).min(1).values
 
 
 def _unreal_segments_at_infinity(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:

@@ -5,14 +5,15 @@ one may be shorter). Every step t of a segment comes with its window s_{t-m+1..t
 padded before the start of the trajectory. L_im uses every step; L_c and L_e use the
 representation of each segment's last step.
 
-Batches are shaped by privacy unit, ``(U, S, m, m, d)``: U units, each with up to S
-segments. With the unit "segment" S is 1; with the unit "trajectory" a unit holds all the
-segments of one trajectory, so that the first dimension is the unit DP-SGD clips per
-sample. The model and the losses accept any leading shape, so one code path serves both.
+Batches are shaped by privacy unit, ``(R, S, m, m, d)``: a row of up to S segments per
+unit (U units), and for a unit longer than a row, extra rows after the first U. With the
+unit "segment" S is 1; with the unit "trajectory" a unit holds all the segments of one
+trajectory, so that each unit's rows are what DP-SGD clips per sample. The model and the
+losses accept any leading shape, so one code path serves both.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -20,6 +21,7 @@ import torch
 
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import step_windows
+from privacy.dp.grad_sample import rows_to_units
 
 
 @dataclass(frozen=True)
@@ -42,19 +44,35 @@ class SegmentSet:
 
 @dataclass(frozen=True)
 class UnitBatch:
-    """A batch of privacy units, as tensors."""
+    """A batch of privacy units, as tensors: a row of S segment slots per unit.
 
-    windows: torch.Tensor  # (U, S, m, m, d)
-    actions: torch.Tensor  # (U, S, m) long
-    step_mask: torch.Tensor  # (U, S, m) bool
+    A unit longer than a row continues in extra rows after the first U: row U + e
+    continues unit ``continues[e]``. This lets ``trajectory_batch`` make rows as wide as a
+    typical trajectory instead of the longest one in the batch, so that a rare long
+    trajectory does not pad every row. ``per_unit`` turns per-row values into per-unit ones.
+    """
+
+    windows: torch.Tensor  # (R, S, m, m, d), R = U + len(continues) rows
+    actions: torch.Tensor  # (R, S, m) long
+    step_mask: torch.Tensor  # (R, S, m) bool
+    continues: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))  # (R - U,)
 
     @property
-    def segment_mask(self) -> torch.Tensor:  # (U, S): which segment slots hold a segment
+    def n_units(self) -> int:
+        return len(self.windows) - len(self.continues)
+
+    @property
+    def segment_mask(self) -> torch.Tensor:  # (R, S): which segment slots hold a segment
         return self.step_mask[..., 0]
 
     @property
-    def last_step(self) -> torch.Tensor:  # (U, S): index of each segment's last real step
+    def last_step(self) -> torch.Tensor:  # (R, S): index of each segment's last real step
         return (self.step_mask.sum(-1) - 1).clamp(min=0)
+
+    def per_unit(self, values: torch.Tensor, reduce: str = "sum") -> torch.Tensor:
+        """Per-row values (R, ...) as per-unit values (U, ...): summed, or with
+        ``reduce="amin"`` the minimum, over each unit's rows."""
+        return rows_to_units(values, self.continues, reduce)
 
 
 def segment_trajectories(trajectories: Sequence[Trajectory], m: int) -> SegmentSet:
@@ -94,20 +112,39 @@ def segment_batch(segments: SegmentSet, index: np.ndarray) -> UnitBatch:
     )
 
 
-def trajectory_batch(segments: SegmentSet, trajectories: np.ndarray) -> UnitBatch:
-    """Trajectories ``trajectories`` as a batch of units, each holding all its segments."""
+def trajectory_batch(segments: SegmentSet, trajectories: np.ndarray, row_width: int | None = None) -> UnitBatch:
+    """Trajectories ``trajectories`` as a batch of units, each holding all its segments.
+
+    Rows hold ``row_width`` segment slots (by default as many as the longest trajectory
+    in the batch has segments, so one row per unit); a longer trajectory continues in
+    extra rows (``UnitBatch.continues``)."""
     starts = segments.unit_offsets[trajectories]
     lengths = segments.unit_offsets[trajectories + 1] - starts
-    width = max(int(lengths.max()), 1) if len(trajectories) else 1
-    slots = starts[:, None] + np.arange(width)[None, :]
-    present = np.arange(width)[None, :] < lengths[:, None]
-    slots = np.where(present, slots, 0)
+    longest = max(int(lengths.max()), 1) if len(trajectories) else 1
+    width = longest if row_width is None else min(row_width, longest)
+    rows = -(-lengths // width)  # every trajectory has at least one segment
+    n_units = len(trajectories)
+    continues = np.repeat(np.arange(n_units), rows - 1)
+    # Each extra row's place among its unit's rows: 1, 2, ... for every unit.
+    first_extra = np.repeat(np.cumsum(rows - 1) - (rows - 1), rows - 1)
+    row_unit = np.concatenate([np.arange(n_units), continues])
+    row_part = np.concatenate([np.zeros(n_units, dtype=np.int64), np.arange(len(continues)) - first_extra + 1])
+    position = row_part[:, None] * width + np.arange(width)[None, :]  # each slot's segment within its unit
+    present = position < lengths[row_unit][:, None]
+    slots = np.where(present, starts[row_unit][:, None] + position, 0)
     step_mask = segments.step_mask[slots] & present[..., None]
     return UnitBatch(
         windows=torch.from_numpy(segments.windows[slots] * present[..., None, None, None]),
         actions=torch.from_numpy(segments.actions[slots] * present[..., None]),
         step_mask=torch.from_numpy(step_mask),
+        continues=torch.from_numpy(continues.astype(np.int64)),
     )
+
+
+def typical_row_width(segments: SegmentSet) -> int:
+    """Segments per row for DP trajectory batches: the 90th percentile of the trajectory
+    lengths, so that nine in ten trajectories fit in one row and the rest continue."""
+    return max(int(np.percentile(np.diff(segments.unit_offsets), 90, method="higher")), 1)
 
 
 def shuffled_segment_batches(

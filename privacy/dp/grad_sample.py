@@ -1,12 +1,13 @@
 """Per-unit gradients in one forward and one backward over the whole batch.
 
-A unit (a trajectory, or a segment) is a slice of the batch's leading axis.
+A unit (a trajectory, or a segment) is a slice of the batch's leading axis: one row, or
+for a unit longer than a row, that row and extra rows after the first U (``continues``).
 ``unit_losses(output, *batch)`` returns every unit's loss, shape (U,), entry u computed
-from u's slice alone. The losses are summed and differentiated once, with respect to the
+from u's rows alone. The losses are summed and differentiated once, with respect to the
 *outputs* of every layer that holds a trainable parameter; each layer's grad sampler then
 turns its input and its output gradients into per-unit gradients of its own parameters,
 by summing within each unit the contributions of the unit's rows (axes 1.. of the
-layer's tensors). This is Opacus's grad-sampler design (one function per layer type, in
+layer's tensors, then over the unit's extra rows). This is Opacus's grad-sampler design (one function per layer type, in
 a registry), with two changes:
 
 - a unit has many rows (a trajectory has all its segments' steps), so a sampler sums
@@ -77,13 +78,17 @@ def linear_grad_sample(layer: nn.Linear, activation: torch.Tensor, outputs: list
 
 
 def per_unit_gradients(
-    module: nn.Module, unit_losses: UnitLosses, batch: Sequence[torch.Tensor]
+    module: nn.Module,
+    unit_losses: UnitLosses,
+    batch: Sequence[torch.Tensor],
+    continues: torch.Tensor | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Gradients of each unit's loss (axis 0 of every tensor in ``batch``); the module is
-    called once, on ``batch[0]``.
+    """Gradients of each unit's loss; the module is called once, on ``batch[0]``.
 
-    Returns ({parameter name: (U, *shape)}, per-unit losses (U,)). An empty batch gives
-    empty gradients, which ``DPOptimizer`` turns into a noise-only step.
+    Axis 0 of ``batch[0]`` holds rows: row u < U is unit u, and row U + e continues unit
+    ``continues[e]`` (a unit longer than a row; none by default). Returns ({parameter
+    name: (U, *shape)}, per-unit losses (U,)). An empty batch gives empty gradients,
+    which ``DPOptimizer`` turns into a noise-only step.
     """
     params = {name: p for name, p in module.named_parameters() if p.requires_grad}
     layers = _sampled_layers(module)
@@ -91,7 +96,9 @@ def per_unit_gradients(
     uncovered = sorted(set(params) - covered)
     if uncovered:
         raise ValueError(f"no per-unit gradient rule for {uncovered}: their layer's type has no registered grad sampler")
-    n_units = batch[0].shape[0]
+    if continues is None:
+        continues = torch.zeros(0, dtype=torch.long)
+    n_units = batch[0].shape[0] - len(continues)
     if n_units == 0:
         empty = {name: p.new_zeros((0, *p.shape)) for name, p in params.items()}
         return empty, batch[0].new_zeros(0)
@@ -119,11 +126,25 @@ def per_unit_gradients(
         output_grads = [torch.zeros_like(t) if g is None else g for t, g in zip(outputs, output_grads)]
         layer = layers[name]
         for kind, grad in GRAD_SAMPLERS[type(layer)](layer, activation, outputs, output_grads).items():
-            grads[f"{name}.{kind}"] = grad
+            grads[f"{name}.{kind}"] = rows_to_units(grad, continues)
     # Only trainable parameters are returned; one the loss never reached is zero for every unit.
     return {
         name: grads[name] if name in grads else p.new_zeros((n_units, *p.shape)) for name, p in params.items()
     }, losses.detach()
+
+
+def rows_to_units(values: torch.Tensor, continues: torch.Tensor, reduce: str = "sum") -> torch.Tensor:
+    """Per-row values (R, ...) as per-unit values (U, ...), U = R - len(continues): row
+    u < U is unit u's first row, and row U + e is added to (``reduce="amin"``: compared
+    with) unit ``continues[e]``."""
+    if not len(continues):
+        return values
+    n_units = len(values) - len(continues)
+    first, rest = values[:n_units], values[n_units:]
+    if reduce == "sum":
+        return first.index_add(0, continues, rest)
+    index = continues.view(-1, *[1] * (rest.dim() - 1)).expand_as(rest)
+    return first.scatter_reduce(0, index, rest, reduce)
 
 
 def _sampled_layers(module: nn.Module) -> dict[str, nn.Module]:

@@ -9,9 +9,9 @@ from opacus import GradSampleModule
 
 from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
-from fedskill.data.segments import UnitBatch, segment_trajectories
+from fedskill.data.segments import UnitBatch, segment_batch, segment_trajectories, trajectory_batch
 from fedskill.dp_client import PRIVACY_UNITS, _unit_losses_of_tensors, data_independent_loss, unit_losses
-from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step, unit_evidence_loss
+from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step, nearest_segment_distance
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
 
@@ -27,13 +27,13 @@ def _model() -> FedSkillModel:
     return FedSkillModel(ModelConfig(prototypes=5), 8, SEGMENTS.windows.shape[-1], N_ACTIONS)
 
 
-def _term(term, output, windows, actions, step_mask):
-    unit = UnitBatch(windows, actions, step_mask)
+def _term(term, output, windows, actions, step_mask, continues):
+    unit = UnitBatch(windows, actions, step_mask, continues)
     distance = last_step(output.distance, unit)
     return {
-        "imitation": lambda: imitation_loss(output, unit),
-        "clustering": lambda: clustering_loss(distance, unit.segment_mask),
-        "evidence": lambda: unit_evidence_loss(distance, unit.segment_mask),
+        "imitation": lambda: unit.per_unit(imitation_loss(output, unit)),
+        "clustering": lambda: unit.per_unit(clustering_loss(distance, unit.segment_mask)),
+        "evidence": lambda: unit.per_unit(nearest_segment_distance(distance, unit.segment_mask), "amin").sum(-1),
     }[term]()
 
 
@@ -43,6 +43,21 @@ OBJECTIVES = {
     "evidence (per unit)": partial(_term, "evidence"),
     "full DP loss": partial(_unit_losses_of_tensors, LOSS),
 }
+
+
+# How the batch of units is laid out: the DP trainer's rows (a trajectory longer than the
+# 90th percentile continues in an extra row), every unit in one row, and rows of one
+# segment (every multi-segment trajectory continues).
+LAYOUTS = {
+    "trajectory (trainer's rows)": PRIVACY_UNITS["trajectory"].batch,
+    "trajectory, one row each": trajectory_batch,
+    "trajectory, rows of one segment": partial(trajectory_batch, row_width=1),
+    "segment": PRIVACY_UNITS["segment"].batch,
+}
+
+
+def _tensors(batch: UnitBatch) -> tuple[torch.Tensor, ...]:
+    return batch.windows, batch.actions, batch.step_mask, batch.continues
 
 
 def _batches(privacy_unit: str) -> tuple[int, np.ndarray, np.ndarray]:
@@ -56,19 +71,19 @@ def _batches(privacy_unit: str) -> tuple[int, np.ndarray, np.ndarray]:
     return 5, np.array([5, 1, 2]), np.array([30, 31, 5, 40, 50, 60])
 
 
-@pytest.mark.parametrize("privacy_unit", sorted(PRIVACY_UNITS))
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
 @pytest.mark.parametrize("objective", sorted(OBJECTIVES))
-def test_a_units_gradient_ignores_its_batch_companions(privacy_unit, objective):
-    unit, first, second = _batches(privacy_unit)
+def test_a_units_gradient_ignores_its_batch_companions(layout, objective):
+    unit, first, second = _batches("segment" if layout == "segment" else "trajectory")
     model = _model()
-    make_batch = PRIVACY_UNITS[privacy_unit].batch
+    make_batch = LAYOUTS[layout]
     grads = []
     for index in (first, second):
         batch = make_batch(SEGMENTS, index)
-        g, _ = per_unit_gradients(model, OBJECTIVES[objective], (batch.windows, batch.actions, batch.step_mask))
+        g, _ = per_unit_gradients(model, OBJECTIVES[objective], _tensors(batch), batch.continues)
         position = int(np.flatnonzero(index == unit)[0])
         grads.append({name: value[position] for name, value in g.items()})
-    if privacy_unit == "trajectory":
+    if layout.startswith("trajectory") and layout != "trajectory, rows of one segment":
         assert make_batch(SEGMENTS, second).windows.shape[1] > make_batch(SEGMENTS, first).windows.shape[1]
     for name in ("encoder.kernels.weight", "prototype_layer.prototypes"):
         assert grads[0][name].abs().sum() > 0  # every term trains these: the check is not vacuous
@@ -103,19 +118,23 @@ def test_the_dp_loss_of_a_single_unit_is_the_papers_mean_reduced_loss_on_that_un
     torch.testing.assert_close(ours, fedskill_loss(output, batch, model.prototypes, LOSS).total)
 
 
-@pytest.mark.parametrize("privacy_unit", sorted(PRIVACY_UNITS))
-def test_per_unit_gradients_equal_autograd_on_each_unit_alone(privacy_unit):
-    """The one-backward per-unit gradients of the real model and DP loss, padded
-    trajectory batches included, against an ordinary backward on each unit by itself."""
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+def test_per_unit_gradients_equal_autograd_on_each_unit_alone(layout):
+    """The one-backward per-unit gradients of the real model and DP loss, padded and
+    continued rows included, against an ordinary backward on each unit by itself, in
+    one row."""
     model = _model()
-    index = _batches(privacy_unit)[2]
-    batch = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, index)
+    index = _batches("segment" if layout == "segment" else "trajectory")[2]
+    batch = LAYOUTS[layout](SEGMENTS, index)
+    if layout == "trajectory, rows of one segment":
+        assert len(batch.continues) > 0  # the check covers continued units
     objective = OBJECTIVES["full DP loss"]
-    grads, losses = per_unit_gradients(model, objective, (batch.windows, batch.actions, batch.step_mask))
+    grads, losses = per_unit_gradients(model, objective, _tensors(batch), batch.continues)
+    alone_batch = segment_batch if layout == "segment" else trajectory_batch
     for position, unit in enumerate(index):
-        alone = PRIVACY_UNITS[privacy_unit].batch(SEGMENTS, np.array([unit]))
+        alone = alone_batch(SEGMENTS, np.array([unit]))
         model.zero_grad()
-        (loss,) = objective(model(alone.windows), alone.windows, alone.actions, alone.step_mask)
+        (loss,) = objective(model(alone.windows), *_tensors(alone))
         loss.backward()
         torch.testing.assert_close(losses[position], loss.detach())
         for name, p in model.named_parameters():

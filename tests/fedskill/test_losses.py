@@ -14,7 +14,7 @@ from fedskill.losses import (
     fedskill_loss,
     imitation_loss,
     last_step,
-    unit_evidence_loss,
+    nearest_segment_distance,
 )
 from fedskill.model import ModelOutput
 
@@ -63,14 +63,14 @@ def test_evidence_loss_sums_each_prototypes_nearest_segment_distance():
     assert evidence_loss(d, _batch().segment_mask).item() == pytest.approx(2.0)
 
 
-def test_the_per_unit_evidence_loss_takes_each_prototypes_nearest_segment_in_the_unit():
+def test_nearest_segment_distance_is_each_prototypes_nearest_segment_in_each_row():
     out = _output(R, P, LOGITS)
     d = last_step(out.distance, _batch())
-    # Each unit has one segment: (0,1) is at 1 and 2 from p1 and p2; (2,0) at 4 and 1.
-    assert unit_evidence_loss(d, _batch().segment_mask).tolist() == pytest.approx([3.0, 5.0])
+    # Each row has one segment: (0,1) is at 1 and 2 from p1 and p2; (2,0) at 4 and 1.
+    assert nearest_segment_distance(d, _batch().segment_mask).tolist() == [[1.0, 2.0], [4.0, 1.0]]
 
 
-@pytest.mark.parametrize("loss", [evidence_loss, unit_evidence_loss])
+@pytest.mark.parametrize("loss", [evidence_loss, nearest_segment_distance])
 def test_evidence_losses_ignore_empty_segment_slots(loss):
     d = torch.tensor([[[0.5, 3.0], [0.0, 0.0]]])  # the second slot is padding
     mask = torch.tensor([[True, False]])

@@ -1,8 +1,9 @@
 """Segmentation (paper 3.1.2): non-overlapping segments of length m, windows zero-padded at
 the start of a trajectory, and batches shaped by privacy unit."""
 import numpy as np
+import torch
 
-from fedskill.data.segments import segment_batch, segment_trajectories, trajectory_batch
+from fedskill.data.segments import segment_batch, segment_trajectories, trajectory_batch, typical_row_width
 from fedskill.data.types import Trajectory
 
 
@@ -42,6 +43,32 @@ def test_trajectory_batches_hold_all_segments_of_a_unit_and_pad_the_rest():
     np.testing.assert_array_equal(batch.windows[0, 0].numpy(), segments.windows[3])
     assert float(batch.windows[0, 1:].abs().sum()) == 0.0  # padding slots are empty
     np.testing.assert_array_equal(batch.last_step.numpy(), [[2, 0, 0], [2, 2, 0]])
+
+
+def test_a_trajectory_longer_than_a_row_continues_in_extra_rows():
+    # Segments per trajectory: 3 (7 steps), 1 (3 steps), 5 (13 steps); rows of 2 slots.
+    segments = segment_trajectories([_trajectory(0, 7), _trajectory(1, 3), _trajectory(2, 13)], m=3)
+    batch = trajectory_batch(segments, np.array([2, 1, 0]), row_width=2)
+    # Rows 0-2 start units 0-2; unit 0 (5 segments) continues in rows 3 and 4, unit 2 in row 5.
+    assert batch.n_units == 3 and batch.continues.tolist() == [0, 0, 2]
+    assert tuple(batch.windows.shape) == (6, 2, 3, 3, 2)
+    np.testing.assert_array_equal(
+        batch.segment_mask.numpy(), [[1, 1], [1, 0], [1, 1], [1, 1], [1, 0], [1, 0]]
+    )
+    first = segments.unit_offsets[2]
+    for row, segment in [(0, first), (3, first + 2), (4, first + 4), (5, segments.unit_offsets[0] + 2)]:
+        np.testing.assert_array_equal(batch.windows[row, 0].numpy(), segments.windows[segment])
+    # Per-unit values: sums, and minima, over each unit's rows.
+    per_row = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    assert batch.per_unit(per_row).tolist() == [10.0, 2.0, 9.0]
+    assert batch.per_unit(-per_row, "amin").tolist() == [-5.0, -2.0, -6.0]
+
+
+def test_without_a_row_width_every_unit_has_one_row():
+    segments = segment_trajectories([_trajectory(0, 7), _trajectory(1, 3), _trajectory(2, 13)], m=3)
+    batch = trajectory_batch(segments, np.array([2, 1, 0]))
+    assert batch.n_units == 3 and len(batch.continues) == 0 and batch.windows.shape[1] == 5
+    assert typical_row_width(segments) == 5  # the 90th percentile of lengths 3, 1, 5
 
 
 def test_segment_batches_are_units_of_one_segment():
