@@ -116,19 +116,19 @@ def unit_gradients(
 def prototype_grad_sample(
     layer: PrototypeLayer, representation: torch.Tensor, outputs: list, grads: list
 ) -> dict[str, torch.Tensor]:
-    """P's per-unit gradient, through both places the layer uses it (e = sim^T P and
-    d_i = ||r - p_i||^2), summed over the unit's rows:
+    """P's per-row gradient, through both places the layer uses it (e = sim^T P and
+    d_i = ||r - p_i||^2), summed over everything in the row:
 
-        dl/dP = sum_rows sim (dl/de)^T  -  2 sum_rows (dl/dd_i) (r - p_i)
+        dl/dP = sum sim (dl/de)^T  -  2 sum (dl/dd_i) (r - p_i)
 
     dl/dd is the distances' whole gradient, the path through the softmax included."""
     skill_grad, distance_grad, _ = grads
     similarity = outputs[2].detach()
     prototypes = layer.prototypes.detach()
-    n_units, k = len(representation), len(prototypes)
-    through_skill = torch.einsum("u...k,u...h->ukh", similarity, skill_grad)
-    pull = torch.einsum("u...k,u...h->ukh", distance_grad, representation)
-    weight = distance_grad.reshape(n_units, -1, k).sum(1)
+    n_rows, k = len(representation), len(prototypes)
+    through_skill = torch.einsum("r...k,r...h->rkh", similarity, skill_grad)
+    pull = torch.einsum("r...k,r...h->rkh", distance_grad, representation)
+    weight = distance_grad.reshape(n_rows, -1, k).sum(1)
     return {"prototypes": through_skill - 2 * (pull - weight[..., None] * prototypes)}
 
 

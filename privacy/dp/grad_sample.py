@@ -5,13 +5,13 @@ for a unit longer than a row, that row and extra rows after the first U (``conti
 ``unit_losses(output, *batch)`` returns every unit's loss, shape (U,), entry u computed
 from u's rows alone. The losses are summed and differentiated once, with respect to the
 *outputs* of every layer that holds a trainable parameter; each layer's grad sampler then
-turns its input and its output gradients into per-unit gradients of its own parameters,
-by summing within each unit the contributions of the unit's rows (axes 1.. of the
-layer's tensors, then over the unit's extra rows). This is Opacus's grad-sampler design (one function per layer type, in
-a registry), with two changes:
+turns its input and its output gradients into per-row gradients of its own parameters,
+summing the contributions of everything in a row (axes 1.. of the layer's tensors), and
+a unit's extra rows are added to it (``rows_to_units``). This is Opacus's grad-sampler
+design (one function per layer type, in a registry), with two changes:
 
-- a unit has many rows (a trajectory has all its segments' steps), so a sampler sums
-  within the unit instead of returning one gradient per row;
+- a row holds many samples in Opacus's sense (a trajectory's segments and their steps),
+  so a sampler sums within the row instead of returning one gradient per sample;
 - a sampler receives the gradients of *every* tensor its layer returns. Opacus's hooks
   see only a layer's first output (``forward_output[0]`` in ``capture_backprops_hook``),
   and the FedSkill prototype layer returns the skill embedding *and* the distances that
@@ -46,7 +46,7 @@ from torch.utils._pytree import tree_flatten
 # tensors in, each unit's loss out.
 UnitLosses = Callable[..., torch.Tensor]
 
-# sampler(layer, input, outputs, output_gradients) -> {parameter name: (U, *shape)}.
+# sampler(layer, input, outputs, output_gradients) -> {parameter name: (R, *shape)}, per row.
 # ``input`` is the layer's first positional input; ``outputs`` are the tensors it returned
 # (flattened as a pytree) and ``output_gradients`` their gradients, zero where the loss
 # does not read them. Names are the layer's own (``weight``, not ``policy.0.weight``).
@@ -56,7 +56,7 @@ GRAD_SAMPLERS: dict[type[nn.Module], GradSampler] = {}
 
 
 def register_grad_sampler(layer_type: type[nn.Module]) -> Callable[[GradSampler], GradSampler]:
-    """Decorator: ``sampler`` computes per-unit gradients for layers of ``layer_type``."""
+    """Decorator: ``sampler`` computes per-row gradients for layers of ``layer_type``."""
 
     def register(sampler: GradSampler) -> GradSampler:
         GRAD_SAMPLERS[layer_type] = sampler
@@ -67,11 +67,11 @@ def register_grad_sampler(layer_type: type[nn.Module]) -> Callable[[GradSampler]
 
 @register_grad_sampler(nn.Linear)
 def linear_grad_sample(layer: nn.Linear, activation: torch.Tensor, outputs: list, grads: list) -> dict[str, torch.Tensor]:
-    """Opacus's Linear grad sampler, summed over each unit's rows: the weight's gradient
-    is the sum of outer products of output gradient and input; the bias's, the sum of
-    output gradients."""
+    """Opacus's Linear grad sampler, summed within each row: the weight's gradient is the
+    sum of outer products of output gradient and input; the bias's, the sum of output
+    gradients."""
     (backprop,) = grads
-    result = {"weight": torch.einsum("u...o,u...i->uoi", backprop, activation)}
+    result = {"weight": torch.einsum("r...o,r...i->roi", backprop, activation)}
     if layer.bias is not None:
         result["bias"] = backprop.reshape(len(backprop), -1, layer.out_features).sum(1)
     return result
