@@ -72,7 +72,7 @@ def nearest_segment_distance(segment_distance: torch.Tensor, segment_mask: torch
 
 
 def _unreal_segments_at_infinity(segment_distance: torch.Tensor, segment_mask: torch.Tensor) -> torch.Tensor:
-    """(U, S, k) distances with the empty segment slots (padding) at +inf: never a minimum."""
+    """(R, S, k) distances with the empty segment slots (padding) at +inf: never a minimum."""
     return segment_distance.masked_fill(~segment_mask.unsqueeze(-1), float("inf"))
 
 

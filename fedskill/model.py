@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 from torch.nn import functional as F
-from torch.utils._pytree import register_dataclass
 
 from fedskill.config import ModelConfig
 
@@ -27,10 +26,6 @@ class ModelOutput:
     representation: torch.Tensor  # r, (..., h)
     distance: torch.Tensor  # ||r - p_i||^2, (..., k)
     similarity: torch.Tensor  # the weights that combine prototypes into e, (..., k)
-
-
-# A pytree, so that DP-SGD can slice it per unit (privacy.dp.grad_sample).
-register_dataclass(ModelOutput)
 
 
 class SegmentEncoder(nn.Module):

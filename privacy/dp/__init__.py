@@ -4,7 +4,7 @@
   CSPRNG, for the whole run; the front door.
 - ``calibration``: the noise multiplier for a planned run; the budget guard.
 - ``accountant``: the client's composition history as JSON, epsilon via Opacus (PRV).
-- ``grad_sample``: per-unit gradients in one backward (Linear layers and per-unit copies).
+- ``grad_sample``: per-unit gradients in one backward (a grad sampler per layer type).
 - ``optimizer``: Opacus's DPOptimizer with CSPRNG noise and data-independent terms.
 - ``noise``: the ChaCha20 CSPRNG behind Poisson sampling and Gaussian noise.
 - ``record``: the ``dp_round`` ledger entry.

@@ -125,7 +125,11 @@ def per_unit_gradients(
             continue  # the loss reads nothing this layer returned
         output_grads = [torch.zeros_like(t) if g is None else g for t, g in zip(outputs, output_grads)]
         layer = layers[name]
-        for kind, grad in GRAD_SAMPLERS[type(layer)](layer, activation, outputs, output_grads).items():
+        sampled = GRAD_SAMPLERS[type(layer)](layer, activation, outputs, output_grads)
+        missing = [kind for kind, p in layer.named_parameters(recurse=False) if p.requires_grad and kind not in sampled]
+        if missing:
+            raise ValueError(f"the grad sampler of {type(layer).__name__} returned no gradient for {name}: {missing}")
+        for kind, grad in sampled.items():
             grads[f"{name}.{kind}"] = rows_to_units(grad, continues)
     # Only trainable parameters are returned; one the loss never reached is zero for every unit.
     return {
@@ -137,14 +141,18 @@ def rows_to_units(values: torch.Tensor, continues: torch.Tensor, reduce: str = "
     """Per-row values (R, ...) as per-unit values (U, ...), U = R - len(continues): row
     u < U is unit u's first row, and row U + e is added to (``reduce="amin"``: compared
     with) unit ``continues[e]``."""
+    if reduce not in ("sum", "amin"):
+        raise ValueError(f"reduce must be 'sum' or 'amin', got {reduce!r}")
     if not len(continues):
         return values
     n_units = len(values) - len(continues)
     first, rest = values[:n_units], values[n_units:]
     if reduce == "sum":
         return first.index_add(0, continues, rest)
+    # A minimum tied between two of a unit's rows shares its gradient between them (a
+    # subgradient like any other; it stays within the unit).
     index = continues.view(-1, *[1] * (rest.dim() - 1)).expand_as(rest)
-    return first.scatter_reduce(0, index, rest, reduce)
+    return first.scatter_reduce(0, index, rest, "amin")
 
 
 def _sampled_layers(module: nn.Module) -> dict[str, nn.Module]:

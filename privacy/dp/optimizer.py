@@ -55,12 +55,15 @@ class SecureDPOptimizer(DPOptimizer):
         params = self.params
         for p in params:
             _check_processed_flag(p.grad_sample)
-        flat = [p.grad_sample.flatten(1) for p in params]
+        flat = [p.grad_sample.reshape(len(p.grad_sample), p.numel()) for p in params]
         norms = torch.stack([g.norm(2, dim=-1) for g in flat], dim=1).norm(2, dim=1)
         clip_factor = (self.max_grad_norm / (norms + 1e-6)).clamp(max=1.0)
         for p, g in zip(params, flat):
             clipped_sum = (clip_factor @ g).view_as(p)
-            p.summed_grad = clipped_sum if p.summed_grad is None else p.summed_grad + clipped_sum
+            if p.summed_grad is None:
+                p.summed_grad = clipped_sum
+            else:  # in place, as Opacus: the sum keeps its processed flag, so a step
+                p.summed_grad += clipped_sum  # without zero_grad() is refused by add_noise
             _mark_as_processed(p.grad_sample)
 
     def add_noise(self) -> None:

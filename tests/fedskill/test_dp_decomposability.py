@@ -139,3 +139,21 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone(layout):
         torch.testing.assert_close(losses[position], loss.detach())
         for name, p in model.named_parameters():
             torch.testing.assert_close(grads[name][position], p.grad, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("hard", [False, True], ids=["soft", "hard Gumbel"])
+def test_per_unit_gradients_sum_to_the_batch_gradient(hard):
+    """Also with straight-through Gumbel-Softmax selection, whose noise differs between a
+    batch and a unit alone (so the same forward, seeded, is compared instead)."""
+    torch.manual_seed(0)
+    model = FedSkillModel(ModelConfig(prototypes=5, hard_selection=hard), 8, SEGMENTS.windows.shape[-1], N_ACTIONS)
+    batch = LAYOUTS["trajectory (trainer's rows)"](SEGMENTS, _batches("trajectory")[2])
+    assert len(batch.continues) > 0
+    objective = OBJECTIVES["full DP loss"]
+    torch.manual_seed(1)
+    grads, losses = per_unit_gradients(model, objective, _tensors(batch), batch.continues)
+    torch.manual_seed(1)
+    model.zero_grad()
+    objective(model(batch.windows), *_tensors(batch)).sum().backward()
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(grads[name].sum(0), p.grad, rtol=1e-5, atol=1e-6)

@@ -71,6 +71,14 @@ def test_without_a_row_width_every_unit_has_one_row():
     assert typical_row_width(segments) == 5  # the 90th percentile of lengths 3, 1, 5
 
 
+def test_the_typical_row_width_is_the_90th_percentile_not_the_longest():
+    # 19 trajectories of 2 segments and one of 5: rows of 2, the long one continues.
+    segments = segment_trajectories([_trajectory(i, 6) for i in range(19)] + [_trajectory(19, 13)], m=3)
+    assert typical_row_width(segments) == 2
+    batch = trajectory_batch(segments, np.arange(20), typical_row_width(segments))
+    assert batch.windows.shape[1] == 2 and batch.continues.tolist() == [19, 19]
+
+
 def test_segment_batches_are_units_of_one_segment():
     segments = segment_trajectories([_trajectory(0, 7)], m=3)
     batch = segment_batch(segments, np.array([2, 0]))

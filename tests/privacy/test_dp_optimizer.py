@@ -5,7 +5,7 @@ import torch
 from opacus.optimizers import DPOptimizer
 from torch import nn
 
-from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
+from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, rows_to_units, set_grad_samples
 from privacy.dp.noise import SecureRandom
 from privacy.dp.optimizer import SecureDPOptimizer
 
@@ -131,6 +131,25 @@ def test_clipping_equals_opacus_clip_and_accumulate(n_units):
         torch.testing.assert_close(ours, theirs)
 
 
+@pytest.mark.parametrize("optimizer_type", [SecureDPOptimizer, DPOptimizer])
+def test_a_step_without_zero_grad_is_refused_as_opacus_refuses_it(optimizer_type):
+    """Otherwise the last step's noised sum would be added into this one."""
+    model, (x, y) = _model(), _data(3)
+    kwargs = {"random": SecureRandom(KEY)} if optimizer_type is SecureDPOptimizer else {}
+    optimizer = optimizer_type(
+        torch.optim.SGD(model.parameters(), lr=1.0), noise_multiplier=1.0, max_grad_norm=1.0,
+        expected_batch_size=3.0, **kwargs,
+    )
+    for step in range(2):
+        grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+        set_grad_samples(model, grads)
+        if step == 0:
+            optimizer.step()
+        else:
+            with pytest.raises(ValueError, match="haven't been cleared"):
+                optimizer.step()
+
+
 def test_the_data_independent_term_really_changes_the_update():
     x, y = _data(3)
     _, without = _step(_model(), x, y, sigma=1.0)
@@ -170,6 +189,29 @@ def test_a_parameter_whose_layer_has_no_grad_sampler_is_refused():
     model.centred = Unsampled()
     with pytest.raises(ValueError, match="centred.centre"):
         per_unit_gradients(model, unit_losses, (x, y))
+
+
+class Forgotten(Centred):
+    """A layer type whose grad sampler forgets its parameter."""
+
+
+register_grad_sampler(Forgotten)(lambda layer, x, outputs, grads: {})
+
+
+def test_a_grad_sampler_that_leaves_out_a_trainable_parameter_is_refused():
+    x, y = _data(3)
+    model = _model()
+    model.centred = Forgotten()
+    with pytest.raises(ValueError, match=r"no gradient for centred: \['centre'\]"):
+        per_unit_gradients(model, unit_losses, (x, y))
+
+
+def test_continued_rows_merge_by_sum_or_minimum_only():
+    values, continues = torch.tensor([1.0, 2.0, 5.0]), torch.tensor([0])
+    assert rows_to_units(values, continues).tolist() == [6.0, 2.0]
+    assert rows_to_units(values, continues, "amin").tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match="'sum' or 'amin'"):
+        rows_to_units(values, continues, "mean")
 
 
 def test_a_linear_layer_called_twice_is_refused():
