@@ -96,20 +96,12 @@ def data_independent_loss(
     return loss
 
 
-def _unit_losses_of_tensors(
-    config: LossConfig, output: ModelOutput, windows, actions, step_mask, continues
-) -> torch.Tensor:
-    """``per_unit_gradients``'s view: the output and the batch's tensors in, (U,) out."""
-    return unit_losses(output, UnitBatch(windows, actions, step_mask, continues), config)
-
-
 def unit_gradients(
     model: FedSkillModel, config: LossConfig, batch: UnitBatch
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
     clips and noises, and what the start-up self-test checks."""
-    tensors = (batch.windows, batch.actions, batch.step_mask, batch.continues)
-    return per_unit_gradients(model, partial(_unit_losses_of_tensors, config), tensors, batch.continues)
+    return per_unit_gradients(model, batch.windows, partial(unit_losses, batch=batch, config=config), batch.continues)
 
 
 @register_grad_sampler(PrototypeLayer)

@@ -1,9 +1,9 @@
 """Per-unit gradients in one forward and one backward over the whole batch.
 
-A unit (a trajectory, or a segment) is a slice of the batch's leading axis: one row, or
+A unit (a trajectory, or a segment) is a slice of the inputs' leading axis: one row, or
 for a unit longer than a row, that row and extra rows after the first U (``continues``).
-``unit_losses(output, *batch)`` returns every unit's loss, shape (U,), entry u computed
-from u's rows alone. The losses are summed and differentiated once, with respect to the
+``unit_losses(output)`` returns every unit's loss, shape (U,), entry u computed from u's
+rows alone. The losses are summed and differentiated once, with respect to the
 *outputs* of every layer that holds a trainable parameter; each layer's grad sampler then
 turns its input and its output gradients into per-row gradients of its own parameters,
 summing the contributions of everything in a row (axes 1.. of the layer's tensors), and
@@ -36,15 +36,15 @@ non-private one (docs/dp.md).
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import torch
 from torch import nn
 from torch.utils._pytree import tree_flatten
 
-# unit_losses(output, *batch) -> (U,): the module's output on batch[0] and the batch's
-# tensors in, each unit's loss out.
-UnitLosses = Callable[..., torch.Tensor]
+# unit_losses(output) -> (U,): the module's output on the inputs in, each unit's loss out
+# (the caller closes over whatever else the loss reads: targets, masks).
+UnitLosses = Callable[[Any], torch.Tensor]
 
 # sampler(layer, input, outputs, output_gradients) -> {parameter name: (R, *shape)}, per row.
 # ``input`` is the layer's first positional input; ``outputs`` are the tensors it returned
@@ -79,13 +79,13 @@ def linear_grad_sample(layer: nn.Linear, activation: torch.Tensor, outputs: list
 
 def per_unit_gradients(
     module: nn.Module,
+    inputs: torch.Tensor,
     unit_losses: UnitLosses,
-    batch: Sequence[torch.Tensor],
     continues: torch.Tensor | None = None,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Gradients of each unit's loss; the module is called once, on ``batch[0]``.
+    """Gradients of each unit's loss; the module is called once, on ``inputs``.
 
-    Axis 0 of ``batch[0]`` holds rows: row u < U is unit u, and row U + e continues unit
+    Axis 0 of ``inputs`` holds rows: row u < U is unit u, and row U + e continues unit
     ``continues[e]`` (a unit longer than a row; none by default). Returns ({parameter
     name: (U, *shape)}, per-unit losses (U,)). An empty batch gives empty gradients,
     which ``DPOptimizer`` turns into a noise-only step.
@@ -98,16 +98,16 @@ def per_unit_gradients(
         raise ValueError(f"no per-unit gradient rule for {uncovered}: their layer's type has no registered grad sampler")
     if continues is None:
         continues = torch.zeros(0, dtype=torch.long)
-    n_units = batch[0].shape[0] - len(continues)
+    n_units = inputs.shape[0] - len(continues)
     if n_units == 0:
         empty = {name: p.new_zeros((0, *p.shape)) for name, p in params.items()}
-        return empty, batch[0].new_zeros(0)
+        return empty, inputs.new_zeros(0)
 
     captured: dict[str, tuple[torch.Tensor, list]] = {}
     hooks = [layer.register_forward_hook(partial(_capture, captured, name)) for name, layer in layers.items()]
     try:
         with torch.enable_grad():
-            losses = unit_losses(module(batch[0]), *batch)
+            losses = unit_losses(module(inputs))
     finally:
         for hook in hooks:
             hook.remove()
@@ -130,8 +130,9 @@ def per_unit_gradients(
         if missing:
             raise ValueError(f"the grad sampler of {type(layer).__name__} returned no gradient for {name}: {missing}")
         for kind, grad in sampled.items():
-            grads[f"{name}.{kind}"] = rows_to_units(grad, continues)
-    # Only trainable parameters are returned; one the loss never reached is zero for every unit.
+            if f"{name}.{kind}" in params:  # a frozen parameter's gradient is not merged, nor returned
+                grads[f"{name}.{kind}"] = rows_to_units(grad, continues)
+    # A trainable parameter the loss never reached is zero for every unit.
     return {
         name: grads[name] if name in grads else p.new_zeros((n_units, *p.shape)) for name, p in params.items()
     }, losses.detach()

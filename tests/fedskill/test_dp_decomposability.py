@@ -10,7 +10,7 @@ from opacus import GradSampleModule
 from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
 from fedskill.data.segments import UnitBatch, segment_batch, segment_trajectories, trajectory_batch
-from fedskill.dp_client import PRIVACY_UNITS, _unit_losses_of_tensors, data_independent_loss, unit_losses
+from fedskill.dp_client import PRIVACY_UNITS, data_independent_loss, unit_losses
 from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step, nearest_segment_distance
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
@@ -27,8 +27,7 @@ def _model() -> FedSkillModel:
     return FedSkillModel(ModelConfig(prototypes=5), 8, SEGMENTS.windows.shape[-1], N_ACTIONS)
 
 
-def _term(term, output, windows, actions, step_mask, continues):
-    unit = UnitBatch(windows, actions, step_mask, continues)
+def _term(term, output, unit):
     distance = last_step(output.distance, unit)
     return {
         "imitation": lambda: unit.per_unit(imitation_loss(output, unit)),
@@ -41,7 +40,7 @@ OBJECTIVES = {
     "imitation": partial(_term, "imitation"),
     "clustering": partial(_term, "clustering"),
     "evidence (per unit)": partial(_term, "evidence"),
-    "full DP loss": partial(_unit_losses_of_tensors, LOSS),
+    "full DP loss": partial(unit_losses, config=LOSS),
 }
 
 
@@ -56,8 +55,8 @@ LAYOUTS = {
 }
 
 
-def _tensors(batch: UnitBatch) -> tuple[torch.Tensor, ...]:
-    return batch.windows, batch.actions, batch.step_mask, batch.continues
+def _per_unit(model: FedSkillModel, objective, batch: UnitBatch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    return per_unit_gradients(model, batch.windows, lambda output: objective(output, batch), batch.continues)
 
 
 def _batches(privacy_unit: str) -> tuple[int, np.ndarray, np.ndarray]:
@@ -80,7 +79,7 @@ def test_a_units_gradient_ignores_its_batch_companions(layout, objective):
     grads = []
     for index in (first, second):
         batch = make_batch(SEGMENTS, index)
-        g, _ = per_unit_gradients(model, OBJECTIVES[objective], _tensors(batch), batch.continues)
+        g, _ = _per_unit(model, OBJECTIVES[objective], batch)
         position = int(np.flatnonzero(index == unit)[0])
         grads.append({name: value[position] for name, value in g.items()})
     if layout.startswith("trajectory") and layout != "trajectory, rows of one segment":
@@ -129,12 +128,12 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone(layout):
     if layout == "trajectory, rows of one segment":
         assert len(batch.continues) > 0  # the check covers continued units
     objective = OBJECTIVES["full DP loss"]
-    grads, losses = per_unit_gradients(model, objective, _tensors(batch), batch.continues)
+    grads, losses = _per_unit(model, objective, batch)
     alone_batch = segment_batch if layout == "segment" else trajectory_batch
     for position, unit in enumerate(index):
         alone = alone_batch(SEGMENTS, np.array([unit]))
         model.zero_grad()
-        (loss,) = objective(model(alone.windows), *_tensors(alone))
+        (loss,) = objective(model(alone.windows), alone)
         loss.backward()
         torch.testing.assert_close(losses[position], loss.detach())
         for name, p in model.named_parameters():
@@ -151,9 +150,9 @@ def test_per_unit_gradients_sum_to_the_batch_gradient(hard):
     assert len(batch.continues) > 0
     objective = OBJECTIVES["full DP loss"]
     torch.manual_seed(1)
-    grads, losses = per_unit_gradients(model, objective, _tensors(batch), batch.continues)
+    grads, losses = _per_unit(model, objective, batch)
     torch.manual_seed(1)
     model.zero_grad()
-    objective(model(batch.windows), *_tensors(batch)).sum().backward()
+    objective(model(batch.windows), batch).sum().backward()
     for name, p in model.named_parameters():
         torch.testing.assert_close(grads[name].sum(0), p.grad, rtol=1e-5, atol=1e-6)

@@ -51,6 +51,10 @@ def unit_losses(output, x, y):
     return (prediction - y) ** 2 + 0.1 * distance
 
 
+def _per_unit(model: nn.Module, x: torch.Tensor, y: torch.Tensor, losses=unit_losses):
+    return per_unit_gradients(model, x, lambda output: losses(output, x, y))
+
+
 def _data(n: int):
     g = torch.Generator().manual_seed(n)
     return torch.randn(n, 3, generator=g), torch.randn(n, generator=g)
@@ -63,7 +67,7 @@ def _model() -> TwoOutputs:
 
 def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
     model, (x, y) = _model(), _data(5)
-    grads, losses = per_unit_gradients(model, unit_losses, (x, y))
+    grads, losses = _per_unit(model, x, y)
     for u in range(5):
         model.zero_grad()
         (loss,) = unit_losses(model(x[u : u + 1]), x[u : u + 1], y[u : u + 1])
@@ -74,7 +78,7 @@ def test_per_unit_gradients_equal_autograd_on_each_unit_alone():
 
 
 def test_an_empty_batch_gives_empty_gradients():
-    grads, losses = per_unit_gradients(_model(), unit_losses, (torch.zeros(0, 3), torch.zeros(0)))
+    grads, losses = _per_unit(_model(), torch.zeros(0, 3), torch.zeros(0))
     assert losses.shape == (0,) and grads["centred.centre"].shape == (0, 3)
 
 
@@ -87,7 +91,7 @@ def _step(model, x, y, *, sigma=0.0, clip=0.5, batch=4.0, extra=None, key=KEY):
         random=SecureRandom(key),
         data_independent_loss=extra,
     )
-    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+    grads, _ = _per_unit(model, x, y)
     set_grad_samples(model, grads)
     before = [p.detach().clone() for p in model.parameters()]
     optimizer.step()
@@ -110,18 +114,21 @@ def test_the_update_is_the_clipped_sum_over_the_expected_batch_size_plus_the_pub
         torch.testing.assert_close(step, expected)
 
 
+def _ours_or_opacus(optimizer_type, model: nn.Module, **settings) -> DPOptimizer:
+    """SecureDPOptimizer or Opacus's own DPOptimizer, with the same settings."""
+    if optimizer_type is SecureDPOptimizer:
+        settings["random"] = SecureRandom(KEY)
+    return optimizer_type(torch.optim.SGD(model.parameters(), lr=1.0), **settings)
+
+
 @pytest.mark.parametrize("n_units", [0, 5])
 def test_clipping_equals_opacus_clip_and_accumulate(n_units):
     x, y = _data(n_units) if n_units else (torch.zeros(0, 3), torch.zeros(0))
     model = _model()
-    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+    grads, _ = _per_unit(model, x, y)
     summed = []
     for optimizer_type in (SecureDPOptimizer, DPOptimizer):
-        kwargs = {"random": SecureRandom(KEY)} if optimizer_type is SecureDPOptimizer else {}
-        optimizer = optimizer_type(
-            torch.optim.SGD(model.parameters(), lr=1.0), noise_multiplier=0.0, max_grad_norm=0.3,
-            expected_batch_size=4.0, **kwargs,
-        )
+        optimizer = _ours_or_opacus(optimizer_type, model, noise_multiplier=0.0, max_grad_norm=0.3, expected_batch_size=4.0)
         set_grad_samples(model, {name: g.clone() for name, g in grads.items()})
         optimizer.clip_and_accumulate()
         summed.append([p.summed_grad.clone() for p in model.parameters()])
@@ -135,13 +142,9 @@ def test_clipping_equals_opacus_clip_and_accumulate(n_units):
 def test_a_step_without_zero_grad_is_refused_as_opacus_refuses_it(optimizer_type):
     """Otherwise the last step's noised sum would be added into this one."""
     model, (x, y) = _model(), _data(3)
-    kwargs = {"random": SecureRandom(KEY)} if optimizer_type is SecureDPOptimizer else {}
-    optimizer = optimizer_type(
-        torch.optim.SGD(model.parameters(), lr=1.0), noise_multiplier=1.0, max_grad_norm=1.0,
-        expected_batch_size=3.0, **kwargs,
-    )
+    optimizer = _ours_or_opacus(optimizer_type, model, noise_multiplier=1.0, max_grad_norm=1.0, expected_batch_size=3.0)
     for step in range(2):
-        grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+        grads, _ = _per_unit(model, x, y)
         set_grad_samples(model, grads)
         if step == 0:
             optimizer.step()
@@ -188,7 +191,7 @@ def test_a_parameter_whose_layer_has_no_grad_sampler_is_refused():
     model = _model()
     model.centred = Unsampled()
     with pytest.raises(ValueError, match="centred.centre"):
-        per_unit_gradients(model, unit_losses, (x, y))
+        _per_unit(model, x, y)
 
 
 class Forgotten(Centred):
@@ -203,7 +206,7 @@ def test_a_grad_sampler_that_leaves_out_a_trainable_parameter_is_refused():
     model = _model()
     model.centred = Forgotten()
     with pytest.raises(ValueError, match=r"no gradient for centred: \['centre'\]"):
-        per_unit_gradients(model, unit_losses, (x, y))
+        _per_unit(model, x, y)
 
 
 def test_continued_rows_merge_by_sum_or_minimum_only():
@@ -217,13 +220,13 @@ def test_continued_rows_merge_by_sum_or_minimum_only():
 def test_a_linear_layer_called_twice_is_refused():
     x, y = _data(3)
     with pytest.raises(ValueError, match="more than once"):
-        per_unit_gradients(SharedLayer(), unit_losses, (x, y))
+        _per_unit(SharedLayer(), x, y)
 
 
 def test_a_loss_that_is_not_one_value_per_unit_is_refused():
     x, y = _data(3)
     with pytest.raises(ValueError, match=r"one loss per unit, shape \(3,\); got \(\)"):
-        per_unit_gradients(_model(), lambda output, x, y: unit_losses(output, x, y).sum(), (x, y))
+        _per_unit(_model(), x, y, lambda output, x, y: unit_losses(output, x, y).sum())
 
 
 class UnusedLayer(TwoOutputs):
@@ -237,7 +240,7 @@ class UnusedLayer(TwoOutputs):
 def test_a_linear_layer_the_forward_never_calls_gets_zero_gradients():
     torch.manual_seed(0)
     model, (x, y) = UnusedLayer(), _data(4)
-    grads, _ = per_unit_gradients(model, unit_losses, (x, y))
+    grads, _ = _per_unit(model, x, y)
     assert torch.count_nonzero(grads["spare.weight"]) == 0 and grads["spare.weight"].shape == (4, 2, 3)
     assert torch.count_nonzero(grads["spare.bias"]) == 0 and grads["spare.bias"].shape == (4, 2)
     model.zero_grad()
