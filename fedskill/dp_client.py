@@ -37,7 +37,7 @@ import torch
 
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
-from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch, typical_row_width
+from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
@@ -62,7 +62,7 @@ PRIVACY_UNITS: dict[str, PrivacyUnit] = {
     # Rows as wide as a typical trajectory: the rare long one continues in an extra row
     # instead of padding every row of the batch to its length.
     "trajectory": PrivacyUnit(
-        lambda s: s.n_trajectories, lambda s, index: trajectory_batch(s, index, typical_row_width(s))
+        lambda s: s.n_trajectories, lambda s, index: trajectory_batch(s, index, s.typical_row_width)
     ),
     "segment": PrivacyUnit(lambda s: s.n_segments, segment_batch),
 }

@@ -14,6 +14,7 @@ losses accept any leading shape, so one code path serves both.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -40,6 +41,13 @@ class SegmentSet:
     @property
     def n_trajectories(self) -> int:
         return len(self.unit_offsets) - 1
+
+    @cached_property  # read on every DP-SGD step; the segments never change
+    def typical_row_width(self) -> int:
+        """Segments per row for DP trajectory batches: the 90th percentile of the
+        trajectory lengths, so that nine in ten trajectories fit in one row and the rest
+        continue."""
+        return max(int(np.percentile(np.diff(self.unit_offsets), 90, method="higher")), 1)
 
 
 @dataclass(frozen=True)
@@ -139,12 +147,6 @@ def trajectory_batch(segments: SegmentSet, trajectories: np.ndarray, row_width: 
         step_mask=torch.from_numpy(step_mask),
         continues=torch.from_numpy(continues.astype(np.int64)),
     )
-
-
-def typical_row_width(segments: SegmentSet) -> int:
-    """Segments per row for DP trajectory batches: the 90th percentile of the trajectory
-    lengths, so that nine in ten trajectories fit in one row and the rest continue."""
-    return max(int(np.percentile(np.diff(segments.unit_offsets), 90, method="higher")), 1)
 
 
 def shuffled_segment_batches(

@@ -3,7 +3,7 @@ the start of a trajectory, and batches shaped by privacy unit."""
 import numpy as np
 import torch
 
-from fedskill.data.segments import segment_batch, segment_trajectories, trajectory_batch, typical_row_width
+from fedskill.data.segments import segment_batch, segment_trajectories, trajectory_batch
 from fedskill.data.types import Trajectory
 
 
@@ -68,14 +68,14 @@ def test_without_a_row_width_every_unit_has_one_row():
     segments = segment_trajectories([_trajectory(0, 7), _trajectory(1, 3), _trajectory(2, 13)], m=3)
     batch = trajectory_batch(segments, np.array([2, 1, 0]))
     assert batch.n_units == 3 and len(batch.continues) == 0 and batch.windows.shape[1] == 5
-    assert typical_row_width(segments) == 5  # the 90th percentile of lengths 3, 1, 5
+    assert segments.typical_row_width == 5  # the 90th percentile of lengths 3, 1, 5
 
 
 def test_the_typical_row_width_is_the_90th_percentile_not_the_longest():
     # 19 trajectories of 2 segments and one of 5: rows of 2, the long one continues.
     segments = segment_trajectories([_trajectory(i, 6) for i in range(19)] + [_trajectory(19, 13)], m=3)
-    assert typical_row_width(segments) == 2
-    batch = trajectory_batch(segments, np.arange(20), typical_row_width(segments))
+    assert segments.typical_row_width == 2
+    batch = trajectory_batch(segments, np.arange(20), segments.typical_row_width)
     assert batch.windows.shape[1] == 2 and batch.continues.tolist() == [19, 19]
 
 
