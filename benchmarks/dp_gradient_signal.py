@@ -24,14 +24,13 @@ import numpy as np
 import torch
 
 from fedskill.config import Config, dp_loss_settings, override
-from fedskill.data.segments import trajectory_batch
 from fedskill.dp_client import PrivateTrainer, unit_gradients
 from fedskill.model import FedSkillModel
 from fedskill.train import build_federation
 
 
 def gradient_signal(model: FedSkillModel, trainer: PrivateTrainer, config: Config, units: np.ndarray) -> dict:
-    batch = trajectory_batch(trainer.client.train_segments, units)
+    batch = trainer.unit.batch(trainer.client.train_segments, units)  # as the trainer batches
     grads, _ = unit_gradients(model, dp_loss_settings(config), batch)
     groups = {"all": list(grads)}
     for name in grads:
