@@ -442,11 +442,24 @@ def check_selftest(run: Run) -> Verdict:
     findings = []
     for line in tests:
         if not line.field("passed", bool):
-            findings.append(Finding(line.where, f"self-test failed: {line.entry.get('details', '')}"))
+            findings.append(Finding(line.where, f"self-test failed: {_selftest_summary(line.entry)}"))
+        missed = [name for name, seen in line.entry.get("controls_detected", {}).items() if not seen]
+        if missed or not line.entry.get("controls_detected"):
+            findings.append(Finding(line.where, f"the self-test could not see coupling: missed {missed or 'every control'}"))
         if first_training is not None and line.number > first_training.number:
             findings.append(Finding(line.where, f"recorded after training began ({first_training.where})"))
     test = tests[0]
-    return Verdict.from_findings(findings, f"passed at {test.where}, before training: {test.entry.get('details', '')}")
+    return Verdict.from_findings(findings, f"passed at {test.where}, before training: {_selftest_summary(test.entry)}")
+
+
+def _selftest_summary(entry: dict) -> str:
+    sizes = entry.get("companion_sizes", [])
+    controls = entry.get("controls_detected", {})
+    return (
+        f"relative change {entry.get('relative_change')} (tolerance {entry.get('tolerance')}) between batches "
+        f"of {' and '.join(str(s) for s in sizes)} companions; coupled controls caught: "
+        f"{sum(bool(v) for v in controls.values())} of {len(controls)}"
+    )
 
 
 def format_line(result: CheckResult) -> str:

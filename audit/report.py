@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
+from privacy.dp.record import adjacency_statement, public_statement
 from privacy.secagg.constants import STAGE_LABELS
 
 from .checks import run_checks
@@ -105,6 +106,7 @@ class PrivacyReport:
     private: bool
     privacy_unit: str | None
     adjacency: str | None
+    public_units: int | None  # each site's declared size; the true counts are never recorded
     target_epsilon: float | None
     delta: float | None
     accountants: tuple[str, ...]  # the trainer's, then the audit's recomputation
@@ -131,6 +133,7 @@ def build_report(run: Run) -> PrivacyReport:
         private=run.is_private,
         privacy_unit=privacy.get("unit"),
         adjacency=privacy.get("adjacency"),
+        public_units=privacy.get("public_units"),
         target_epsilon=privacy.get("target_epsilon"),
         delta=privacy.get("delta"),
         accountants=tuple(
@@ -310,7 +313,8 @@ def _statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             "and hence, as post-processing, the global model after each round and the prototype centroids.",
         ),
         projected,
-        StatementItem("Privacy unit and adjacency", f"Unit: one {unit}. Adjacency: {report.adjacency}.{weaker}"),
+        StatementItem("Privacy unit and adjacency", f"Unit: one {unit}. {adjacency_statement(unit).capitalize()}.{weaker}"),
+        StatementItem("Assumed public", public_statement(unit, report.public_units).capitalize() + "."),
         StatementItem(
             "Accounting",
             "; ".join(report.accountants)
@@ -404,6 +408,7 @@ def _privacy_table(report: PrivacyReport) -> Table:
             ("differential privacy", "yes"),
             ("privacy unit", str(report.privacy_unit)),
             ("adjacency", str(report.adjacency)),
+            ("each site's public size", f"{report.public_units} {report.privacy_unit}s (declared, not counted)"),
             ("target", f"epsilon {report.target_epsilon} at delta {report.delta or 'per client (below)'}"),
             ("accountants", "; ".join(report.accountants)),
             ("sampling", str(report.sampling)),

@@ -41,10 +41,11 @@ secagg:
   bits: 64               # ring modulus 2^bits
 dp:
   epsilon: null          # each client's target for the whole run; null = no DP (--epsilon)
-  delta: null            # null = largest power of ten below 1 / the client's units
+  delta: null            # null = 1 / (10 public_units), rounded down to one significant digit
   max_grad_norm: 1.0     # clipping norm of one unit's gradient
   privacy_unit: trajectory   # trajectory | segment (weaker)
-  expected_batch_units: 256.0  # Poisson rate = this / the client's units
+  public_units: null     # each site's size, declared public; null = from the config (2900 here)
+  expected_batch_units: 256.0  # Poisson rate = this / public_units
   lr: 0.03               # Adam step under DP-SGD; null = federation.lr
   hidden: 64             # policy width under DP-SGD; null = model.hidden
   activation: tanh       # policy nonlinearity under DP-SGD; null = model.activation

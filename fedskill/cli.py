@@ -11,11 +11,13 @@ import time
 from pathlib import Path
 
 from fedskill.config import ConfigError, load_config, override
+from fedskill.dp_client import public_units
 from fedskill.metrics import METRIC_NAMES
 from fedskill.train import RunDirError, prepare_run_dir, resume_run_dir, train
 
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
+from privacy.dp.record import adjacency_statement, public_statement
 
 EXIT_USAGE = 2
 EXIT_AUDIT_FAILED = 1  # `audit`: some check failed
@@ -34,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--dropout-rate", type=float, metavar="P",
                      help="simulate each client vanishing in a round with probability P")
     run.add_argument("--epsilon", type=float, help="DP-SGD: each client's (epsilon, delta) target for the run")
-    run.add_argument("--delta", type=float, help="DP delta (default: below 1 / each client's number of units)")
+    run.add_argument("--delta", type=float, help="DP delta (default: 1 / (10 x each site's public size), one digit)")
     run.add_argument("--max-grad-norm", type=float, help="DP-SGD clipping norm of one unit's gradient")
     run.add_argument("--privacy-unit", choices=("trajectory", "segment"),
                      help="what DP protects: one trajectory (default) or one segment (weaker)")
@@ -98,10 +100,12 @@ def _train(args: argparse.Namespace) -> int:
     print(format_table(metrics))
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
-        weaker = " (weaker than per-trajectory)" if unit == "segment" else ""
-        print(f"\ndifferential privacy per client, unit: one {unit}{weaker}, add/remove adjacency")
+        weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""
+        print(f"\ndifferential privacy per client: everything a client released over the whole run is "
+              f"(epsilon, delta)-DP, where {adjacency_statement(unit)}{weaker}")
+        print(f"assumed public: {public_statement(unit, public_units(config))}")
         for client, spent in metrics["privacy"].items():
-            print(f"client {client}: epsilon = {spent['epsilon']:.3f} at delta = {spent['delta']:.1e}"
+            print(f"client {client}: epsilon = {spent['epsilon']:.3f} at delta = {spent['delta']:.1g}"
                   f" (target {config.dp.epsilon})")
     else:
         print("\nno differential privacy (use --epsilon): the released aggregates are not DP")

@@ -28,18 +28,15 @@ class Client:
     test_trajectories: list[Trajectory]
     train_segments: SegmentSet
     prototypes: np.ndarray  # (k, h), this client's own; never sent in the clear
-
-    @property
-    def weight(self) -> float:
-        """FedAvg weight: the number of training trajectories (privacy units)."""
-        return float(len(self.train_trajectories))
+    # FedAvg weight n_c, uploaded (masked) with the weights: the number of training
+    # trajectories, or in a DP run the site's public size (the count itself is not DP).
+    fedavg_weight: float
 
 
 @dataclass(frozen=True)
 class LocalUpdate:
     shared: np.ndarray  # flat encoder + policy weights after training
     prototypes: np.ndarray  # (k, h) after training
-    mean_loss: float
 
 
 def round_generators(seed: int, round_index: int, client_id: int) -> np.random.Generator:
@@ -65,7 +62,6 @@ def local_update(
     optimizer = torch.optim.Adam(model.parameters(), lr=config.federation.lr)
     proximal = config.federation.mu if config.federation.algorithm == "fedprox" else 0.0
     model.train()
-    losses = []
     for _ in range(config.federation.local_epochs):
         for batch in shuffled_segment_batches(client.train_segments, config.federation.batch_size, rng):
             output = model(batch.windows)
@@ -77,11 +73,6 @@ def local_update(
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            losses.append(loss.item())
             on_step(loss.item())
-    return LocalUpdate(
-        shared=get_shared_vector(model),
-        prototypes=model.prototypes.detach().numpy().copy(),
-        mean_loss=float(np.mean(losses)),
-    )
+    return LocalUpdate(shared=get_shared_vector(model), prototypes=model.prototypes.detach().numpy().copy())
 

@@ -84,10 +84,15 @@ class DPConfig:
     """DP-SGD per client (design section 6); ``epsilon: None`` trains without privacy."""
 
     epsilon: float | None = None  # each client's target for the whole run
-    delta: float | None = None  # None: the largest power of ten below 1 / (the client's units)
+    delta: float | None = None  # None: 1 / (10 public_units), rounded down to one significant digit
     max_grad_norm: float = 1.0  # clipping norm C of one unit's gradient
     privacy_unit: str = "trajectory"  # trajectory | segment (a weaker guarantee)
-    expected_batch_units: float = 256.0  # Poisson sampling rate = this / the client's units
+    # Each site's size in privacy units, declared public: it sets the FedAvg weight, the
+    # Poisson rate, the steps per epoch and the default delta, so that none of them is
+    # computed from a site's data. None: derived from the configuration alone (trajectory
+    # units only; see fedskill.dp_client.public_units).
+    public_units: int | None = None
+    expected_batch_units: float = 256.0  # Poisson sampling rate = this / public_units
     # Where DP-SGD wants other values than non-private training (measured sweep in
     # docs/dp.md); None keeps the non-private setting. Read through ``dp_model_settings``
     # and ``dp_loss_settings``, and ``lr`` by the DP trainer.
@@ -168,6 +173,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "dp.delta": (lambda v: 0.0 < v < 1.0, "in (0, 1)"),
     "dp.max_grad_norm": (lambda v: v > 0, "positive"),
     "dp.privacy_unit": (lambda v: v in ("trajectory", "segment"), "one of trajectory, segment"),
+    "dp.public_units": (lambda v: v >= 1, "at least 1"),
     "dp.expected_batch_units": (lambda v: v >= 1, "at least 1"),
     "dp.lr": (lambda v: v > 0, "positive"),
     "dp.hidden": (lambda v: v >= 1, "at least 1"),
@@ -212,6 +218,23 @@ def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
 
 
 def _check_consistency(config: Config, source: str) -> None:
+    if config.secagg.enabled and config.federation.clients < 2:
+        raise ConfigError(
+            f"{source}: federation.clients must be at least 2 with secure aggregation "
+            "(a sum of one client is that client's upload); use secagg.enabled: false to run one client"
+        )
+    dp = config.dp
+    if dp.epsilon is not None and config.model.hard_selection:
+        raise ConfigError(
+            f"{source}: model.hard_selection cannot be used with dp.epsilon: its Gumbel noise is drawn "
+            "for the whole batch at once, so one unit's gradient depends on the others and DP-SGD's "
+            "per-unit sensitivity does not hold"
+        )
+    if dp.epsilon is not None and dp.privacy_unit == "segment" and dp.public_units is None:
+        raise ConfigError(
+            f"{source}: dp.privacy_unit segment needs dp.public_units (the number of segments "
+            "each site declares public); it cannot be derived from the configuration"
+        )
     if config.federation.dropout_rate > 0 and not config.secagg.enabled:
         raise ConfigError(
             f"{source}: federation.dropout_rate simulates secure-aggregation dropouts; "

@@ -28,6 +28,7 @@ data: their gradients are added after clipping and noising (``SecureDPOptimizer`
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -38,6 +39,7 @@ import torch
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
+from fedskill.data.splits import SPLIT_FRACTIONS
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
@@ -56,6 +58,22 @@ from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, se
 class PrivacyUnit:
     count: Callable[[SegmentSet], int]
     batch: Callable[[SegmentSet, np.ndarray], UnitBatch]
+
+
+def public_units(config: Config) -> int:
+    """Each site's size in privacy units, as the run treats it: public.
+
+    ``dp.public_units`` when the consortium declares it; otherwise the configuration's
+    planned training trajectories per site, rounded up to two significant figures (2900
+    for the grid-world default's 8517 training trajectories over 3 sites). Either way it
+    is fixed before any data is read, so what it determines (FedAvg weights, the Poisson
+    rate, the step plan, the default delta) reveals nothing about a site's data.
+    """
+    if config.dp.public_units is not None:
+        return config.dp.public_units
+    planned = config.data.n_trajectories * SPLIT_FRACTIONS[0] / config.federation.clients
+    step = 10 ** max(math.floor(math.log10(planned)) - 1, 0)
+    return int(math.ceil(planned / step) * step)
 
 
 PRIVACY_UNITS: dict[str, PrivacyUnit] = {
@@ -96,12 +114,17 @@ def data_independent_loss(
     return loss
 
 
+UnitLosses = Callable[[ModelOutput, UnitBatch, LossConfig], torch.Tensor]
+
+
 def unit_gradients(
-    model: FedSkillModel, config: LossConfig, batch: UnitBatch
+    model: FedSkillModel, config: LossConfig, batch: UnitBatch, losses: UnitLosses | None = None
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
-    clips and noises, and what the start-up self-test checks."""
-    return per_unit_gradients(model, batch.windows, partial(unit_losses, batch=batch, config=config), batch.continues)
+    clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
+    only for the self-test's negative controls; None is the trainer's own ``unit_losses``."""
+    loss = unit_losses if losses is None else losses
+    return per_unit_gradients(model, batch.windows, partial(loss, batch=batch, config=config), batch.continues)
 
 
 @register_grad_sampler(PrototypeLayer)
@@ -151,12 +174,14 @@ class PrivateTrainer:
         self.client = client
         self.config = config
         self.unit = PRIVACY_UNITS[dp.privacy_unit]
-        n_units = self.unit.count(client.train_segments)
+        # The units this client actually holds: only its Poisson sampler reads the count.
+        self.n_units = self.unit.count(client.train_segments)
+        public = public_units(config)
         self.engine = PrivacyEngine(
             target_epsilon=dp.epsilon,
-            delta=dp.delta if dp.delta is not None else default_delta(n_units),
+            delta=dp.delta if dp.delta is not None else default_delta(public),
             max_grad_norm=dp.max_grad_norm,
-            plan=TrainingPlan(n_units, dp.expected_batch_units, fed.rounds, fed.local_epochs),
+            plan=TrainingPlan(public, dp.expected_batch_units, fed.rounds, fed.local_epochs),
             privacy_unit=dp.privacy_unit,
             mechanism=dp.accountant,
             random=random,
@@ -180,8 +205,8 @@ class PrivateTrainer:
     ) -> LocalUpdate | None:
         """One round of DP-SGD from W^g and the client's prototypes; None = nothing to send.
 
-        ``mean_loss`` of the result is a local diagnostic computed from the data without
-        noise: it must not be released.
+        The losses passed to ``on_step`` are computed from the data without noise: a
+        local progress display, never released.
         """
         decision = self.engine.check_round()
         if not decision.allowed:
@@ -201,23 +226,18 @@ class PrivateTrainer:
         )
         loss_config = dp_loss_settings(config)
         model.train()
-        losses = []
+        steps = 0
         for _ in range(engine.plan.steps_per_round):
-            batch = self.unit.batch(self.client.train_segments, engine.sample_units())
+            batch = self.unit.batch(self.client.train_segments, engine.sample_units(self.n_units))
             grads, unit_losses = unit_gradients(model, loss_config, batch)
             set_grad_samples(model, grads)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             engine.spend(1)  # counted as soon as taken, before anything can be released
-            loss = float(unit_losses.sum()) / engine.plan.expected_batch_units
-            losses.append(loss)
-            on_step(loss)
-        self._outcomes[round_index] = RoundOutcome(len(losses), False, "trained")
-        return LocalUpdate(
-            shared=get_shared_vector(model),
-            prototypes=model.prototypes.detach().numpy().copy(),
-            mean_loss=float(np.mean(losses)),
-        )
+            steps += 1
+            on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
+        self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+        return LocalUpdate(shared=get_shared_vector(model), prototypes=model.prototypes.detach().numpy().copy())
 
     def ledger_fields(self, round_index: int) -> dict[str, Any]:
         """The ``dp_round`` ledger entry for ``round_index``; a round this trainer was not

@@ -45,8 +45,7 @@ class NoUploads(Exception):
 class RoundReport:
     round: int
     included: tuple[int, ...]
-    mean_loss: dict[int, float]
-    clustering_iterations: int
+    clustering_iterations: int  # a client's losses never leave it: the report has none
 
 
 @dataclass(frozen=True)
@@ -100,7 +99,7 @@ def federated_round(
     whose upload is missing from a sum (it dropped out) keeps its pre-round prototypes.
     """
     fed = config.federation
-    weights = {c.id: c.weight for c in clients}
+    weights = {c.id: c.fedavg_weight for c in clients}
 
     # Clients: LocalUpdate, starting from the broadcast W^g and their own prototypes.
     updates = {}
@@ -144,6 +143,5 @@ def federated_round(
     return RoundReport(
         round=round_index,
         included=included,
-        mean_loss={c: u.mean_loss for c, u in updates.items()},
         clustering_iterations=iterations,
     )

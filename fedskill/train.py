@@ -30,8 +30,8 @@ from fedskill.data.splits import partition, split_trajectories
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import step_windows
 from fedskill.explain import plot_prototype_segments
-from fedskill.dp_client import PrivateTrainer
-from fedskill.dp_selftest import decomposability_selftest
+from fedskill.dp_client import PrivateTrainer, public_units
+from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.federation import LocalTrainer, NoUploads, RoundReport, ServerState, federated_round
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel
@@ -41,6 +41,7 @@ from fedskill.dropout import DropoutInjector
 from fedskill.recording import RunRecorder
 from audit.ledger import read_entries
 from privacy.aggregation import PlaintextAggregator, SumAggregator
+from privacy.dp import default_delta
 from privacy.secagg import SecureAggregator, ThresholdError
 
 CHECKPOINTS = "checkpoints"
@@ -74,6 +75,8 @@ def build_federation(config: Config) -> Federation:
     model = FedSkillModel(dp_model_settings(config), m, trajectories[0].states.shape[1], N_ACTIONS)
     # Round 0 starts every client, and the clustering, from the server's initial P^g.
     initial = model.prototypes.detach().double().numpy()
+    # A DP run weights every site by its public size: the true count is not DP.
+    public_weight = float(public_units(config)) if config.dp.epsilon is not None else None
     clients = [
         Client(
             id=i,
@@ -81,6 +84,7 @@ def build_federation(config: Config) -> Federation:
             test_trajectories=test_parts[i],
             train_segments=segment_trajectories(train_parts[i], m),
             prototypes=initial.copy(),
+            fedavg_weight=public_weight or float(len(train_parts[i])),
         )
         for i in range(n)
     ]
@@ -216,16 +220,20 @@ class LocalTraining:
 
 
 def privacy_declaration(config: Config) -> dict:
-    """run_start's privacy block: what a DP run claims, or explicit nulls for a non-private one."""
+    """run_start's privacy block: what a DP run claims and what it takes as public, or
+    explicit nulls for a non-private one. Every value comes from the configuration."""
     dp = config.dp
     if dp.epsilon is None:
-        return {"unit": None, "adjacency": None, "target_epsilon": None, "delta": None, "accountant": None}
+        return {"unit": None, "adjacency": None, "target_epsilon": None, "delta": None, "accountant": None,
+                "public_units": None}
+    public = public_units(config)
     return {
         "unit": dp.privacy_unit,
         "adjacency": f"add/remove one {dp.privacy_unit}",
         "target_epsilon": dp.epsilon,
-        "delta": dp.delta,  # None: each client's default, below 1 / its number of units
+        "delta": dp.delta if dp.delta is not None else default_delta(public),
         "accountant": f"opacus.{dp.accountant}",
+        "public_units": public,  # each site's declared size: FedAvg weight, Poisson rate, step plan
     }
 
 
@@ -242,16 +250,42 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
             ),
         )
     private = {c.id: PrivateTrainer(c, config) for c in federation.clients}
+    spent = _ledger_steps(recorder)
     for client_id, trainer in private.items():
-        state = recorder.client_dir(client_id) / ACCOUNTANT_FILE
-        if state.exists():  # resume: the accountant continues, it never restarts
-            trainer.load_state_dict(json.loads(state.read_text()))
+        _restore_accountant(client_id, trainer, recorder.client_dir(client_id) / ACCOUNTANT_FILE, spent)
     return LocalTraining(
         trainers={c: partial(_private_update, trainer, recorder.client_dir(c) / ACCOUNTANT_FILE)
                   for c, trainer in private.items()},
         private=private,
         steps_per_round=sum(t.engine.plan.steps_per_round for t in private.values()),
     )
+
+
+def _ledger_steps(recorder: RunRecorder) -> dict[int, int]:
+    """Each client's DP-SGD steps so far, as the ledger records them."""
+    return {e["client"]: e["total_steps"] for e in read_entries(recorder.ledger.path) if e["kind"] == "dp_round"}
+
+
+def _restore_accountant(client_id: int, trainer: PrivateTrainer, state_file: Path, spent: dict[int, int]) -> None:
+    """On resume the accountant continues; it never restarts, and never from less than
+    the ledger says was spent (a missing or older state file would hide earlier steps)."""
+    recorded = spent.get(client_id, 0)
+    if not state_file.exists():
+        if recorded:
+            raise RunDirError(
+                f"client {client_id} has spent {recorded} DP-SGD steps (ledger) but its accountant state "
+                f"{state_file} is missing; refusing to resume, its epsilon would restart from zero"
+            )
+        return
+    try:
+        trainer.load_state_dict(json.loads(state_file.read_text()))
+    except (ValueError, KeyError, TypeError) as err:
+        raise RunDirError(f"client {client_id}'s accountant state {state_file} cannot be read: {err}") from None
+    if trainer.engine.accountant.total_steps < recorded:
+        raise RunDirError(
+            f"client {client_id}'s accountant state {state_file} holds {trainer.engine.accountant.total_steps} "
+            f"DP-SGD steps, fewer than the {recorded} in the ledger; refusing to resume"
+        )
 
 
 def _plain_update(client: Client, config: Config, model, shared, round_index, on_step) -> LocalUpdate:
@@ -303,12 +337,13 @@ def train(
         recorder.ledger.append("run_start", config=config_to_dict(config), secagg=config.secagg.enabled,
                                privacy=privacy_declaration(config))
         if local.private:
-            passed, details = decomposability_selftest(
-                federation.model, federation.clients[0].train_segments, config
-            )
-            recorder.ledger.append("decomposability_selftest", passed=passed, details=details)
-            if not passed:
-                raise RunDirError(f"DP self-test failed, refusing to train: {details}")
+            try:
+                selftest = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+            except SelftestError as err:
+                raise RunDirError(str(err)) from None
+            recorder.ledger.append("decomposability_selftest", **selftest.ledger_fields())
+            if not selftest.passed:
+                raise RunDirError(f"DP self-test failed, refusing to train: {selftest.summary()}")
     _account_interrupted_attempt(local.private, recorder, federation.server.rounds_done)
     dropouts = DropoutInjector(fed.dropout_rate, config.seed)
     aggregator = build_aggregator(config, recorder, dropouts)

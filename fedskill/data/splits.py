@@ -20,9 +20,12 @@ def _shuffled(trajectories: Sequence[Trajectory], seed: int) -> list[Trajectory]
     return [by_id[i] for i in order]
 
 
+SPLIT_FRACTIONS = (0.6, 0.2, 0.2)  # train, validation, test
+
+
 def split_trajectories(
     trajectories: Sequence[Trajectory],
-    fractions: Sequence[float] = (0.6, 0.2, 0.2),
+    fractions: Sequence[float] = SPLIT_FRACTIONS,
     seed: int = 0,
 ) -> tuple[list[Trajectory], ...]:
     """Random split into parts of the given fractions (e.g. train/val/test), each sorted by id.

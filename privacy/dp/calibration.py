@@ -18,33 +18,43 @@ from opacus.accountants.utils import get_noise_multiplier
 from privacy.dp.accountant import PrivacyAccountant
 
 
-def default_delta(n_units: int) -> float:
-    """The largest power of ten strictly below 1 / n_units (e.g. 1e-4 for 2839 units)."""
-    if n_units < 1:
-        raise ValueError(f"need at least one privacy unit, got {n_units}")
-    return 10.0 ** -(math.floor(math.log10(n_units)) + 1)
+def default_delta(public_units: int) -> float:
+    """1 / (10 public_units), rounded down to one significant digit (3e-5 for 2900 units).
+
+    A delta near 1/N would allow a mechanism that publishes one of the N units outright;
+    a tenth of that leaves delta * N <= 0.1 for a site of the declared size.
+    """
+    if public_units < 1:
+        raise ValueError(f"need at least one privacy unit, got {public_units}")
+    bound = 1.0 / (10 * public_units)
+    exponent = math.floor(math.log10(bound))
+    digit = math.floor(bound / 10.0**exponent * (1 + 1e-12))  # 1e-12: 0.1 / 10^-1 is 0.99999...
+    return min(float(f"{digit}e{exponent}"), bound)  # via text: 3e-05, not 3.0000000000000004e-05
 
 
 @dataclass(frozen=True)
 class TrainingPlan:
     """How many DP-SGD steps a client will take, fixed before training starts.
 
-    One epoch is ``ceil(n_units / expected_batch_units)`` Poisson-sampled steps, so that
-    in expectation it visits every unit once.
+    The plan is a function of public figures only: ``public_units`` is the site's declared
+    size, not its data's count, so neither the sampling rate nor the number of steps
+    reveals how many units the site holds. One epoch is ``ceil(public_units /
+    expected_batch_units)`` Poisson-sampled steps: in expectation it visits every unit of
+    a site of the declared size once.
     """
 
-    n_units: int
+    public_units: int
     expected_batch_units: float
     rounds: int
     local_epochs: int
 
     @property
     def sample_rate(self) -> float:
-        return min(1.0, self.expected_batch_units / self.n_units)
+        return min(1.0, self.expected_batch_units / self.public_units)
 
     @property
     def steps_per_epoch(self) -> int:
-        return math.ceil(self.n_units / self.expected_batch_units)
+        return math.ceil(self.public_units / self.expected_batch_units)
 
     @property
     def steps_per_round(self) -> int:

@@ -1,12 +1,12 @@
 """The front door: one client's DP-SGD machinery, created once and kept for the whole run.
 
-    engine = PrivacyEngine(target_epsilon=8, delta=1e-4, max_grad_norm=1.0,
-                           plan=TrainingPlan(n_units, expected_batch_units, rounds, epochs),
+    engine = PrivacyEngine(target_epsilon=8, delta=3e-5, max_grad_norm=1.0,
+                           plan=TrainingPlan(public_units, expected_batch_units, rounds, epochs),
                            privacy_unit="trajectory")
     if engine.check_round().allowed:                 # the budget guard
         optimizer = engine.make_optimizer(torch.optim.Adam(...))
         for _ in range(engine.plan.steps_per_round):
-            units = engine.sample_units()            # Poisson sampling, CSPRNG
+            units = engine.sample_units(n_units)     # Poisson sampling, CSPRNG
             ...set p.grad_sample for those units...  # privacy.dp.grad_sample
             optimizer.step(); optimizer.zero_grad()  # clip, noise (CSPRNG), update
             engine.spend(1)
@@ -73,9 +73,10 @@ class PrivacyEngine:
             self.accountant, self.noise_multiplier, self.sample_rate, self.plan.steps_per_round
         )
 
-    def sample_units(self) -> np.ndarray:
-        """One Poisson sample: the indices of the units in this step's batch (maybe none)."""
-        return np.flatnonzero(self.random.bernoulli(self.plan.n_units, self.sample_rate))
+    def sample_units(self, n_units: int) -> np.ndarray:
+        """One Poisson sample of the ``n_units`` units the client actually holds: each is in
+        this step's batch with probability ``sample_rate``, independently (maybe none)."""
+        return np.flatnonzero(self.random.bernoulli(n_units, self.sample_rate))
 
     def make_optimizer(
         self,

@@ -40,3 +40,22 @@ class DPRoundRecord:
 
 def adjacency(privacy_unit: str) -> str:
     return f"add/remove one {privacy_unit}"
+
+
+# The claim in words, one source for the CLI's last lines and the report.
+
+
+def adjacency_statement(privacy_unit: str) -> str:
+    return (
+        f"two versions of a client's training data are neighbours when one equals the other with one "
+        f"{privacy_unit} added or removed ({adjacency(privacy_unit)} adjacency)"
+    )
+
+
+def public_statement(privacy_unit: str, public_units: int | None) -> str:
+    size = f"declared as {public_units} {privacy_unit}s" if public_units is not None else "declared in the config"
+    return (
+        f"each site's size, {size}, not its true count (it sets the FedAvg weights, the Poisson sampling "
+        "rate, the number of DP-SGD steps and the default delta); the run's configuration; the number of "
+        "clients and which of them took part in each round"
+    )

@@ -274,12 +274,22 @@ def test_mislabelled_senders_fail(private_run, files):
 
 def test_a_failed_self_test_fails(private_run, files):
     def fail_it(entries):
-        entries[1].update(passed=False, details="L_e couples units")
+        entries[1].update(passed=False, relative_change=0.25)
         return entries
 
     files.rechain(private_run, fail_it)
     verdict = check_selftest(open_run(private_run))
-    assert not verdict.passed and verdict.reason == "ledger.jsonl:2: self-test failed: L_e couples units"
+    assert not verdict.passed and verdict.reason.startswith("ledger.jsonl:2: self-test failed: relative change 0.25")
+
+
+def test_a_self_test_that_missed_a_coupled_control_fails(private_run, files):
+    def blind(entries):
+        entries[1]["controls_detected"]["realised batch mean"] = False
+        return entries
+
+    files.rechain(private_run, blind)
+    verdict = check_selftest(open_run(private_run))
+    assert not verdict.passed and "could not see coupling: missed ['realised batch mean']" in verdict.reason
 
 
 def test_a_missing_self_test_fails(private_run, files):

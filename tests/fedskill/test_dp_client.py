@@ -90,9 +90,11 @@ def test_a_planned_run_ends_in_budget_records_every_round_and_the_guard_then_ref
     assert torch.equal(federation.model.prototypes, before)
 
 
-def test_the_default_delta_is_below_one_over_the_number_of_units(any_noise):
+def test_the_default_delta_is_a_tenth_of_one_over_the_public_size(any_noise):
     config, _, client = _setup(dp={"delta": None})
-    assert PrivateTrainer(client, config).delta == 1e-2  # 90 trajectories
+    assert PrivateTrainer(client, config).delta == 1e-3  # public size 90: 1 / 900, rounded down
+    config, _, client = _setup(dp={"delta": None, "public_units": 5000})
+    assert PrivateTrainer(client, config).delta == 2e-5
 
 
 def test_a_resumed_trainer_continues_the_budget_and_a_dropped_round_spends_nothing():
@@ -126,7 +128,7 @@ def test_data_independent_terms_change_the_private_update(change, any_noise):
 def test_empty_poisson_samples_are_noise_only_steps(monkeypatch, any_noise):
     config, federation, client = _setup()
     trainer = _trainer(config, client)
-    monkeypatch.setattr(trainer.engine, "sample_units", lambda: np.array([], dtype=np.int64))
+    monkeypatch.setattr(trainer.engine, "sample_units", lambda n_units: np.array([], dtype=np.int64))
     start = federation.server.shared.copy()
     update = trainer.local_update(federation.model, start, 0)
     assert update is not None and not np.allclose(update.shared, start)  # moved by noise alone
@@ -134,9 +136,9 @@ def test_empty_poisson_samples_are_noise_only_steps(monkeypatch, any_noise):
 
 
 def test_segment_units_are_recorded_as_the_weaker_adjacency(any_noise):
-    config, federation, client = _setup(dp={"privacy_unit": "segment", "expected_batch_units": 40})
+    config, federation, client = _setup(dp={"privacy_unit": "segment", "expected_batch_units": 40, "public_units": 800})
     trainer = _trainer(config, client)
-    assert trainer.engine.plan.n_units == client.train_segments.n_segments
+    assert trainer.n_units == client.train_segments.n_segments and trainer.engine.plan.public_units == 800
     _, fields = _run(trainer, federation, [0])[0]
     assert fields["adjacency"] == "add/remove one segment" and fields["privacy_unit"] == "segment"
 

@@ -8,7 +8,7 @@ from dp_accounting import pld, rdp
 from privacy.dp.accountant import PrivacyAccountant, epsilon_of, merged
 from privacy.dp.calibration import BudgetGuard, TrainingPlan, calibrate_noise_multiplier, default_delta
 
-PLAN = TrainingPlan(n_units=400, expected_batch_units=20, rounds=4, local_epochs=1)  # 20 steps a round
+PLAN = TrainingPlan(public_units=400, expected_batch_units=20, rounds=4, local_epochs=1)  # 20 steps a round
 DELTA = 1e-3
 
 
@@ -18,10 +18,11 @@ def _dp_accounting_epsilon(accountant, sample_rate: float, sigma: float, steps: 
     return accountant.get_epsilon(delta)
 
 
-def test_default_delta_is_the_largest_power_of_ten_below_one_over_n():
-    assert default_delta(2839) == 1e-4
-    assert default_delta(1000) == 1e-4  # strictly below 1/n
-    assert default_delta(999) == 1e-3
+def test_default_delta_is_a_tenth_of_one_over_n_rounded_down_to_one_digit():
+    assert default_delta(2900) == 3e-5  # 1 / 29000 = 3.45e-5
+    assert default_delta(1000) == 1e-4  # exactly 1 / (10 n)
+    assert default_delta(999) == 1e-4
+    assert default_delta(1001) == 9e-5
     with pytest.raises(ValueError):
         default_delta(0)
 

@@ -7,7 +7,7 @@ import pytest
 from audit.ledger import PrivacyLedger, read_entries
 from privacy.dp import LEDGER_KIND, PrivacyEngine, SecureRandom, TrainingPlan
 
-PLAN = TrainingPlan(n_units=400, expected_batch_units=20, rounds=4, local_epochs=1)
+PLAN = TrainingPlan(public_units=400, expected_batch_units=20, rounds=4, local_epochs=1)
 
 
 def _engine(**changes) -> PrivacyEngine:
@@ -51,6 +51,9 @@ def test_a_saved_state_from_another_budget_is_refused():
 
 def test_poisson_sampling_includes_each_unit_independently_at_the_sample_rate():
     engine = _engine()
-    sizes = [len(engine.sample_units()) for _ in range(400)]
+    sizes = [len(engine.sample_units(PLAN.public_units)) for _ in range(400)]
     assert np.mean(sizes) == pytest.approx(PLAN.expected_batch_units, rel=0.05)
     assert np.var(sizes) == pytest.approx(400 * 0.05 * 0.95, rel=0.25)  # binomial, not fixed
+    # The rate is the plan's (from the public size); the count sampled is the client's own.
+    held = [len(engine.sample_units(1000)) for _ in range(400)]
+    assert np.mean(held) == pytest.approx(1000 * PLAN.sample_rate, rel=0.05)

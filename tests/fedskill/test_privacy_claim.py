@@ -1,0 +1,151 @@
+"""The DP claim of a run holds as written: nothing computed from a client's data leaves it
+unless it is a DP output, the accountant never restarts, delta is small against the
+public size, the start-up self-test can see coupling, and unsound settings are refused."""
+import json
+import re
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from audit.ledger import read_entries
+from fedskill.cli import main
+from fedskill.config import ConfigError, config_from_dict
+from fedskill.dp_selftest import decomposability_selftest
+from fedskill.federation import RoundReport
+from fedskill.train import build_federation, prepare_run_dir, train
+from privacy.dp.calibration import default_delta
+
+# 610 trajectories: 366 for training, 122 per client; the public figure the run derives
+# from its configuration (366 / 3, rounded up to two significant figures) is 130.
+LEAK_RUN = {
+    "data": {"n_trajectories": 610},
+    "model": {"prototypes": 6},
+    "federation": {"clients": 3, "rounds": 2, "local_epochs": 1, "batch_size": 64, "clusters": 6},
+    "dp": {"epsilon": 4.0, "expected_batch_units": 32.0},
+}
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _numbers(value):
+    """Every number anywhere in a JSON value."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, (int, float)):
+        yield float(value)
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _numbers(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _numbers(item)
+
+
+@pytest.fixture(scope="module")
+def dp_run(tmp_path_factory):
+    config = config_from_dict(LEAK_RUN)
+    run = prepare_run_dir(config, tmp_path_factory.mktemp("leak") / "run")
+    train(config, run, progress=False)
+    counts = [len(c.train_trajectories) for c in build_federation(config).clients]
+    return run, counts
+
+
+def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(dp_run):
+    run, counts = dp_run
+    assert len(set(counts)) == 1 and counts[0] != 130  # the count is not the public figure
+    n = counts[0]
+    leaks = {float(n), float(sum(counts)), 32.0 / n, 1.0 / n}
+    for view in sorted((run / "server_view").glob("*.json")):
+        decoded = json.loads(view.read_text())["decoded_sum"]
+        assert not leaks & {float(x) for x in decoded}, f"{view.name} decodes a count"
+    for entry in read_entries(run / "ledger.jsonl"):
+        found = [x for x in _numbers(entry) if any(np.isclose(x, leak, rtol=1e-12, atol=0) for leak in leaks)]
+        assert not found, f"ledger entry {entry['kind']} holds {found}, computed from n = {n}"
+
+
+def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path):
+    """Two federations whose clients hold different numbers of trajectories, with the same
+    declared public size: the weight sums and every dp_round field but the noise are equal."""
+    released = []
+    for n_trajectories in (610, 640):
+        raw = {**LEAK_RUN, "data": {"n_trajectories": n_trajectories},
+               "dp": {**LEAK_RUN["dp"], "public_units": 150}}
+        raw["federation"] = {**LEAK_RUN["federation"], "rounds": 1}
+        config = config_from_dict(raw)
+        run = prepare_run_dir(config, tmp_path / str(n_trajectories))
+        train(config, run, progress=False)
+        weights = [json.loads(v.read_text()) for v in sorted((run / "server_view").glob("*.json"))]
+        weight_sums = [v["decoded_sum"][-1] for v in weights if v["purpose"].endswith("/weights")]
+        dp_rounds = [
+            {k: v for k, v in e.items() if k not in ("hash", "prev", "time")}
+            for e in read_entries(run / "ledger.jsonl") if e["kind"] == "dp_round"
+        ]
+        released.append((weight_sums, dp_rounds))
+    assert released[0] == released[1]
+    assert released[0][0] == [pytest.approx(3 * 150.0)]
+
+
+def test_a_resume_without_a_clients_accountant_state_is_refused(tmp_path, capsys, train_interrupted_after_first_round):
+    config = config_from_dict({**LEAK_RUN, "federation": {**LEAK_RUN["federation"], "rounds": 3}})
+    run = prepare_run_dir(config, tmp_path / "run")
+    train_interrupted_after_first_round(config, run)
+    (run / "clients" / "0" / "accountant.json").unlink()
+    ledger_before = (run / "ledger.jsonl").read_bytes()
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "client 0" in err[0] and "accountant" in err[0], err
+    assert (run / "ledger.jsonl").read_bytes() == ledger_before
+
+
+@pytest.mark.parametrize("n", [10, 122, 999, 1000, 2839, 2900, 9999, 10_000, 123_456])
+def test_the_default_delta_is_at_most_one_over_ten_n(n):
+    assert 0 < default_delta(n) <= 1 / (10 * n)
+
+
+def _batch_normalised(unit_losses):
+    """A loss divided by the realised batch size: every unit's gradient depends on how
+    many companions it has."""
+    def losses(output, batch, config):
+        values = unit_losses(output, batch, config)
+        return values * 4.0 / len(values)
+    return losses
+
+
+def test_the_selftest_fails_a_loss_normalised_by_the_realised_batch_size(monkeypatch):
+    config = config_from_dict(LEAK_RUN)
+    federation = build_federation(config)
+    import fedskill.dp_client as dp_client
+
+    monkeypatch.setattr(dp_client, "unit_losses", _batch_normalised(dp_client.unit_losses))
+    result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+    passed = result[0] if isinstance(result, tuple) else result.passed
+    assert not passed
+
+
+def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic():
+    config = config_from_dict(LEAK_RUN)
+    federation = build_federation(config)
+    result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+    assert not isinstance(result, tuple), "the self-test returns a typed result, not free text"
+    assert result.passed and result.controls_detected and all(result.controls_detected.values())
+    entry = result.ledger_fields()
+    assert set(entry) == {"passed", "relative_change", "tolerance", "companion_sizes", "units_compared", "controls_detected"}
+    assert len(set(entry["companion_sizes"])) == 2  # companion sets of different sizes
+    assert not re.search(r"trajectory \d|segment \d|entry", json.dumps(entry))
+
+
+def test_round_reports_carry_no_client_loss():
+    assert "mean_loss" not in {f.name for f in fields(RoundReport)}
+
+
+def test_hard_selection_with_dp_is_a_config_error():
+    with pytest.raises(ConfigError, match="hard_selection"):
+        config_from_dict({"model": {"hard_selection": True}, "dp": {"epsilon": 8.0}})
+
+
+def test_one_client_with_secure_aggregation_is_a_config_error():
+    with pytest.raises(ConfigError, match="federation.clients"):
+        config_from_dict({"federation": {"clients": 1}})
+    config_from_dict({"federation": {"clients": 1}, "secagg": {"enabled": False}})  # plaintext: allowed
