@@ -183,7 +183,6 @@ def ablation_trainer(client: Client, config: Config, evidence: str, batch_units:
         with torch.no_grad():
             model.prototypes.copy_(torch.from_numpy(client.prototypes))
         optimizer = torch.optim.Adam(model.parameters(), lr=config.federation.lr)
-        losses = []
         for _ in range(config.federation.local_epochs):
             order = rng.permutation(client.train_segments.n_trajectories)
             for start in range(0, len(order), batch_units):
@@ -197,9 +196,8 @@ def ablation_trainer(client: Client, config: Config, evidence: str, batch_units:
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
-                losses.append(loss.item())
                 on_step(loss.item())
-        return LocalUpdate(get_shared_vector(model), model.prototypes.detach().numpy().copy(), float(np.mean(losses)))
+        return LocalUpdate(get_shared_vector(model), model.prototypes.detach().numpy().copy())
 
     return update
 
