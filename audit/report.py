@@ -114,6 +114,7 @@ class PrivacyReport:
     secagg: SecAggSummary
     verdicts: tuple[CheckVerdict, ...]
     statement: tuple[StatementItem, ...]
+    empirical_audit: tuple[str, ...] = ()  # lines from dp_audit.json (see _empirical_audit)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
@@ -146,6 +147,7 @@ def build_report(run: Run) -> PrivacyReport:
             for r in results
         ),
         statement=(),  # worded from the facts above, next
+        empirical_audit=_empirical_audit(run, clients),
     )
     return dataclasses.replace(report, statement=_statement(report))
 
@@ -190,6 +192,40 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
             )
         )
     return tuple(budgets)
+
+
+def _empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, ...]:
+    """Each client's measured epsilon lower bound from RUN_DIR/dp_audit.json (written by
+    benchmarks/dp_audit.py) next to its claimed epsilon, or how to produce the file."""
+    if not run.is_private:
+        return ()
+    path = run.path / "dp_audit.json"
+    if not path.is_file():
+        return (
+            f"Empirical audit: not run. `python benchmarks/dp_audit.py {run.path}` (from the repository root) "
+            "measures a lower bound on each client's epsilon with a white-box canary and writes dp_audit.json.",
+        )
+    try:
+        audited = {entry["client"]: entry for entry in json.loads(path.read_text())["clients"]}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        return (f"Empirical audit: {path} cannot be read ({err!r}).",)
+    lines = ["Empirical audit (benchmarks/dp_audit.py; a lower bound for one canary and one test, not a proof):"]
+    for c in clients:
+        a = audited.get(c.client)
+        if c.epsilon is None or a is None:
+            lines.append(f"client {c.client}: not audited" + ("" if c.epsilon is None else " (not in dp_audit.json)"))
+            continue
+        audited_as = (a["sample_rate"], a["noise_multiplier"], a["max_grad_norm"], a["steps"], a["delta"])
+        stale = audited_as != (c.sample_rate, c.noise_multiplier, c.max_grad_norm, c.steps, c.delta)
+        lines.append(
+            f"client {c.client}: claimed epsilon {c.epsilon:.3f} at delta {c.delta:g}, measured lower bound "
+            f"{a['epsilon_lower_bound']:.2f} ({a['confidence']:.0%} confidence, {a['trials_per_world']} trials per world); "
+            f"power check (sigma x {a['power_check_scale']:g}): lower bound {a['power_check_lower_bound']:.2f} "
+            f"{'exceeds' if a['power_check_exceeds_claim'] else 'does NOT exceed'} the claim; "
+            + ("STALE: audited other settings than the ledger's, rerun the audit" if stale
+               else "PASS" if a["passed"] else "FAIL")
+        )
+    return tuple(lines)
 
 
 def _secagg_summary(run: Run) -> SecAggSummary:
@@ -373,6 +409,7 @@ def document(report: PrivacyReport) -> list[Block]:
         _privacy_table(report),
         Heading("Per-client budget"),
         _client_table(report),
+        *(Paragraph(line) for line in report.empirical_audit),
     ]
     if any(client.history for client in report.clients):
         blocks.append(Figure("Cumulative epsilon per round: reported (solid) and recomputed with PLD (dashed)"))
