@@ -69,7 +69,7 @@ from privacy.dp.optimizer import SecureDPOptimizer
 DEFAULT_TRIALS = 60_000  # per world; half choose the threshold, half measure
 CONFIDENCE = 0.95
 POWER_SCALE = 0.4
-MARGIN = 0.05  # threshold choice: the most conservative tau within this of the best first-half bound
+MARGIN = 0.1  # threshold choice: the most conservative tau within this of the best first-half bound
 BLOCK_VALUES = 1 << 19  # (trial, step) pairs drawn per CSPRNG call
 OUTPUT_FILE = "dp_audit.json"
 
