@@ -334,7 +334,7 @@ def claims_of_run(run_dir: Path) -> list[Claim]:
         raise AuditError(f"{run_dir} is not a directory")
     ledger = run_dir / LEDGER_FILE
     if not ledger.is_file():
-        raise AuditError(f"{run_dir} has no {LEDGER_FILE}: not a run directory")
+        raise AuditError(f"{run_dir} has no {LEDGER_FILE}, so no dp_round entries to audit")
     lines = [line for line in scan_ledger(ledger).entries if line.kind == "dp_round"]
     if not lines:
         raise AuditError(f"{ledger} has no dp_round entries: a non-DP run has no epsilon to audit")
