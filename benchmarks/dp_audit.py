@@ -107,9 +107,9 @@ class CanarySteps:
         """b: whether the canary is in each step's Poisson sample. ``sample_units`` draws one
         Bernoulli(q) per unit of a step; here the n "units" are n independent (trial, step)
         draws for the canary, from the same call on the same CSPRNG."""
-        engine = SimpleNamespace(random=self.random, plan=SimpleNamespace(n_units=n), sample_rate=self.mechanism.sample_rate)
+        engine = SimpleNamespace(random=self.random, sample_rate=self.mechanism.sample_rate)
         included = np.zeros(n, dtype=bool)
-        included[PrivacyEngine.sample_units(engine)] = True
+        included[PrivacyEngine.sample_units(engine, n)] = True
         return included
 
     def noised(self, summed: torch.Tensor) -> torch.Tensor:

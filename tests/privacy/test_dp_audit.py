@@ -81,12 +81,12 @@ def test_the_canary_is_sampled_and_noised_by_the_trainers_own_code(monkeypatch):
     # The calibration (seconds of PRV) has no part in the sampling compared here.
     monkeypatch.setattr("privacy.dp.engine.calibrate_noise_multiplier", lambda *args: 1.5)
     mechanism = dp_audit.Mechanism(sample_rate=0.1, noise_multiplier=1.5, max_grad_norm=0.7, steps=1)
-    plan = TrainingPlan(n_units=500, expected_batch_units=50, rounds=1, local_epochs=1)
+    plan = TrainingPlan(public_units=500, expected_batch_units=50, rounds=1, local_epochs=1)
     engine = PrivacyEngine(target_epsilon=5.0, delta=1e-5, max_grad_norm=0.7, plan=plan,
                            privacy_unit="trajectory", random=key(1))
     assert engine.sample_rate == mechanism.sample_rate
     included = dp_audit.CanarySteps(mechanism, key(1)).included(500)
-    np.testing.assert_array_equal(np.flatnonzero(included), engine.sample_units())
+    np.testing.assert_array_equal(np.flatnonzero(included), engine.sample_units(500))
     # The noise: SecureRandom.gaussian_noise with std sigma * C, added to a float32 sum.
     summed = torch.from_numpy(included).float() * 0.7
     observed = dp_audit.CanarySteps(mechanism, key(2)).noised(summed)
