@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 import types
-from typing import Any, Callable, Union, get_args, get_origin, get_type_hints
+from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -20,51 +20,82 @@ class ConfigError(ValueError):
     """A configuration problem the user can fix; the CLI prints it and exits with code 2."""
 
 
+# --- constraints, declared on the fields they constrain ----------------------------------
+
+
+@dataclass(frozen=True)
+class Rule:
+    holds: Callable[[Any], bool]
+    text: str  # what the value must be, as the error says it: "at least 1"
+
+
+def at_least(bound: int) -> Rule:
+    return Rule(lambda v: v >= bound, f"at least {bound}")
+
+
+POSITIVE = Rule(lambda v: v > 0, "positive")
+NON_NEGATIVE = Rule(lambda v: v >= 0, "non-negative")
+PROBABILITY_BELOW_ONE = Rule(lambda v: 0.0 <= v < 1.0, "in [0, 1)")
+OPEN_UNIT_INTERVAL = Rule(lambda v: 0.0 < v < 1.0, "in (0, 1)")
+STRICT_MAJORITY = Rule(lambda v: 0.5 < v <= 1.0, "in (0.5, 1] (a strict majority)")
+
+
+def checked(default: Any, rule: Rule) -> Any:
+    """A field whose value, when set in a config, must satisfy ``rule`` (None always may,
+    for the optional fields)."""
+    return field(default=default, metadata={"rule": rule})
+
+
+# The names of fedskill.model.ACTIVATIONS (that module imports this one, not the reverse;
+# a test keeps the two equal). Choice fields are Literal types: the loader checks them.
+Activation = Literal["relu", "tanh"]
+
+
 @dataclass(frozen=True)
 class DataConfig:
-    n_trajectories: int = 14195
+    n_trajectories: int = checked(14195, at_least(10))
     seed: int = 0
-    exploration: float = 0.05  # probability the expert takes a uniformly random action
-    segment_length: int = 8  # m
+    exploration: float = checked(0.05, PROBABILITY_BELOW_ONE)  # the expert's chance of a uniformly random action
+    segment_length: int = checked(8, at_least(1))  # m
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    prototypes: int = 20  # k
-    dim: int = 4  # h, the number of encoder kernels
-    hidden: int = 128  # width of the policy MLP's two hidden layers
-    activation: str = "relu"  # the policy MLP's nonlinearity: relu | tanh (fedskill.model.ACTIVATIONS)
+    prototypes: int = checked(20, at_least(1))  # k
+    dim: int = checked(4, at_least(1))  # h, the number of encoder kernels
+    hidden: int = checked(128, at_least(1))  # width of the policy MLP's two hidden layers
+    activation: Activation = "relu"  # the policy MLP's nonlinearity
     hard_selection: bool = False  # Gumbel-Softmax hard skill selection instead of soft combination
-    gumbel_tau: float = 1.0
+    gumbel_tau: float = checked(1.0, POSITIVE)
 
 
 @dataclass(frozen=True)
 class LossConfig:
-    l1: float = 0.25  # clustering term L_c
-    l2: float = 0.25  # evidence term L_e
-    l3: float = 0.15  # diversity term L_d
-    d_min: float = 1.0
+    l1: float = checked(0.25, NON_NEGATIVE)  # clustering term L_c
+    l2: float = checked(0.25, NON_NEGATIVE)  # evidence term L_e
+    l3: float = checked(0.15, NON_NEGATIVE)  # diversity term L_d
+    d_min: float = checked(1.0, NON_NEGATIVE)
     # How each term is reduced over its index set (steps, segments, prototypes, pairs):
     # "sum" is the paper's formulas verbatim; "mean" divides each term by its count.
-    reduction: str = "mean"
+    reduction: Literal["sum", "mean"] = "mean"
 
 
 @dataclass(frozen=True)
 class FederationConfig:
-    clients: int = 3
-    rounds: int = 40
-    local_epochs: int = 3
-    batch_size: int = 256  # segments per batch
-    lr: float = 0.01
-    algorithm: str = "fedavg"  # fedavg | fedprox
-    mu: float = 0.01  # FedProx proximal weight
-    prototype_aggregation: str = "cluster"  # cluster (FedSkill) | average (FedSkill_Avg/_Prox)
-    clustering: str = "kmeans"  # kmeans | gmm
-    clusters: int = 20  # K; the paper uses K = k
-    clustering_max_iter: int = 100
+    clients: int = checked(3, at_least(1))
+    rounds: int = checked(40, NON_NEGATIVE)
+    local_epochs: int = checked(3, at_least(1))
+    batch_size: int = checked(256, at_least(1))  # segments per batch
+    lr: float = checked(0.01, POSITIVE)
+    algorithm: Literal["fedavg", "fedprox"] = "fedavg"
+    mu: float = checked(0.01, NON_NEGATIVE)  # FedProx proximal weight
+    prototype_aggregation: Literal["cluster", "average"] = "cluster"  # cluster (FedSkill) | average (FedSkill_Avg/_Prox)
+    clustering: Literal["kmeans", "gmm"] = "kmeans"
+    clusters: int = checked(20, at_least(1))  # K; the paper uses K = k
+    clustering_max_iter: int = checked(100, at_least(1))
     # Simulation: each client vanishes in a round with this probability, at a random
     # secure-aggregation stage.
-    dropout_rate: float = 0.0
+    dropout_rate: float = checked(0.0, PROBABILITY_BELOW_ONE)
 
 
 @dataclass(frozen=True)
@@ -72,35 +103,35 @@ class SecAggConfig:
     """Secure aggregation of every upload (design section 5); off = the plaintext reference."""
 
     enabled: bool = True
-    threshold: float = 2 / 3  # fraction of an instance's clients needed to unmask
-    graph: str = "complete"  # complete | sparse (SecAgg+)
-    degree: int | None = None  # sparse graph degree; None = about 3 log2 n
-    clip: float = 1.0e6  # fixed-point range [-clip, clip] of every uploaded coordinate
-    bits: int = 64  # ring modulus 2^bits
+    threshold: float = checked(2 / 3, STRICT_MAJORITY)  # fraction of an instance's clients needed to unmask
+    graph: Literal["complete", "sparse"] = "complete"  # sparse: SecAgg+
+    degree: int | None = checked(None, at_least(2))  # sparse graph degree; None = about 3 log2 n
+    clip: float = checked(1.0e6, POSITIVE)  # fixed-point range [-clip, clip] of every uploaded coordinate
+    bits: Literal[32, 64] = 64  # ring modulus 2^bits
 
 
 @dataclass(frozen=True)
 class DPConfig:
     """DP-SGD per client (design section 6); ``epsilon: None`` trains without privacy."""
 
-    epsilon: float | None = None  # each client's target for the whole run
-    delta: float | None = None  # None: 1 / (10 public_units), rounded down to one significant digit
-    max_grad_norm: float = 1.0  # clipping norm C of one unit's gradient
-    privacy_unit: str = "trajectory"  # trajectory | segment (a weaker guarantee)
+    epsilon: float | None = checked(None, POSITIVE)  # each client's target for the whole run
+    delta: float | None = checked(None, OPEN_UNIT_INTERVAL)  # None: 1 / (10 public_units), one significant digit
+    max_grad_norm: float = checked(1.0, POSITIVE)  # clipping norm C of one unit's gradient
+    privacy_unit: Literal["trajectory", "segment"] = "trajectory"  # segment: a weaker guarantee
     # Each site's size in privacy units, declared public: it sets the FedAvg weight, the
     # Poisson rate, the steps per epoch and the default delta, so that none of them is
     # computed from a site's data. None: derived from the configuration alone (trajectory
     # units only; see fedskill.dp_client.public_units).
-    public_units: int | None = None
-    expected_batch_units: float = 256.0  # Poisson sampling rate = this / public_units
+    public_units: int | None = checked(None, at_least(1))
+    expected_batch_units: float = checked(256.0, at_least(1))  # Poisson sampling rate = this / public_units
     # Where DP-SGD wants other values than non-private training (measured sweep in
     # docs/dp.md); None keeps the non-private setting. Read through ``dp_model_settings``
     # and ``dp_loss_settings``, and ``lr`` by the DP trainer.
-    lr: float | None = 0.03  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
-    hidden: int | None = 64  # policy width (None: model.hidden); fewer weights take less total noise
-    activation: str | None = "tanh"  # policy nonlinearity (None: model.activation); bounded, it suits clipping
-    evidence_weight: float | None = 0.5  # l2 of the per-unit L_e (None: loss.l2); it pulls weaker than the batch minimum
-    accountant: str = "prv"  # prv (tight, agrees with a PLD audit) | rdp (a looser bound)
+    lr: float | None = checked(0.03, POSITIVE)  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
+    hidden: int | None = checked(64, at_least(1))  # policy width (None: model.hidden); fewer weights take less total noise
+    activation: Activation | None = "tanh"  # policy nonlinearity (None: model.activation); bounded, it suits clipping
+    evidence_weight: float | None = checked(0.5, NON_NEGATIVE)  # l2 of the per-unit L_e (None: loss.l2)
+    accountant: Literal["prv", "rdp"] = "prv"  # prv (tight, agrees with a PLD audit) | rdp (a looser bound)
 
 
 @dataclass(frozen=True)
@@ -131,63 +162,17 @@ def dp_loss_settings(config: Config) -> LossConfig:
     return dataclasses.replace(config.loss, l2=config.dp.evidence_weight)
 
 
-# The names of fedskill.model.ACTIVATIONS (that module imports this one, not the reverse).
-_ACTIVATION_RULE = (lambda v: v in ("relu", "tanh"), "one of relu, tanh")
-
-# Range checks, one per key that has one: (predicate, what the value must be).
-_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "data.n_trajectories": (lambda v: v >= 10, "at least 10"),
-    "data.exploration": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
-    "data.segment_length": (lambda v: v >= 1, "at least 1"),
-    "model.prototypes": (lambda v: v >= 1, "at least 1"),
-    "model.dim": (lambda v: v >= 1, "at least 1"),
-    "model.hidden": (lambda v: v >= 1, "at least 1"),
-    "model.activation": _ACTIVATION_RULE,
-    "model.gumbel_tau": (lambda v: v > 0, "positive"),
-    "loss.l1": (lambda v: v >= 0, "non-negative"),
-    "loss.l2": (lambda v: v >= 0, "non-negative"),
-    "loss.l3": (lambda v: v >= 0, "non-negative"),
-    "loss.d_min": (lambda v: v >= 0, "non-negative"),
-    "loss.reduction": (lambda v: v in ("sum", "mean"), "one of sum, mean"),
-    "federation.clients": (lambda v: v >= 1, "at least 1"),
-    "federation.rounds": (lambda v: v >= 0, "non-negative"),
-    "federation.local_epochs": (lambda v: v >= 1, "at least 1"),
-    "federation.batch_size": (lambda v: v >= 1, "at least 1"),
-    "federation.lr": (lambda v: v > 0, "positive"),
-    "federation.algorithm": (lambda v: v in ("fedavg", "fedprox"), "one of fedavg, fedprox"),
-    "federation.mu": (lambda v: v >= 0, "non-negative"),
-    "federation.prototype_aggregation": (
-        lambda v: v in ("cluster", "average"),
-        "one of cluster, average",
-    ),
-    "federation.clustering": (lambda v: v in ("kmeans", "gmm"), "one of kmeans, gmm"),
-    "federation.clusters": (lambda v: v >= 1, "at least 1"),
-    "federation.clustering_max_iter": (lambda v: v >= 1, "at least 1"),
-    "federation.dropout_rate": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
-    "secagg.threshold": (lambda v: 0.5 < v <= 1.0, "in (0.5, 1] (a strict majority)"),
-    "secagg.graph": (lambda v: v in ("complete", "sparse"), "one of complete, sparse"),
-    "secagg.degree": (lambda v: v >= 2, "at least 2"),
-    "secagg.clip": (lambda v: v > 0, "positive"),
-    "secagg.bits": (lambda v: v in (32, 64), "32 or 64"),
-    "dp.epsilon": (lambda v: v > 0, "positive"),
-    "dp.delta": (lambda v: 0.0 < v < 1.0, "in (0, 1)"),
-    "dp.max_grad_norm": (lambda v: v > 0, "positive"),
-    "dp.privacy_unit": (lambda v: v in ("trajectory", "segment"), "one of trajectory, segment"),
-    "dp.public_units": (lambda v: v >= 1, "at least 1"),
-    "dp.expected_batch_units": (lambda v: v >= 1, "at least 1"),
-    "dp.lr": (lambda v: v > 0, "positive"),
-    "dp.hidden": (lambda v: v >= 1, "at least 1"),
-    "dp.activation": _ACTIVATION_RULE,
-    "dp.evidence_weight": (lambda v: v >= 0, "non-negative"),
-    "dp.accountant": (lambda v: v in ("prv", "rdp"), "one of prv, rdp"),
-}
-
-
 def _check_type(value: Any, expected: Any, where: str) -> Any:
     if get_origin(expected) in (Union, types.UnionType):  # ``X | None``: optional value
         if value is None:
             return None
         (expected,) = [t for t in get_args(expected) if t is not type(None)]
+    if get_origin(expected) is Literal:
+        choices = get_args(expected)
+        # Equal is not enough: True == 1 and 64.0 == 64, and neither is the choice.
+        if not any(value == choice and type(value) is type(choice) for choice in choices):
+            raise ConfigError(f"{where} must be one of {', '.join(map(str, choices))}, got {value!r}")
+        return value
     # bool is an int in Python; a YAML `true` for a count is a mistake, not a 1.
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
@@ -198,11 +183,11 @@ def _check_type(value: Any, expected: Any, where: str) -> Any:
 
 def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
     hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}
     for key, value in raw.items():
         path = f"{prefix}{key}"
-        if key not in names:
+        if key not in fields:
             raise ConfigError(f"{source}: unknown key '{path}'")
         expected = hints[key]
         if dataclasses.is_dataclass(expected):
@@ -211,9 +196,9 @@ def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
             values[key] = _build(expected, value, f"{path}.", source)
             continue
         values[key] = _check_type(value, expected, f"{source}: '{path}'")
-        rule = _RULES.get(path)
-        if rule is not None and values[key] is not None and not rule[0](values[key]):
-            raise ConfigError(f"{source}: '{path}' must be {rule[1]}, got {value!r}")
+        rule = fields[key].metadata.get("rule")
+        if rule is not None and values[key] is not None and not rule.holds(values[key]):
+            raise ConfigError(f"{source}: '{path}' must be {rule.text}, got {value!r}")
     return cls(**values)
 
 
