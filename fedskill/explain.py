@@ -20,8 +20,9 @@ from fedskill.data.gridworld import FEATURE_SCALE, LAYOUT  # noqa: E402
 
 
 def plot_prototype_segments(windows: np.ndarray, weights: np.ndarray, path: Path, title: str) -> None:
-    """``windows``: (k, m, 4) the prototypes' segments; ``weights``: (k,) how often each
-    prototype is a test step's most similar one, shown in each panel's title."""
+    """``windows``: (k, m, 4) the prototypes' segments; ``weights``: (k,) the share of the
+    client's training segments nearest to each projected prototype (``Projection.usage``),
+    shown in each panel's title."""
     k = len(windows)
     columns = min(k, 5)
     rows = -(-k // columns)

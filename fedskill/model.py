@@ -7,7 +7,7 @@ window (m x d) -> segment encoder -> r (h) -> prototype layer -> skill embedding
 The encoder is the paper's 2-D convolution with h kernels of size m x d. A kernel that
 covers the whole window produces a single output, so the layer is exactly a linear map of
 the flattened window followed by tanh; we write it that way (nn.Linear), which also gives
-DP-SGD a layer whose per-sample gradients Opacus computes natively.
+DP-SGD a layer with a simple per-unit gradient rule (``privacy.dp.grad_sample``).
 """
 from __future__ import annotations
 
