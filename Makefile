@@ -1,10 +1,12 @@
 # Two entry points: `make train` and `make test`. Both create .venv on first use.
+# Also: `make test-fast` (the unit tests, without the slow end-to-end runs) and
+# `make lint` (ruff lint and format check, mypy).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: train test clean
+.PHONY: train test test-fast lint clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -12,7 +14,7 @@ $(STAMP): pyproject.toml
 	# torch first, pinned to the release this machine has on disk, so that no
 	# dependency resolution can pull a multi-GB CUDA build.
 	$(BIN)/pip install --quiet "torch>=2.3,<2.14"
-	$(BIN)/pip install --quiet -e ".[test]"
+	$(BIN)/pip install --quiet -e ".[test,lint]"
 	touch $(STAMP)
 
 train: $(STAMP)
@@ -20,6 +22,14 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV)

@@ -21,6 +21,7 @@ def _masked_inputs(view: dict) -> list[int]:
     return [i for i, message in enumerate(view["messages"]) if message["type"] == "MaskedInput"]
 
 
+@pytest.mark.slow
 def test_an_honest_private_run_passes_every_check(private_run):
     results = run_checks(open_run(private_run))
     assert [r.number for r in results] == [1, 2, 3, 4, 5] == [c.number for c in REGISTRY]
@@ -30,6 +31,7 @@ def test_an_honest_private_run_passes_every_check(private_run):
 # -- 2. epsilon ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_recomputed_epsilon_above_the_target_fails(private_run, files):
     def lower_target(entries):
         for entry in entries:
@@ -48,6 +50,7 @@ def test_a_recomputed_epsilon_above_the_target_fails(private_run, files):
     assert "ledger.jsonl:5: client 2 round 0" in "".join(_findings(verdict))
 
 
+@pytest.mark.slow
 def test_an_under_reported_epsilon_fails_with_both_numbers(private_run, files):
     def halve_client_1(entries):
         for entry in entries:
@@ -63,6 +66,7 @@ def test_an_under_reported_epsilon_fails_with_both_numbers(private_run, files):
     assert "(opacus.prv) but PLD recomputes 1.985 (tolerance 0.060)" in verdict.reason
 
 
+@pytest.mark.slow
 def test_an_accountant_reset_shows_as_a_mismatch(private_run, files):
     """A trainer that restarts its accountant reports round 2 as if it were round 0."""
     def reset(entries):
@@ -77,6 +81,7 @@ def test_an_accountant_reset_shows_as_a_mismatch(private_run, files):
     assert len(findings) == 3 and all("round 2: reported epsilon" in f for f in findings)
 
 
+@pytest.mark.slow
 def test_an_upload_without_accounted_training_fails(private_run, files):
     files.rechain(private_run, lambda entries: [e for e in entries if not (e["kind"] == "dp_round" and e["client"] == 0 and e["round"] == 1)])
     findings = _findings(check_epsilon(open_run(private_run)))
@@ -85,6 +90,7 @@ def test_an_upload_without_accounted_training_fails(private_run, files):
 
 
 @pytest.mark.parametrize("accountant", ["prv", "rdp"])
+@pytest.mark.slow
 def test_epsilons_reported_by_opacus_match_the_recomputation(private_run, files, accountant):
     """The trainer's accountants (Opacus PRV and RDP) agree with the audit within tolerance."""
     accountants = pytest.importorskip("opacus.accountants")

@@ -1,4 +1,5 @@
 """Check 1: the hash chain catches every edit of the ledger, and survives a crash."""
+import pytest
 import json
 import os
 import signal
@@ -139,6 +140,7 @@ def _sigkill_once_written(child: subprocess.Popen, ledger: Path, lines: int, tim
     assert child.returncode == -signal.SIGKILL
 
 
+@pytest.mark.slow
 def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_entry(tmp_path):
     path = tmp_path / LEDGER_FILE
     _sigkill_once_written(_child([sys.executable, "-c", CHILD, str(path)]), path, lines=20, timeout=20)
@@ -152,6 +154,7 @@ def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_en
     assert resumed.intact and resumed.torn_line is None and resumed.verified == status.verified + 1
 
 
+@pytest.mark.slow
 def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resumes(tmp_path):
     """The real trainer, not a stand-in: kill it mid-run, verify, resume, audit the chain."""
     from audit import run_checks

@@ -65,6 +65,7 @@ def _recompute(entries, accountant) -> float:
     return accountant.get_epsilon(entries[-1]["delta"])
 
 
+@pytest.mark.slow
 def test_a_planned_run_ends_in_budget_records_every_round_and_the_guard_then_refuses():
     config, federation, client = _setup()
     trainer = _trainer(config, client)

@@ -22,6 +22,7 @@ def _dp_rounds(run):
     return [e for e in read_entries(run / "ledger.jsonl") if e["kind"] == "dp_round"]
 
 
+@pytest.mark.slow
 def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(tmp_path, train_interrupted_after_first_round):
     config = config_from_dict(SMALL_DP)
     straight = train(config, prepare_run_dir(config, tmp_path / "a"), progress=False)

@@ -51,6 +51,7 @@ def dp_run(tmp_path_factory):
     return run, counts
 
 
+@pytest.mark.slow
 def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(dp_run):
     run, counts = dp_run
     assert len(set(counts)) == 1 and counts[0] != 130  # the count is not the public figure
@@ -64,6 +65,7 @@ def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(dp
         assert not found, f"ledger entry {entry['kind']} holds {found}, computed from n = {n}"
 
 
+@pytest.mark.slow
 def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path):
     """Two federations whose clients hold different numbers of trajectories, with the same
     declared public size: the weight sums and every dp_round field but the noise are equal."""
@@ -86,6 +88,7 @@ def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path
     assert released[0][0] == [pytest.approx(3 * 150.0)]
 
 
+@pytest.mark.slow
 def test_a_resume_without_a_clients_accountant_state_is_refused(tmp_path, capsys, train_interrupted_after_first_round):
     config = config_from_dict({**LEAK_RUN, "federation": {**LEAK_RUN["federation"], "rounds": 3}})
     run = prepare_run_dir(config, tmp_path / "run")

@@ -128,6 +128,7 @@ def test_oracle_is_the_expert_distribution(expert: Expert) -> None:
     assert np.allclose(probs, [[EPS / 4, EPS / 4, EPS / 4, 1 - EPS + EPS / 4]])
 
 
+@pytest.mark.slow
 def test_oracle_matches_sampled_action_frequencies(many_trajectories, expert: Expert) -> None:
     """Per (state, style), the generator's action frequencies follow the oracle."""
     states = np.concatenate([t.states for t in many_trajectories])
@@ -200,6 +201,7 @@ def test_malformed_windows_are_rejected(expert: Expert) -> None:
 
 
 @pytest.mark.parametrize(("m", "min_count"), [(2, 100), (8, 50)])
+@pytest.mark.slow
 def test_posterior_matches_monte_carlo_style_frequencies(
     many_trajectories, expert, m, min_count
 ) -> None:
@@ -216,6 +218,7 @@ def test_posterior_matches_monte_carlo_style_frequencies(
     assert_frequencies_match(counts[frequent], posterior)
 
 
+@pytest.mark.slow
 def test_occupancy_counts_full_windows_under_the_step_cap() -> None:
     """With heavy exploration half the episodes hit MAX_STEPS. Summed over cells, the
     occupancy is the expected number of times at which a full window may start, that is
@@ -236,6 +239,7 @@ def log_loss(probs: np.ndarray, actions: np.ndarray) -> float:
     return float(-np.log(probs[np.arange(len(actions)), actions]).mean())
 
 
+@pytest.mark.slow
 def test_window_bayes_sits_between_the_baselines_and_the_oracle(expert: Expert) -> None:
     train, _, test = split_trajectories(generate_gridworld(3000, seed=11), seed=0)
     actions = np.concatenate([t.actions for t in test])

@@ -27,6 +27,7 @@ def _final_checkpoint(run_dir: Path) -> dict:
     return torch.load(sorted((run_dir / "checkpoints").glob("round_*.pt"))[-1], weights_only=True)
 
 
+@pytest.mark.slow
 def test_short_federated_run_beats_the_majority_action(tmp_path):
     config = _config()
     metrics = train(config, prepare_run_dir(config, tmp_path / "run"), progress=False)
@@ -49,6 +50,7 @@ def test_short_federated_run_beats_the_majority_action(tmp_path):
 
 
 @pytest.mark.parametrize("aggregation", ["cluster", "average"])
+@pytest.mark.slow
 def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, aggregation, train_interrupted_after_first_round):
     config = _config(prototype_aggregation=aggregation)
     straight = train(config, prepare_run_dir(config, tmp_path / "a"), progress=False)

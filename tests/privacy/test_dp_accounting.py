@@ -69,6 +69,7 @@ def test_state_round_trips_through_json_and_continues():
 
 
 @pytest.mark.parametrize("sigma, q, steps", [(0.8, 0.02, 600), (3.0, 0.05, 200)])
+@pytest.mark.slow
 def test_prv_agrees_with_dp_accounting_pld_and_rdp_bounds_it_from_above(sigma, q, steps):
     ours = epsilon_of([(sigma, q, steps)], 1e-4)
     tight = _dp_accounting_epsilon(pld.PLDAccountant(), q, sigma, steps, 1e-4)
