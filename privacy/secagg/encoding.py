@@ -25,23 +25,41 @@ pass an OS-seeded generator; tests pass a seeded one to recompute encodings exac
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import sys
+from dataclasses import dataclass, replace
+from fractions import Fraction
 
 import numpy as np
 
 from .errors import ConfigurationError, InputError, WrapAroundError
 
 SUPPORTED_BITS = (32, 64)
+MAX_FRAC_BITS = sys.float_info.max_exp - 1  # 2^1023 is the largest power of two in float64
 _FLOAT64_MANTISSA_BITS = 53
 
 
 @dataclass(frozen=True)
 class FixedPoint:
-    """Encoding parameters of one instance. Build with :meth:`for_clients`, which checks them."""
+    """Encoding parameters of one instance.
+
+    Construction checks the parameters themselves (bits, a positive finite clip, a scale
+    float64 can represent); :meth:`check_capacity` checks them against a number of
+    clients, and :meth:`for_clients` does both.
+    """
 
     bits: int
     clip: float
     frac_bits: int
+
+    def __post_init__(self) -> None:
+        if self.bits not in SUPPORTED_BITS:
+            raise ConfigurationError(f"bits must be one of {SUPPORTED_BITS}, not {self.bits}")
+        if not (math.isfinite(self.clip) and self.clip > 0):
+            raise ConfigurationError(f"clip must be a positive finite number, not {self.clip}")
+        if not 0 <= self.frac_bits <= MAX_FRAC_BITS:
+            raise ConfigurationError(
+                f"frac_bits must be in [0, {MAX_FRAC_BITS}] (a scale float64 can represent), not {self.frac_bits}"
+            )
 
     @classmethod
     def for_clients(
@@ -52,30 +70,26 @@ class FixedPoint:
         ``frac_bits=None`` picks the finest scale at which the sum of ``num_clients``
         clipped values cannot wrap.
         """
-        if bits not in SUPPORTED_BITS:
-            raise ConfigurationError(f"bits must be one of {SUPPORTED_BITS}, not {bits}")
-        if not (math.isfinite(clip) and clip > 0):
-            raise ConfigurationError(f"clip must be a positive finite number, not {clip}")
         if num_clients < 1:
             raise ConfigurationError("at least one client is needed")
-        limit = (1 << (bits - 1)) - 1
+        coarsest = cls(bits=bits, clip=float(clip), frac_bits=0)  # checks bits and clip
         if frac_bits is None:
-            # log2 gives the answer up to rounding of the ceil; step down until it fits.
-            frac_bits = max(0, math.floor(math.log2(limit / num_clients / clip)) + 1)
-            while frac_bits > 0 and num_clients * _max_encoded(clip, frac_bits) > limit:
-                frac_bits -= 1
-        if frac_bits < 0:
-            raise ConfigurationError(f"frac_bits must be >= 0, not {frac_bits}")
-        encoding = cls(bits=bits, clip=float(clip), frac_bits=frac_bits)
-        largest = num_clients * encoding.max_abs_encoded
+            frac_bits = _finest_frac_bits(num_clients, coarsest.clip, bits)
+        encoding = replace(coarsest, frac_bits=frac_bits)
+        encoding.check_capacity(num_clients)
+        return encoding
+
+    def check_capacity(self, num_clients: int) -> None:
+        """Raise :class:`WrapAroundError` if ``num_clients`` clipped values can wrap around."""
+        limit = (1 << (self.bits - 1)) - 1
+        largest = num_clients * self.max_abs_encoded
         if largest > limit:
             raise WrapAroundError(
-                f"{num_clients} clients with values clipped to +-{clip} and {frac_bits} "
-                f"fractional bits can sum to {largest}, which wraps around the signed range of "
-                f"a {bits}-bit modulus (limit {limit}); use fewer fractional bits, a smaller "
+                f"{num_clients} clients with values clipped to +-{self.clip} and {self.frac_bits} "
+                f"fractional bits can sum to {_readable(largest)}, which wraps around the signed range of "
+                f"a {self.bits}-bit modulus (limit {limit}); use fewer fractional bits, a smaller "
                 f"clip or bits=64"
             )
-        return encoding
 
     @property
     def dtype(self) -> np.dtype:
@@ -128,5 +142,25 @@ def check_vector(x: np.ndarray, length: int | None = None) -> np.ndarray:
     return values
 
 
+def _finest_frac_bits(num_clients: int, clip: float, bits: int) -> int:
+    """The largest frac_bits at which ``num_clients`` values clipped to ``clip`` cannot wrap."""
+    limit = (1 << (bits - 1)) - 1
+    # log2 gives the answer up to rounding of the ceil; step down until it fits.
+    frac_bits = max(0, math.floor(math.log2(limit) - math.log2(num_clients) - math.log2(clip)) + 1)
+    while frac_bits > 0 and num_clients * _max_encoded(clip, frac_bits) > limit:
+        frac_bits -= 1
+    if frac_bits > MAX_FRAC_BITS:
+        raise ConfigurationError(
+            f"clip {clip} is too small: its finest scale needs {frac_bits} fractional bits, "
+            f"more than the {MAX_FRAC_BITS} a float64 scale allows; use a larger clip"
+        )
+    return frac_bits
+
+
+def _readable(value: int) -> str:
+    return str(value) if value.bit_length() <= 64 else f"about 2^{value.bit_length() - 1}"
+
+
 def _max_encoded(clip: float, frac_bits: int) -> int:
-    return math.ceil(math.ldexp(clip, frac_bits))
+    """ceil(clip * 2^frac_bits), exactly (no float overflow for any clip and frac_bits)."""
+    return math.ceil(Fraction(clip) * (1 << frac_bits))
