@@ -31,7 +31,8 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     federation = build_federation(config)
     aggregators = {
         "plaintext": PlaintextAggregator,
-        "secure": lambda: SecureAggregator(threshold=config.secagg.threshold, clip=config.secagg.clip,
+        "secure": lambda: SecureAggregator(roster=range(config.federation.clients),
+                                           threshold=config.secagg.threshold, clip=config.secagg.clip,
                                            bits=config.secagg.bits),
     }
     best: dict[str, float] = {}

@@ -195,6 +195,7 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
     if not config.secagg.enabled:
         return PlaintextAggregator(on_instance=recorder.plaintext_instance)
     return SecureAggregator(
+        roster=range(config.federation.clients),
         threshold=config.secagg.threshold,
         graph=config.secagg.graph,
         degree=config.secagg.degree,

@@ -1,21 +1,22 @@
 """``SecureAggregator``: the secure implementation of ``privacy.aggregation.SumAggregator``.
 
 Each ``aggregate`` call is one protocol instance (fresh session id, fresh keys) over the
-given clients. Client ids are arbitrary ints; they are mapped to protocol indices in
-sorted order, and each id keeps one long-term Ed25519 identity across instances (the
-roster). The instance runs in-process through :mod:`privacy.secagg.simulation`; a network
-runtime would carry the same messages.
+given clients, a subset of the roster: the whole federation's client ids, fixed for the
+run. Client ids are arbitrary ints; they are mapped to protocol indices in sorted order,
+and each id keeps one long-term Ed25519 identity across instances. The instance runs
+in-process through :mod:`privacy.secagg.simulation`; a network runtime would carry the
+same messages.
 """
 from __future__ import annotations
 
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from privacy.aggregation import AggregateResult
 
 from . import crypto
+from .config import ThresholdSpec, check_threshold, resolve_threshold
 from .encoding import FixedPoint
 from .errors import ConfigurationError, InputError
 from .simulation import DEFAULT_CLIP, Router, SimulationResult, setup
@@ -30,8 +31,14 @@ InstanceHook = Callable[[str, tuple[int, ...], SimulationResult], None]
 class SecureAggregator:
     """Sums client vectors so that the server learns only the sum.
 
-    - ``threshold``: shares needed out of each client's holders: an int, or a fraction
-      (default 2/3), never below a strict majority.
+    - ``roster``: the client ids of the whole federation, fixed for the run. Every
+      instance is over a subset of it, and its thresholds are resolved against it once,
+      so a round with few participants, or a clustering run that loses clients, can never
+      lower them.
+    - ``threshold``: shares needed per secret, of the roster (complete graph) or of each
+      client's ``degree + 1`` holders (sparse): an int, or a fraction (default 2/3), never
+      below a strict majority. No sum covers fewer than max(2, the threshold of the
+      roster) inputs.
     - ``graph`` / ``degree``: ``"complete"`` (default) or ``"sparse"`` (SecAgg+).
     - ``clip`` / ``bits`` / ``frac_bits``: fixed-point encoding, see :class:`FixedPoint`.
     - ``dropouts``: called before every instance to inject dropouts (tests, experiments);
@@ -46,7 +53,8 @@ class SecureAggregator:
     def __init__(
         self,
         *,
-        threshold: int | float = 2 / 3,
+        roster: Sequence[int],
+        threshold: ThresholdSpec = 2 / 3,
         graph: str = "complete",
         degree: int | None = None,
         clip: float = DEFAULT_CLIP,
@@ -56,7 +64,14 @@ class SecureAggregator:
         on_instance: InstanceHook | None = None,
         seed: int | None = None,
     ) -> None:
+        self.roster = tuple(sorted(set(roster)))
+        if len(self.roster) != len(roster):
+            raise ConfigurationError(f"roster client ids must be unique, got {list(roster)}")
+        if not self.roster:
+            raise ConfigurationError("the roster is empty")
         self.threshold = threshold
+        if graph == "complete":  # every instance's neighbourhood is at most the roster
+            check_threshold(resolve_threshold(threshold, len(self.roster)), len(self.roster))
         self.graph = graph
         self.degree = degree
         self.clip = clip
@@ -65,7 +80,7 @@ class SecureAggregator:
         self._dropouts = dropouts
         self._on_instance = on_instance
         self._seed = seed
-        self._identities: dict[int, Ed25519PrivateKey] = {}
+        self._identities = {client: crypto.new_identity_key() for client in self.roster}
         self._scheduled: Mapping[str, Iterable[int]] | None = None
         self.instances = 0
 
@@ -78,16 +93,20 @@ class SecureAggregator:
         if not inputs:
             raise InputError(f"{purpose}: nothing to aggregate")
         ids = tuple(sorted(inputs))
+        strangers = sorted(set(ids) - set(self.roster))
+        if strangers:
+            raise ConfigurationError(f"{purpose}: client ids {strangers} are not in the roster")
         deployment = setup(
             [inputs[client] for client in ids],
             threshold=self.threshold,
+            federation_size=len(self.roster),
             graph=self.graph,
             degree=self.degree,
             clip=self.clip,
             bits=self.bits,
             frac_bits=self.frac_bits,
             seed=self._instance_seed(),
-            identities=[self._identity(client) for client in ids],
+            identities=[self._identities[client] for client in ids],
         )
         result = Router(deployment, self._drop_schedule(purpose, ids)).run()
         self.instances += 1
@@ -101,11 +120,6 @@ class SecureAggregator:
             num_clients, clip=self.clip, bits=self.bits, frac_bits=self.frac_bits
         )
         return encoding.quantization_bound(num_clients)
-
-    def _identity(self, client: int) -> Ed25519PrivateKey:
-        if client not in self._identities:
-            self._identities[client] = crypto.new_identity_key()
-        return self._identities[client]
 
     def _drop_schedule(self, purpose: str, ids: tuple[int, ...]) -> dict[str, list[int]]:
         """Merge the hook's and the scheduled dropouts, translated from ids to indices."""

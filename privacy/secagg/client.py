@@ -276,6 +276,7 @@ class Client:
         local = survivors & self._holders
         if not local <= state.held.keys():
             raise InconsistentRequest("survivor list names neighbours that never shared keys")
+        config.require_floor(len(survivors), "are on the survivor list")
         if len(local) < config.threshold:
             raise ThresholdError(f"{len(local)} neighbours survived, threshold is {config.threshold}")
         payload = survivors_payload(config.session_id, message.survivors)

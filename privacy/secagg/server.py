@@ -235,6 +235,7 @@ class Server:
     def _close_inputs(self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]):
         """MaskedInput -> ConsistencyCheck: sum the masked vectors, ask survivors to sign the list."""
         survivors = tuple(sorted(inbox))
+        self.config.require_floor(len(survivors), "sent masked inputs")
         self._require_recoverable(state.shared, set(survivors), "sent masked inputs")
         masked_sum = np.zeros(self.config.length, dtype=self.config.encoding.dtype)
         for u in survivors:
@@ -300,10 +301,7 @@ class Server:
 
     def _prune_or_abort(self, answered: AbstractSet[int], what: str) -> frozenset[int]:
         alive = prune(self.config.graph, answered, self.config.threshold)
-        if not alive:
-            raise ThresholdError(
-                f"only {len(answered)} clients {what}; no client has {self.config.threshold} live holders"
-            )
+        self.config.require_floor(len(alive), f"{what} and have {self.config.threshold} live holders")
         return alive
 
     def _require_recoverable(self, shared: frozenset[int], holders_left: set[int], what: str) -> None:

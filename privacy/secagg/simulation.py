@@ -23,7 +23,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from . import crypto
 from .client import Client, MaskingReport
-from .config import SessionConfig, resolve_threshold
+from .config import SessionConfig, ThresholdSpec
 from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
 from .errors import ConfigurationError, InputError
@@ -112,7 +112,8 @@ class SimulationResult:
     session_id: bytes
     roster: tuple[bytes, ...]  # Ed25519 public keys: with session_id, enough to re-verify the view
     encoding: FixedPoint
-    threshold: int  # absolute, per neighbourhood
+    threshold: int  # absolute: shares per secret (of the federation, or per neighbourhood if sparse)
+    min_survivors: int  # the floor: no sum may cover fewer inputs
     graph: Graph
     responded: Mapping[str, tuple[int, ...]]  # stage -> clients whose message the server accepted
     masking: tuple[MaskingReport | None, ...]  # per client; None if it never masked
@@ -137,7 +138,8 @@ class Deployment:
 def setup(
     inputs: Sequence[np.ndarray],
     *,
-    threshold: int | float,
+    threshold: ThresholdSpec,
+    federation_size: int | None = None,
     graph: str = "complete",
     degree: int | None = None,
     clip: float = DEFAULT_CLIP,
@@ -149,8 +151,11 @@ def setup(
     """Check the configuration, then create the roster, the clients and the server.
 
     ``identities`` are long-term Ed25519 keys, one per client; fresh ones if omitted.
-    Raises :class:`ConfigurationError` (or :class:`WrapAroundError`) for an unusable or
-    insecure configuration and :class:`InputError` for bad inputs.
+    ``federation_size`` is the number of clients in the whole federation (default: these
+    inputs' clients); thresholds are resolved against it. Raises :class:`ConfigurationError`
+    (or :class:`WrapAroundError`) for an unusable or insecure configuration,
+    :class:`ThresholdError` if fewer clients take part than any sum may cover, and
+    :class:`InputError` for bad inputs.
     """
     start = time.perf_counter()
     if len(inputs) == 0:
@@ -166,8 +171,9 @@ def setup(
     config = SessionConfig(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
         roster=tuple(crypto.public_bytes(key) for key in identities),
+        federation_size=num_clients if federation_size is None else federation_size,
+        threshold_spec=threshold,
         graph=topology,
-        threshold=resolve_threshold(threshold, topology.neighbourhood_size),
         encoding=FixedPoint.for_clients(num_clients, clip=clip, bits=bits, frac_bits=frac_bits),
         length=vectors[0].shape[0],
     )
@@ -261,6 +267,7 @@ class Router:
             roster=config.roster,
             encoding=config.encoding,
             threshold=config.threshold,
+            min_survivors=config.min_survivors,
             graph=config.graph,
             responded=dict(self._responded),
             masking=tuple(c.report for c in clients),
@@ -275,7 +282,8 @@ class Router:
 def simulate(
     inputs: Sequence[np.ndarray],
     *,
-    threshold: int | float,
+    threshold: ThresholdSpec,
+    federation_size: int | None = None,
     drop: DropSchedule | None = None,
     graph: str = "complete",
     degree: int | None = None,
@@ -287,9 +295,11 @@ def simulate(
     """Run one secure aggregation instance over ``inputs``, all parties in this process.
 
     - ``inputs``: equal-length 1-D float vectors, one per client (client i = ``inputs[i]``).
-    - ``threshold``: shares needed to reconstruct a secret, out of a client's holders (all
-      n clients for the complete graph, ``degree + 1`` for the sparse one); an int, or a
-      fraction in (0, 1]. Must be a strict majority of the holders.
+    - ``threshold``: shares needed to reconstruct a secret, out of the federation's clients
+      (complete graph) or out of a client's ``degree + 1`` holders (sparse graph); an int,
+      or a fraction in (0, 1]. Must be a strict majority of every neighbourhood. No sum
+      covers fewer than max(2, the threshold resolved against the federation) inputs.
+    - ``federation_size``: clients in the whole federation (default: ``len(inputs)``).
     - ``drop``: stage label (``"advertise"``, ``"share"``, ``"masked_input"``,
       ``"consistency"``, ``"unmask"``) -> clients that vanish at that stage.
     - ``graph``: ``"complete"`` or ``"sparse"`` (SecAgg+, ``degree`` defaults to about
@@ -303,6 +313,7 @@ def simulate(
     deployment = setup(
         inputs,
         threshold=threshold,
+        federation_size=federation_size,
         graph=graph,
         degree=degree,
         clip=clip,

@@ -463,7 +463,9 @@ def _secure_case(seed: int, max_abs_statistic):
     """A uniform case and a real secure aggregator whose range holds its statistics."""
     prototypes, init = uniform_case(seed)
     k, dim = prototypes[0].shape
-    aggregator = SecureAggregator(threshold=1.0, clip=max_abs_statistic(k, dim, 1.0), bits=64)
+    aggregator = SecureAggregator(
+        roster=range(len(prototypes)), threshold=1.0, clip=max_abs_statistic(k, dim, 1.0), bits=64
+    )
     return prototypes, init, np.concatenate(prototypes), aggregator
 
 

@@ -5,10 +5,81 @@ review notes); each now shows the attack refused with a typed error.
 """
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 
-from privacy.secagg import ConfigurationError
+from privacy.clustering import KMeansClient, secure_kmeans
+from privacy.secagg import ConfigurationError, SecureAggregator, ThresholdError, simulate
+from privacy.secagg.client import ListSigned
+from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
+from privacy.secagg.messages import decode
+from privacy.secagg.simulation import Router, setup
+
+
+def _rounds(router: Router, stages, downloads=None):
+    """Run these stages honestly; return the server's messages opening the next one."""
+    for stage in stages:
+        downloads = router.server_round(stage, router.client_round(stage, downloads))
+    return downloads
+
+
+_UNTIL_CONSISTENCY = (Stage.ADVERTISE, Stage.SHARE, Stage.MASKED_INPUT)
+
+
+# -- item 7: a floor on the number of inputs in any sum --------------------------------
+
+
+def test_a_single_input_is_never_unmasked():
+    with pytest.raises(ThresholdError, match="fewer than 2"):
+        simulate([np.ones(3)], threshold=2 / 3)
+    with pytest.raises(ThresholdError, match="fewer than 2"):
+        SecureAggregator(roster=[7]).aggregate({7: np.ones(3)}, purpose="round0/weights")
+    assert simulate([np.ones(3), np.ones(3)], threshold=2 / 3).included == (0, 1)
+
+
+def test_an_instance_with_fewer_participants_than_the_roster_threshold_is_refused():
+    """The budget guard skipped clients: the threshold stays that of the roster (4 of 6)."""
+    aggregator = SecureAggregator(roster=range(6), threshold=2 / 3, clip=4.0)
+    inputs = {c: np.full(3, float(c)) for c in range(6)}
+    for few in ({0: inputs[0]}, {c: inputs[c] for c in (1, 3, 5)}):
+        with pytest.raises(ThresholdError, match="no sum may cover fewer than 4"):
+            aggregator.aggregate(few, purpose="round0/weights")
+    four = aggregator.aggregate({c: inputs[c] for c in range(4)}, purpose="round1/weights")
+    assert four.included == (0, 1, 2, 3)
+
+
+def test_kmeans_iterations_never_sum_fewer_clients_than_the_federation_threshold():
+    """Dropouts shrink the active set: 6 -> 4 -> 3 clients. The third sum must not happen."""
+    rng = np.random.default_rng(0)
+    clients = [KMeansClient(c, rng.normal(size=(3, 2))) for c in range(6)]
+    drops = {"kmeans/iter1": {"masked_input": [0, 1]}, "kmeans/iter2": {"masked_input": [2]}}
+    aggregator = SecureAggregator(
+        roster=range(6), threshold=2 / 3, clip=100.0, dropouts=lambda purpose, ids: drops.get(purpose, {})
+    )
+    with pytest.raises(ThresholdError, match="3 clients sent masked inputs; no sum may cover fewer than 4"):
+        secure_kmeans(clients, aggregator, rng.normal(size=(2, 2)), max_iter=5)
+    assert aggregator.instances == 1
+
+
+def test_clients_and_server_refuse_to_unmask_below_the_floor():
+    """An instance of 4 of a federation of 6 (t = 4): a survivor list of 3 is refused."""
+    inputs = [np.full(3, float(i)) for i in range(4)]
+    deployment = setup(inputs, threshold=2 / 3, federation_size=6, clip=4.0)
+    assert (deployment.config.threshold, deployment.config.min_survivors) == (4, 4)
+    downloads = _rounds(Router(deployment), _UNTIL_CONSISTENCY)
+    for u in (0, 1, 2):  # the server claims client 3 dropped after ShareKeys
+        lie = dataclasses.replace(decode(downloads[u]), survivors=(0, 1, 2)).encode()
+        with pytest.raises(ThresholdError, match="3 clients are on the survivor list"):
+            deployment.clients[u].handle(lie)
+        assert not isinstance(deployment.clients[u].state, ListSigned)
+
+    honest = setup(inputs, threshold=2 / 3, federation_size=6, clip=4.0)
+    with pytest.raises(ThresholdError, match="3 clients sent masked inputs"):
+        Router(honest, {"masked_input": [3]}).run()
+    assert honest.server.stage is Stage.MASKED_INPUT  # aborted before sending any survivor list
 
 
 # -- item 11: unusable encodings are configuration errors ------------------------------

@@ -27,11 +27,12 @@ from privacy.secagg.simulation import Router, setup
 _NEVER = "never"  # a client that never drops
 
 
-def _expected_outcome(graph: Graph, t: int, fate: list[str]) -> tuple[int, ...] | None:
+def _expected_outcome(graph: Graph, t: int, floor: int, fate: list[str]) -> tuple[int, ...] | None:
     """Independent oracle: the included clients, or None if the instance must abort.
 
     Mirrors the protocol's rules in their simplest form: clients that are present at a
-    stage; before masking, clients with fewer than t live holders count as dropped.
+    stage; before masking, clients with fewer than t live holders count as dropped; no
+    stage may go on with fewer than ``floor`` clients.
     """
     n = graph.num_clients
 
@@ -47,10 +48,12 @@ def _expected_outcome(graph: Graph, t: int, fate: list[str]) -> tuple[int, ...] 
     u1 = prune(present_after("advertise"))
     u2 = prune(u1 & present_after("share"))
     u3 = u2 & present_after("masked_input")
+    if min(len(u1), len(u2), len(u3)) < floor:
+        return None
     u4 = u3 & present_after("consistency")
     asked = {u for u in u4 if len(graph.holders(u) & u4) >= t}
     u5 = asked & present_after("unmask")
-    if not u2 or any(len(graph.holders(v) & u5) < t for v in u2):
+    if any(len(graph.holders(v) & u5) < t for v in u2):
         return None
     return tuple(sorted(u3))
 
@@ -85,17 +88,22 @@ def _instances(draw, graph: str):
 def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
     options, inputs, fate = data.draw(_instances(graph))
     drop = {stage: [u for u, f in enumerate(fate) if f == stage] for stage in STAGE_LABELS}
+    if len(inputs) < 2:  # a sum of one input is never unmasked
+        with pytest.raises(ThresholdError):
+            setup(inputs, seed=seed, **options)
+        return
+    deployment = setup(inputs, seed=seed, **options)
+    config = deployment.config
     try:
-        result = simulate(inputs, drop=drop, seed=seed, **options)
+        result = Router(deployment, drop).run()
     except ThresholdError:
         result = None
     event(f"{options['graph']} {'aborted' if result is None else 'completed'}")
+    expected = _expected_outcome(config.graph, config.threshold, config.min_survivors, fate)
     if result is None:
-        # Rebuild the same public graph to ask the oracle whether aborting was right.
-        config = setup(inputs, seed=seed, **options).config
-        assert _expected_outcome(config.graph, config.threshold, fate) is None
+        assert expected is None
         return
-    assert result.included == _expected_outcome(result.graph, result.threshold, fate)
+    assert result.included == expected
     assert np.array_equal(result.integer_sum, _encoded(result, inputs, seed, result.included))
     reference = np.sum([np.clip(inputs[i], -options["clip"], options["clip"]) for i in result.included], axis=0)
     float_slack = 4 * len(inputs) * np.finfo(float).eps * options["clip"] * len(inputs)
@@ -212,7 +220,9 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
     rng = np.random.default_rng(4)
     inputs = {cid: rng.uniform(-3, 3, 20) for cid in (42, 7, 1000, 3, 19)}
     instances = []
-    aggregator = SecureAggregator(clip=4.0, on_instance=lambda purpose, ids, r: instances.append((purpose, ids, r)))
+    aggregator = SecureAggregator(
+        roster=sorted(inputs), clip=4.0, on_instance=lambda purpose, ids, r: instances.append((purpose, ids, r))
+    )
     secure = aggregator.aggregate(inputs, purpose="weights")
     plain = PlaintextAggregator().aggregate(inputs, purpose="weights")
     assert secure.included == plain.included == (3, 7, 19, 42, 1000)
@@ -232,7 +242,7 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
 def test_secure_aggregator_sparse_graph():
     rng = np.random.default_rng(6)
     inputs = {cid: rng.uniform(-1, 1, 5) for cid in range(100, 124)}
-    aggregator = SecureAggregator(graph="sparse", degree=8, clip=1.0, seed=3)
+    aggregator = SecureAggregator(roster=sorted(inputs), graph="sparse", degree=8, clip=1.0, seed=3)
     aggregator.schedule_dropouts({"share": [101], "unmask": [110]})
     result = aggregator.aggregate(inputs, purpose="prototypes")
     assert result.included == tuple(cid for cid in range(100, 124) if cid != 101)
@@ -242,10 +252,14 @@ def test_secure_aggregator_sparse_graph():
 
 def test_secure_aggregator_dropout_hook_and_abort():
     inputs = {cid: np.ones(3) for cid in range(6)}
-    aggregator = SecureAggregator(threshold=4, dropouts=lambda purpose, ids: {"unmask": ids[:3]})
+    aggregator = SecureAggregator(roster=range(6), threshold=4, dropouts=lambda purpose, ids: {"unmask": ids[:3]})
     with pytest.raises(ThresholdError):
         aggregator.aggregate(inputs, purpose="weights")
     with pytest.raises(ConfigurationError):
-        SecureAggregator(dropouts=lambda p, ids: {"share": [99]}).aggregate(inputs, purpose="weights")
+        SecureAggregator(roster=range(6), dropouts=lambda p, ids: {"share": [99]}).aggregate(inputs, purpose="weights")
+    with pytest.raises(ConfigurationError, match="not in the roster"):
+        SecureAggregator(roster=range(5)).aggregate(inputs, purpose="weights")
+    with pytest.raises(ConfigurationError, match="strict majority"):
+        SecureAggregator(roster=range(6), threshold=3)
     with pytest.raises(InputError):
-        SecureAggregator().aggregate({}, purpose="weights")
+        SecureAggregator(roster=range(6)).aggregate({}, purpose="weights")
