@@ -10,9 +10,10 @@ incoming message, checks everything, and returns the next state and the reply. O
 :meth:`Client.handle` assigns the new state, after the method returned; so a message that
 is refused, for whatever reason, leaves the client exactly as it was.
 
-The client trusts nobody but the roster: every peer key must carry a valid identity
-signature bound to the session, share ciphertexts are authenticated, it unmasks only for
-a survivor list at least t neighbours signed, and it never reveals both shares of a peer.
+The client trusts nobody but the roster: it derives the graph itself from the advertised
+keys and checks it, every key it uses must carry a valid identity signature bound to the
+session, share ciphertexts are authenticated, it unmasks only for a survivor list (and a
+key set) at least t neighbours signed, and it never reveals both shares of a peer.
 Secrets are erased from the state as soon as they are no longer needed: b_u and the mask
 seeds after MaskedInput; after that the client keeps only the shares it holds.
 """
@@ -28,7 +29,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 from . import crypto, shamir
-from .config import SessionConfig
+from .config import SessionConfig, Topology
 from .constants import KEY_BYTES, SERVER
 from .errors import (
     BothSharesRequested,
@@ -39,6 +40,7 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
+from .graph import prune
 from .messages import (
     SHARE_PLAINTEXT_BYTES,
     AdvertiseKeys,
@@ -81,6 +83,7 @@ class Advertised:
 class SharesSent:
     """Shares sent; waiting for the shares the neighbours sent to this client."""
 
+    topology: Topology
     receive_keys: Mapping[int, bytes]  # peer -> AES-GCM key for shares from that peer
     mask_seeds: Mapping[int, bytes]  # peer -> s_uv
     self_mask_seed: bytes  # b_u
@@ -91,6 +94,7 @@ class SharesSent:
 class InputSent:
     """Masked input sent; only the shares held for U2 (including itself) are kept."""
 
+    topology: Topology
     held: Mapping[int, SharePair]
 
 
@@ -98,6 +102,7 @@ class InputSent:
 class ListSigned:
     """Survivor list signed; waiting for the unmask request."""
 
+    topology: Topology
     held: Mapping[int, SharePair]
     survivors: frozenset[int]
     signed_payload: bytes
@@ -145,7 +150,6 @@ class Client:
         self._identity = identity
         self._data = data
         self._rounding = rounding
-        self._holders = config.graph.holders(index)
         self.state: ClientState = Fresh()
         self.report: MaskingReport | None = None
         self._accepted: frozenset[bytes] = frozenset()
@@ -195,22 +199,25 @@ class Client:
     # -- stages -------------------------------------------------------------------------
 
     def _share_keys(self, state: Advertised, message: KeyDirectory) -> _Step:
-        """Stage ShareKeys: verify the neighbours' keys, share b_u and the mask key, derive seeds."""
+        """Stage ShareKeys: derive the graph, verify the live holders' keys, share b_u and the mask key."""
         config, me = self.config, self.index
         entries = {entry.client: entry for entry in message.entries}
-        if not entries.keys() <= self._holders:
-            raise InconsistentRequest("key directory lists clients outside this client's neighbourhood")
+        if message.entries and message.entries[-1].client >= config.num_clients:
+            raise InconsistentRequest("key directory lists clients outside the roster")
         own = entries.get(me)
         if own is None or (own.cipher_key, own.mask_key) != (state.cipher_public, state.mask_public):
             raise InconsistentRequest("key directory does not carry this client's own keys")
-        for entry in entries.values():
+        topology = config.topology(message.entries)
+        alive = prune(topology.graph, entries.keys(), config.threshold)
+        if me not in alive:
+            raise ThresholdError(f"this client has fewer than {config.threshold} live holders")
+        config.require_floor(len(alive), f"advertised keys and have {config.threshold} live holders")
+        holders = sorted(topology.graph.holders(me) & alive)
+        for peer in holders:
+            entry = entries[peer]
             payload = advertise_payload(config.session_id, entry.client, entry.cipher_key, entry.mask_key)
-            what = f"keys of client {entry.client}"
-            crypto.verify(config.roster[entry.client], entry.signature, payload, what=what)
-        if len(entries) < config.threshold:
-            raise ThresholdError(f"{len(entries)} neighbours advertised keys, threshold {config.threshold}")
+            crypto.verify(config.roster[peer], entry.signature, payload, what=f"keys of client {peer}")
 
-        holders = sorted(entries)
         self_mask_seed = crypto.random_bytes(KEY_BYTES)
         secrets_ = [self_mask_seed, state.mask_key.private_bytes_raw()]
         seed_shares, key_shares = shamir.split(
@@ -230,7 +237,7 @@ class Client:
             mask_shared = crypto.agree(state.mask_key, entries[peer].mask_key)
             mask_seeds[peer] = crypto.mask_seed(mask_shared, config.session_id, me, peer)
         reply = EncryptedShares(config.session_id, me, SERVER, shares=tuple(sealed))
-        return _Step(SharesSent(receive_keys, mask_seeds, self_mask_seed, pairs[me]), reply)
+        return _Step(SharesSent(topology, receive_keys, mask_seeds, self_mask_seed, pairs[me]), reply)
 
     def _masked_input(self, state: SharesSent, message: ShareBundle) -> _Step:
         """Stage MaskedInput: y_u = x_u + PRG(b_u) + sum_{v>u} PRG(s_uv) - sum_{v<u} PRG(s_uv)."""
@@ -263,7 +270,7 @@ class Client:
             mask_cpu_seconds=time.thread_time() - cpu,
         )
         reply = MaskedInput(config.session_id, me, SERVER, vector=vector)
-        return _Step(InputSent(held), reply, report)
+        return _Step(InputSent(state.topology, held), reply, report)
 
     def _consistency_check(self, state: InputSent, message: SurvivorList) -> _Step:
         """Stage ConsistencyCheck: sign the survivor list, after checking it is plausible."""
@@ -273,15 +280,15 @@ class Client:
             raise InconsistentRequest("survivor list names clients outside the roster")
         if me not in survivors:
             raise InconsistentRequest("survivor list omits this client, which sent its masked input")
-        local = survivors & self._holders
+        local = survivors & state.topology.graph.holders(me)
         if not local <= state.held.keys():
             raise InconsistentRequest("survivor list names neighbours that never shared keys")
         config.require_floor(len(survivors), "are on the survivor list")
         if len(local) < config.threshold:
             raise ThresholdError(f"{len(local)} neighbours survived, threshold is {config.threshold}")
-        payload = survivors_payload(config.session_id, message.survivors)
+        payload = survivors_payload(config.session_id, state.topology.key_digest, message.survivors)
         reply = ListSignature(config.session_id, me, SERVER, signature=crypto.sign(self._identity, payload))
-        return _Step(ListSigned(state.held, survivors, payload), reply)
+        return _Step(ListSigned(state.topology, state.held, survivors, payload), reply)
 
     def _unmask(self, state: ListSigned, message: UnmaskRequest) -> _Step:
         """Stage Unmask: reveal b-shares of survivors and key shares of dropped peers, never both."""
@@ -296,7 +303,7 @@ class Client:
         if mask_key_peers & state.survivors:
             raise InconsistentRequest("mask-key share requested for a client on the signed survivor list")
         signers = {entry.signer for entry in message.signatures}
-        if not signers <= (state.survivors & self._holders):
+        if not signers <= (state.survivors & state.topology.graph.holders(self.index)):
             raise InconsistentRequest("survivor-list signature from a client that is not a surviving neighbour")
         for entry in message.signatures:
             what = f"survivor list (signer {entry.signer})"

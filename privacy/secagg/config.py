@@ -1,22 +1,39 @@
-"""The public parameters of one protocol instance, fixed at set-up and known to every party."""
+"""The public parameters of one protocol instance, and the checks every party runs on them.
+
+A :class:`SessionConfig` is fixed at set-up. It does not contain the sparse graph: that is
+derived after AdvertiseKeys from the keys the clients advertised (:meth:`SessionConfig.topology`),
+by the server and by every client on its own, and checked (:func:`check_graph`) before use.
+"""
 from __future__ import annotations
 
 import math
 import numbers
 from dataclasses import dataclass
+from typing import Sequence
 
 from .constants import KEY_BYTES, SESSION_ID_BYTES
 from .encoding import FixedPoint
 from .errors import ConfigurationError, ThresholdError
-from .graph import Graph
+from .graph import Graph, derive_graph, is_connected
+from .messages import KeyEntry, key_set_digest
 
 ThresholdSpec = int | float
 """A count of clients, or a fraction in (0, 1] of them (see :func:`resolve_threshold`)."""
 
+GRAPH_KINDS = ("complete", "sparse")
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The instance's graph and the digest of the advertised keys it was derived from."""
+
+    key_digest: bytes
+    graph: Graph
+
 
 @dataclass(frozen=True)
 class SessionConfig:
-    """Everything public about an instance.
+    """Everything public about an instance; building one checks all of it.
 
     ``session_id`` is fresh random bytes for every instance: it goes into every header,
     signature, HKDF derivation and AES-GCM associated data, so nothing from one instance
@@ -24,6 +41,9 @@ class SessionConfig:
     instance's client i. ``federation_size`` is the number of clients in the whole
     federation, fixed for the run; an instance may have fewer (clients that had nothing to
     upload, clients that left a clustering run), never more.
+
+    ``graph`` is ``"complete"`` or ``"sparse"``; ``degree`` is every client's number of
+    neighbours (n - 1 in the complete graph; a sparse graph of degree n - 1 is complete).
 
     Both thresholds are derived here from ``threshold_spec``, never taken as given:
     :attr:`threshold` (Shamir shares per secret) and :attr:`min_survivors` (the fewest
@@ -35,34 +55,48 @@ class SessionConfig:
     roster: tuple[bytes, ...]
     federation_size: int
     threshold_spec: ThresholdSpec
-    graph: Graph
+    graph: str
+    degree: int
     encoding: FixedPoint
     length: int
 
     def __post_init__(self) -> None:
+        n = self.num_clients
         if len(self.session_id) != SESSION_ID_BYTES:
             raise ConfigurationError(f"session id must be {SESSION_ID_BYTES} bytes")
         if any(len(key) != KEY_BYTES for key in self.roster):
             raise ConfigurationError("roster keys must be raw 32-byte Ed25519 public keys")
-        if len(self.roster) != self.graph.num_clients:
-            raise ConfigurationError("roster and graph disagree on the number of clients")
         if self.length < 1:
             raise ConfigurationError("vectors must have at least one coordinate")
-        if not 1 <= self.num_clients <= self.federation_size:
+        if not 1 <= n <= self.federation_size:
+            raise ConfigurationError(f"an instance has 1 to {self.federation_size} clients (the federation), not {n}")
+        self.require_floor(n, "take part")
+        if self.graph not in GRAPH_KINDS:
+            raise ConfigurationError(f"graph must be one of {GRAPH_KINDS}, not {self.graph!r}")
+        if self.graph == "complete" and self.degree != n - 1:
+            raise ConfigurationError(f"the complete graph on {n} clients has degree {n - 1}, not {self.degree}")
+        if not 1 <= self.degree <= n - 1:
+            raise ConfigurationError(f"degree must be in [1, {n - 1}] for {n} clients, not {self.degree}")
+        if self.degree < n - 1 and (self.degree < 2 or self.degree * n % 2):
             raise ConfigurationError(
-                f"an instance has 1 to {self.federation_size} clients (the federation), not {self.num_clients}"
+                f"no connected {self.degree}-regular graph on {n} clients: need degree >= 2 and degree * n even"
             )
-        self.require_floor(self.num_clients, "take part")
-        check_threshold(self.threshold, self.graph.neighbourhood_size)
+        check_threshold(self.threshold, self.neighbourhood_size)
+        self.encoding.check_capacity(n)
 
     @property
     def num_clients(self) -> int:
         return len(self.roster)
 
     @property
+    def neighbourhood_size(self) -> int:
+        """Holders of each client's shares: its neighbours and itself."""
+        return self.degree + 1
+
+    @property
     def threshold(self) -> int:
         """Shares needed per secret: of the federation (complete graph) or of a neighbourhood (sparse)."""
-        holders = self.federation_size if self.graph.complete else self.graph.neighbourhood_size
+        holders = self.federation_size if self.graph == "complete" else self.neighbourhood_size
         return resolve_threshold(self.threshold_spec, holders)
 
     @property
@@ -74,6 +108,36 @@ class SessionConfig:
         """Raise :class:`ThresholdError` if ``count`` clients (who ``what``) are below the floor."""
         if count < self.min_survivors:
             raise ThresholdError(f"{count} clients {what}; no sum may cover fewer than {self.min_survivors}")
+
+    def topology(self, entries: Sequence[KeyEntry]) -> Topology:
+        """The graph of this instance, from the advertised keys; checked before it is returned."""
+        digest = key_set_digest(self.session_id, entries)
+        graph = derive_graph(self.num_clients, self.degree, digest)
+        check_graph(graph, self.threshold)
+        return Topology(digest, graph)
+
+
+def check_graph(graph: Graph, threshold: int) -> None:
+    """Refuse a graph the protocol's guarantees do not cover.
+
+    It must be undirected (holding is mutual), regular with every client among its own
+    holders (one threshold fits every neighbourhood, and it is a strict majority of each:
+    :func:`check_threshold`) and connected (in a graph of several components an honest
+    run would reveal the sum of each).
+    """
+    n = graph.num_clients
+    for u, holders in enumerate(graph.holder_sets):
+        if u not in holders or not holders <= set(range(n)):
+            raise ConfigurationError(f"client {u}'s holders must include itself and only clients 0..{n - 1}")
+        if any(u not in graph.holder_sets[v] for v in holders):
+            raise ConfigurationError(f"the graph is not symmetric at client {u}")
+        if len(holders) != len(graph.holder_sets[0]):
+            raise ConfigurationError(
+                f"the graph is not regular: client {u} has {len(holders)} holders, client 0 {len(graph.holder_sets[0])}"
+            )
+    if not is_connected(graph, range(n)):
+        raise ConfigurationError("the graph is not connected")
+    check_threshold(threshold, graph.neighbourhood_size)
 
 
 def check_threshold(threshold: int, holders: int) -> None:

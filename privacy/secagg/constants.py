@@ -8,7 +8,7 @@ from __future__ import annotations
 from enum import IntEnum
 
 MAGIC = b"FSSA"  # FedSkill Secure Aggregation
-VERSION = 1
+VERSION = 2  # 2: key directories list every advertiser; survivor lists bind the key-set digest
 SERVER = 0xFFFF_FFFF  # the server's address in message headers; clients are 0..n-1
 
 SESSION_ID_BYTES = 16
@@ -41,3 +41,5 @@ LABEL_SURVIVORS = _PREFIX + b"survivors"
 LABEL_SHARE_KEY = _PREFIX + b"share-key"
 LABEL_SHARE_AD = _PREFIX + b"share-ad"
 LABEL_MASK_SEED = _PREFIX + b"mask-seed"
+LABEL_KEY_SET = _PREFIX + b"key-set"
+LABEL_GRAPH = _PREFIX + b"graph"

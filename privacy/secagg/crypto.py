@@ -5,7 +5,9 @@
   HKDF-SHA256 with the session id as salt and the purpose and party ids as info.
 - Share encryption: AES-256-GCM, random 96-bit nonce, caller-supplied associated data.
 - Mask PRG: AES-256-CTR keystream with the 32-byte seed as key and a zero IV. Every seed
-  is used for exactly one keystream, so the fixed IV never repeats under one key.
+  is used for exactly one keystream, so the fixed IV never repeats under one key. The
+  same expansion of a public seed gives public randomness every party can recompute
+  (:func:`public_words`, for the sparse graph).
 
 Every secret comes from ``os.urandom`` (via :func:`random_bytes`); private keys are built
 from those bytes rather than from the library's own generator, so the claim "every secret
@@ -136,6 +138,11 @@ class MaskExpander:
         encryptor.update_into(self._zeros, self._buffer)
         self.bytes_generated += len(self._zeros)
         return self._words
+
+
+def public_words(seed: bytes, count: int) -> np.ndarray:
+    """``count`` uint64 words of AES-256-CTR keystream under a public 32-byte ``seed``."""
+    return MaskExpander(count, np.dtype("<u8")).expand(seed).copy()
 
 
 def keystream_floor_seconds(num_keystreams: int, length: int, dtype: np.dtype) -> tuple[float, float]:

@@ -8,20 +8,29 @@ of O(n), and the threshold applies per neighbourhood.
 A client's *holders* are its neighbours and itself: they receive its Shamir shares (a
 client keeps one share of its own secrets), so the threshold t is out of ``degree + 1``.
 
-The graph is public. It is built from a public random generator so every party can
-recompute it from the session parameters; it never depends on any secret.
+The graph is public, and no party chooses it: :func:`derive_graph` draws it from a seed
+that is a digest of the session id and every client's freshly advertised keys
+(:func:`messages.key_set_digest`), expanded with AES-256-CTR. Every client recomputes it
+from the key directory it receives; the server's own randomness plays no part.
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import struct
+from collections import deque
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import AbstractSet
 
 import numpy as np
 
+from . import crypto
+from .constants import LABEL_GRAPH
 from .errors import ConfigurationError
 
 _SWITCHES_PER_EDGE = 10  # degree-preserving random switches; enough to forget the ring
+_CONNECTED_ATTEMPTS = 64  # fresh draws until the graph is connected (rarely more than one)
 
 
 @dataclass(frozen=True)
@@ -58,14 +67,16 @@ def default_degree(num_clients: int) -> int:
     return min(degree, num_clients - 1)
 
 
-def random_regular_graph(num_clients: int, degree: int, rng: np.random.Generator) -> Graph:
-    """A random ``degree``-regular graph on ``num_clients`` clients.
+def random_regular_graph(num_clients: int, degree: int, seed: bytes) -> Graph:
+    """A random ``degree``-regular graph on ``num_clients`` clients, drawn from ``seed``.
 
     Start from a ring lattice under a random relabelling (each client joined to the
     ``degree // 2`` nearest on each side, plus the opposite client when ``degree`` is odd),
     then apply many random degree-preserving edge switches, the standard Markov chain
     towards a uniform random regular graph. Every client ends with exactly ``degree``
-    neighbours, so one threshold fits every neighbourhood.
+    neighbours, so one threshold fits every neighbourhood. All choices are AES-256-CTR
+    words under ``seed`` (reduced modulo small ranges: a bias below 2^-32, harmless for a
+    public choice), so any party with the seed rebuilds the same graph.
     """
     if degree >= num_clients - 1:
         return complete_graph(num_clients)
@@ -74,7 +85,12 @@ def random_regular_graph(num_clients: int, degree: int, rng: np.random.Generator
             f"no {degree}-regular graph on {num_clients} clients (need degree >= 1 and "
             f"degree * clients even)"
         )
-    order = rng.permutation(num_clients).tolist()
+    num_edges = degree * num_clients // 2
+    switches = _SWITCHES_PER_EDGE * num_edges
+    words = crypto.public_words(seed, num_clients + 3 * switches)
+    order = np.argsort(words[:num_clients], kind="stable").tolist()
+    picks = (words[num_clients : num_clients + 2 * switches] % np.uint64(num_edges)).reshape(switches, 2).tolist()
+    flips = (words[num_clients + 2 * switches :] & np.uint64(1)).tolist()
     offsets = list(range(1, degree // 2 + 1)) + ([num_clients // 2] if degree % 2 else [])
     edges = {_edge(order[i], order[(i + step) % num_clients]) for i in range(num_clients) for step in offsets}
     adjacency: list[set[int]] = [set() for _ in range(num_clients)]
@@ -82,9 +98,6 @@ def random_regular_graph(num_clients: int, degree: int, rng: np.random.Generator
         adjacency[a].add(b)
         adjacency[b].add(a)
     edge_list = sorted(edges)
-    switches = _SWITCHES_PER_EDGE * len(edge_list)
-    picks = rng.integers(len(edge_list), size=(switches, 2)).tolist()
-    flips = rng.integers(2, size=switches).tolist()
     for (i, j), flip in zip(picks, flips):
         a, b = edge_list[i]
         c, d = edge_list[j] if flip else edge_list[j][::-1]
@@ -102,16 +115,41 @@ def random_regular_graph(num_clients: int, degree: int, rng: np.random.Generator
     )
 
 
-def make_graph(kind: str, num_clients: int, degree: int | None, rng: np.random.Generator) -> Graph:
-    """``kind="complete"`` (the default of the protocol) or ``"sparse"`` (SecAgg+)."""
-    if kind == "complete":
-        if degree is not None:
-            raise ConfigurationError("degree applies only to graph='sparse'")
+@lru_cache(maxsize=8)
+def derive_graph(num_clients: int, degree: int, key_digest: bytes) -> Graph:
+    """The instance's graph, a pure function of public values every party holds.
+
+    ``degree >= num_clients - 1`` is the complete graph. Otherwise the first connected
+    graph among :func:`random_regular_graph` draws seeded by
+    SHA-256(label | key digest | attempt). Cached: in the in-process simulation every
+    client asks for the same graph, which is then built once; in a deployment each party
+    builds it once per instance.
+    """
+    if degree >= num_clients - 1:
         return complete_graph(num_clients)
-    if kind == "sparse":
-        chosen = default_degree(num_clients) if degree is None else degree
-        return random_regular_graph(num_clients, chosen, rng)
-    raise ConfigurationError(f"graph must be 'complete' or 'sparse', not {kind!r}")
+    for attempt in range(_CONNECTED_ATTEMPTS):
+        seed = hashlib.sha256(LABEL_GRAPH + key_digest + struct.pack(">I", attempt)).digest()
+        graph = random_regular_graph(num_clients, degree, seed)
+        if is_connected(graph, range(num_clients)):
+            return graph
+    raise ConfigurationError(
+        f"no connected {degree}-regular graph on {num_clients} clients in {_CONNECTED_ATTEMPTS} draws; "
+        f"use a larger degree"
+    )
+
+
+def is_connected(graph: Graph, clients: AbstractSet[int] | range) -> bool:
+    """Whether ``clients`` induce a connected subgraph of ``graph`` (the empty set does not)."""
+    members = set(clients)
+    if not members:
+        return False
+    start = min(members)
+    seen, queue = {start}, deque([start])
+    while queue:
+        for v in (graph.neighbours(queue.popleft()) & members) - seen:
+            seen.add(v)
+            queue.append(v)
+    return len(seen) == len(members)
 
 
 def prune(graph: Graph, alive: AbstractSet[int], threshold: int) -> frozenset[int]:

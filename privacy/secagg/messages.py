@@ -26,6 +26,7 @@ import numpy as np
 from .constants import (
     KEY_BYTES,
     LABEL_ADVERTISE,
+    LABEL_KEY_SET,
     LABEL_SHARE_AD,
     LABEL_SURVIVORS,
     MAGIC,
@@ -89,9 +90,22 @@ def advertise_payload(session_id: bytes, client: int, cipher_key: bytes, mask_ke
     return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key
 
 
-def survivors_payload(session_id: bytes, survivors: Sequence[int]) -> bytes:
+def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
+    """SHA-256 over the session id and every advertised key, in client order: the graph's seed.
+
+    The keys are fresh for the instance and drawn by the clients after the session id
+    was fixed, so nobody can choose the digest.
+    """
+    digest = hashlib.sha256(LABEL_KEY_SET + session_id)
+    for entry in sorted(entries):
+        digest.update(_U32.pack(entry.client) + entry.cipher_key + entry.mask_key)
+    return digest.digest()
+
+
+def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int]) -> bytes:
+    """What a client signs at ConsistencyCheck: the survivor list and the key set it saw."""
     digest = hashlib.sha256(_pack_ids(survivors)).digest()
-    return LABEL_SURVIVORS + session_id + digest
+    return LABEL_SURVIVORS + session_id + key_digest + digest
 
 
 def share_associated_data(session_id: bytes, sender: int, recipient: int) -> bytes:
@@ -159,7 +173,11 @@ class AdvertiseKeys(Message):
 
 @dataclass(frozen=True)
 class KeyDirectory(Message):
-    """Server -> client, opens ShareKeys: the advertised keys of the client's live holders."""
+    """Server -> client, opens ShareKeys: the advertised keys of every client that advertised.
+
+    The recipient hashes all of them into the key-set digest that seeds the graph, and
+    checks the signatures of its live holders, the keys it will use.
+    """
 
     TYPE = MessageType.KEY_DIRECTORY
     STAGE = Stage.SHARE

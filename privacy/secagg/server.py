@@ -28,7 +28,7 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 from . import crypto, shamir
-from .config import SessionConfig
+from .config import SessionConfig, Topology
 from .constants import SERVER, Stage
 from .errors import (
     MalformedMessage,
@@ -39,7 +39,7 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
-from .graph import prune
+from .graph import Graph, prune
 from .messages import (
     AdvertiseKeys,
     EncryptedShares,
@@ -68,12 +68,14 @@ class CollectingKeys:
 @dataclass(frozen=True)
 class CollectingShares:
     stage = Stage.SHARE
-    keys: Mapping[int, KeyEntry]  # U1: clients whose keys were forwarded
+    topology: Topology  # derived from every advertised key
+    keys: Mapping[int, KeyEntry]  # U1: clients that can go on (enough live holders)
 
 
 @dataclass(frozen=True)
 class CollectingInputs:
     stage = Stage.MASKED_INPUT
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]  # U2: clients whose shares were forwarded
 
@@ -81,6 +83,7 @@ class CollectingInputs:
 @dataclass(frozen=True, eq=False)  # holds arrays
 class CollectingSignatures:
     stage = Stage.CONSISTENCY
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]
     survivors: tuple[int, ...]  # U3: clients whose masked inputs are in ``masked_sum``
@@ -91,6 +94,7 @@ class CollectingSignatures:
 @dataclass(frozen=True, eq=False)  # holds arrays
 class CollectingUnmasking:
     stage = Stage.UNMASK
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]
     survivors: tuple[int, ...]
@@ -107,6 +111,7 @@ class AggregationOutput:
 @dataclass(frozen=True)
 class Done:
     stage = None
+    topology: Topology
     output: AggregationOutput
 
 
@@ -129,6 +134,11 @@ class Server:
     def stage(self) -> Stage | None:
         """The stage whose messages are being collected; ``None`` once done."""
         return self.state.stage
+
+    @property
+    def topology(self) -> Topology | None:
+        """The graph and key digest, once AdvertiseKeys is closed."""
+        return None if isinstance(self.state, CollectingKeys) else self.state.topology
 
     def receive(self, raw: bytes, sender: int) -> None:
         """File one message that arrived on ``sender``'s authenticated channel."""
@@ -182,7 +192,7 @@ class Server:
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
     def _check_shares(self, message: EncryptedShares) -> None:
-        live_holders = self.config.graph.holders(message.sender) & self.state.keys.keys()
+        live_holders = self.state.topology.graph.holders(message.sender) & self.state.keys.keys()
         expected = sorted(live_holders - {message.sender})
         if [item.peer for item in message.shares] != expected:
             raise MalformedMessage("shares must go to exactly the sender's live neighbours")
@@ -209,20 +219,16 @@ class Server:
     # -- closing stages -----------------------------------------------------------------
 
     def _close_keys(self, state: CollectingKeys, inbox: Mapping[int, AdvertiseKeys]):
-        """AdvertiseKeys -> ShareKeys: send each client the keys of its live holders."""
-        alive = self._prune_or_abort(inbox.keys(), "advertised keys")
-        keys = {u: inbox[u].entry() for u in sorted(alive)}
-        outgoing = {
-            u: KeyDirectory(
-                self.config.session_id, SERVER, u, entries=tuple(keys[v] for v in self._live_holders(u, alive))
-            )
-            for u in keys
-        }
-        return CollectingShares(keys), outgoing
+        """AdvertiseKeys -> ShareKeys: derive the graph; send every advertised key to each client that can go on."""
+        entries = tuple(inbox[u].entry() for u in sorted(inbox))
+        topology = self.config.topology(entries)
+        alive = self._prune_or_abort(topology.graph, inbox.keys(), "advertised keys")
+        outgoing = {u: KeyDirectory(self.config.session_id, SERVER, u, entries=entries) for u in sorted(alive)}
+        return CollectingShares(topology, {u: inbox[u].entry() for u in sorted(alive)}), outgoing
 
     def _close_shares(self, state: CollectingShares, inbox: Mapping[int, EncryptedShares]):
         """ShareKeys -> MaskedInput: forward to each client the shares addressed to it."""
-        shared = self._prune_or_abort(inbox.keys(), "shared keys")
+        shared = self._prune_or_abort(state.topology.graph, inbox.keys(), "shared keys")
         bundles: dict[int, list[SealedShares]] = {v: [] for v in shared}
         for sender in sorted(shared):
             for item in inbox[sender].shares:
@@ -230,30 +236,34 @@ class Server:
                     bundles[item.peer].append(SealedShares(sender, item.ciphertext))
         session = self.config.session_id
         outgoing = {v: ShareBundle(session, SERVER, v, shares=tuple(items)) for v, items in bundles.items()}
-        return CollectingInputs(state.keys, shared), outgoing
+        return CollectingInputs(state.topology, state.keys, shared), outgoing
 
     def _close_inputs(self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]):
         """MaskedInput -> ConsistencyCheck: sum the masked vectors, ask survivors to sign the list."""
         survivors = tuple(sorted(inbox))
         self.config.require_floor(len(survivors), "sent masked inputs")
-        self._require_recoverable(state.shared, set(survivors), "sent masked inputs")
+        self._require_recoverable(state.topology.graph, state.shared, set(survivors), "sent masked inputs")
         masked_sum = np.zeros(self.config.length, dtype=self.config.encoding.dtype)
         for u in survivors:
             masked_sum += inbox[u].vector
-        payload = survivors_payload(self.config.session_id, survivors)
         session = self.config.session_id
+        payload = survivors_payload(session, state.topology.key_digest, survivors)
         outgoing = {u: SurvivorList(session, SERVER, u, survivors=survivors) for u in survivors}
-        return CollectingSignatures(state.keys, state.shared, survivors, masked_sum, payload), outgoing
+        return (
+            CollectingSignatures(state.topology, state.keys, state.shared, survivors, masked_sum, payload),
+            outgoing,
+        )
 
     def _close_signatures(self, state: CollectingSignatures, inbox: Mapping[int, ListSignature]):
         """ConsistencyCheck -> Unmask: send t signatures and the share request to each signer."""
         t, signed, survivors = self.config.threshold, set(inbox), set(state.survivors)
+        graph = state.topology.graph
         # A signer can be convinced only by t signatures from its own neighbourhood.
-        askable = {u for u in signed if len(self.config.graph.holders(u) & signed) >= t}
-        self._require_recoverable(state.shared, askable, "signed the survivor list")
+        askable = {u for u in signed if len(graph.holders(u) & signed) >= t}
+        self._require_recoverable(graph, state.shared, askable, "signed the survivor list")
         requests = {}
         for u in sorted(askable):
-            holders = self.config.graph.holders(u)
+            holders = graph.holders(u)
             signers = sorted(holders & signed)[:t]
             requests[u] = UnmaskRequest(
                 self.config.session_id,
@@ -263,7 +273,10 @@ class Server:
                 self_mask_peers=tuple(sorted(holders & survivors)),
                 mask_key_peers=tuple(sorted((holders & state.shared) - survivors)),
             )
-        return CollectingUnmasking(state.keys, state.shared, state.survivors, state.masked_sum, requests), requests
+        unmasking = CollectingUnmasking(
+            state.topology, state.keys, state.shared, state.survivors, state.masked_sum, requests
+        )
+        return unmasking, requests
 
     def _close_unmasking(self, state: CollectingUnmasking, inbox: Mapping[int, UnmaskResponse]):
         """Unmask -> done: reconstruct b_v of survivors and mask keys of the dropped; remove masks."""
@@ -286,28 +299,25 @@ class Server:
             private = X25519PrivateKey.from_private_bytes(mask_keys[v])
             if crypto.public_bytes(private) != state.keys[v].mask_key:
                 raise ReconstructionError(f"reconstructed mask key of client {v} contradicts its advertised key")
-            for u in sorted(self.config.graph.neighbours(v) & survivors):
+            for u in sorted(state.topology.graph.neighbours(v) & survivors):
                 shared_secret = crypto.agree(private, state.keys[u].mask_key)
                 seed = crypto.mask_seed(shared_secret, self.config.session_id, u, v)
                 # u added PRG(s_uv) if u < v and subtracted it otherwise; undo that.
                 (expander.subtract if u < v else expander.add)(total, seed)
         self.keystream_bytes += expander.bytes_generated
-        return Done(AggregationOutput(total, state.survivors)), {}
+        return Done(state.topology, AggregationOutput(total, state.survivors)), {}
 
     # -- helpers ------------------------------------------------------------------------
 
-    def _live_holders(self, client: int, alive: frozenset[int]) -> list[int]:
-        return sorted(self.config.graph.holders(client) & alive)
-
-    def _prune_or_abort(self, answered: AbstractSet[int], what: str) -> frozenset[int]:
-        alive = prune(self.config.graph, answered, self.config.threshold)
+    def _prune_or_abort(self, graph: Graph, answered: AbstractSet[int], what: str) -> frozenset[int]:
+        alive = prune(graph, answered, self.config.threshold)
         self.config.require_floor(len(alive), f"{what} and have {self.config.threshold} live holders")
         return alive
 
-    def _require_recoverable(self, shared: frozenset[int], holders_left: set[int], what: str) -> None:
+    def _require_recoverable(self, graph: Graph, shared: frozenset[int], holders_left: set[int], what: str) -> None:
         """Abort unless every secret still needed has >= t holders among ``holders_left``."""
         t = self.config.threshold
-        short = [v for v in sorted(shared) if len(self.config.graph.holders(v) & holders_left) < t]
+        short = [v for v in sorted(shared) if len(graph.holders(v) & holders_left) < t]
         if short:
             raise ThresholdError(
                 f"only {len(holders_left)} clients {what}; clients {short[:10]} have fewer than {t} "

@@ -7,10 +7,11 @@ messages one round at a time (:meth:`Router.client_round`, :meth:`Router.server_
 so a test can alter, drop or replay any message between two rounds.
 
 Randomness. Secrets (keys, seeds, Shamir coefficients, nonces) always come from the OS
-CSPRNG, whatever ``seed`` is. ``seed`` only fixes the two public random choices: the
-sparse graph (:func:`graph_generator`) and the stochastic rounding of each client's input
-(:func:`rounding_generator`), so that a test can recompute the exact encodings. With
-``seed=None`` (what production code passes) both are seeded from the OS too.
+CSPRNG, whatever ``seed`` is. The sparse graph is no party's choice: it is derived from the
+advertised keys (:meth:`SessionConfig.topology`). ``seed`` only fixes the stochastic
+rounding of each client's input (:func:`rounding_generator`), which hides nothing (the
+masks do), so that experiments are reproducible and a test can recompute the exact
+encodings. With ``seed=None`` (what production code passes) it is seeded from the OS.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ from .config import SessionConfig, ThresholdSpec
 from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
 from .errors import ConfigurationError, InputError
-from .graph import Graph, make_graph
+from .graph import Graph, default_degree
 from .server import Server, ServerView
 
 DEFAULT_CLIP = 2.0**16
@@ -36,11 +37,6 @@ model weights multiplied by per-client sample counts; callers who know their ran
 pass it, since a smaller clip buys fractional bits (precision)."""
 
 DropSchedule = Mapping[str, Iterable[int]]
-
-
-def graph_generator(seed: int | None) -> np.random.Generator:
-    """The public generator that draws the sparse graph."""
-    return np.random.default_rng(None if seed is None else [seed, 0])
 
 
 def rounding_generator(seed: int | None, client: int) -> np.random.Generator:
@@ -114,7 +110,7 @@ class SimulationResult:
     encoding: FixedPoint
     threshold: int  # absolute: shares per secret (of the federation, or per neighbourhood if sparse)
     min_survivors: int  # the floor: no sum may cover fewer inputs
-    graph: Graph
+    graph: Graph  # derived from the advertised keys
     responded: Mapping[str, tuple[int, ...]]  # stage -> clients whose message the server accepted
     masking: tuple[MaskingReport | None, ...]  # per client; None if it never masked
     server_keystream_bytes: int
@@ -163,7 +159,9 @@ def setup(
     first = check_vector(inputs[0])
     vectors = [first] + [check_vector(x, first.shape[0]) for x in inputs[1:]]
     num_clients = len(vectors)
-    topology = make_graph(graph, num_clients, degree, graph_generator(seed))
+    if graph == "complete" and degree is not None:
+        raise ConfigurationError("degree applies only to graph='sparse'")
+    chosen = default_degree(num_clients) if degree is None else degree
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
     if len(identities) != num_clients:
@@ -173,7 +171,8 @@ def setup(
         roster=tuple(crypto.public_bytes(key) for key in identities),
         federation_size=num_clients if federation_size is None else federation_size,
         threshold_spec=threshold,
-        graph=topology,
+        graph=graph,
+        degree=num_clients - 1 if graph == "complete" else min(chosen, num_clients - 1),
         encoding=FixedPoint.for_clients(num_clients, clip=clip, bits=bits, frac_bits=frac_bits),
         length=vectors[0].shape[0],
     )
@@ -268,7 +267,7 @@ class Router:
             encoding=config.encoding,
             threshold=config.threshold,
             min_survivors=config.min_survivors,
-            graph=config.graph,
+            graph=server.topology.graph,
             responded=dict(self._responded),
             masking=tuple(c.report for c in clients),
             server_keystream_bytes=server.keystream_bytes,

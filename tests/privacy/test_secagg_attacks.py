@@ -11,11 +11,20 @@ import numpy as np
 import pytest
 
 from privacy.clustering import KMeansClient, secure_kmeans
-from privacy.secagg import ConfigurationError, SecureAggregator, ThresholdError, simulate
+from privacy.secagg import (
+    ConfigurationError,
+    SecureAggregator,
+    ServerView,
+    ThresholdError,
+    WrapAroundError,
+    simulate,
+)
 from privacy.secagg.client import ListSigned
+from privacy.secagg.config import check_graph
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
-from privacy.secagg.messages import decode
+from privacy.secagg.graph import Graph, derive_graph
+from privacy.secagg.messages import AdvertiseKeys, decode, key_set_digest
 from privacy.secagg.simulation import Router, setup
 
 
@@ -92,3 +101,56 @@ def test_unusable_encodings_are_configuration_errors(options):
     """These raised a bare OverflowError from float arithmetic."""
     with pytest.raises(ConfigurationError):
         FixedPoint.for_clients(3, **options)
+
+
+# -- item 9: clients check the graph and the encoding; nobody chooses the graph ---------
+
+
+def _graph(holders) -> Graph:
+    return Graph(tuple(frozenset(h) for h in holders), complete=False)
+
+
+def test_an_irregular_or_asymmetric_graph_is_refused():
+    """Client 0's neighbourhood of 5 has a majority of 3, the others' of 3 do not."""
+    irregular = _graph([{0, 1, 2, 3, 4}, {0, 1, 2}, {0, 1, 2}, {0, 3, 4}, {0, 3, 4}])
+    with pytest.raises(ConfigurationError, match="not regular"):
+        check_graph(irregular, 3)
+    asymmetric = _graph([{0, 1, 2}, {1, 2, 3}, {2, 3, 0}, {3, 0, 1}])
+    with pytest.raises(ConfigurationError, match="not symmetric"):
+        check_graph(asymmetric, 2)
+    with pytest.raises(ConfigurationError, match="strict majority"):
+        check_graph(_graph([set(range(4))] * 4), 2)
+
+
+def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
+    """Two disjoint K5: an honest run would reveal each half's sum. The client's own
+    check of the graph it derived refuses it before sharing anything."""
+    two_k5 = _graph([range(5)] * 5 + [range(5, 10)] * 5)
+    with pytest.raises(ConfigurationError, match="not connected"):
+        check_graph(two_k5, 3)
+    deployment = setup([np.ones(2)] * 10, threshold=3, graph="sparse", degree=4)
+    downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
+    monkeypatch.setattr("privacy.secagg.config.derive_graph", lambda n, degree, digest: two_k5)
+    for u in (0, 7):
+        with pytest.raises(ConfigurationError, match="not connected"):
+            deployment.clients[u].handle(downloads[u])
+
+
+def test_an_encoding_that_wraps_for_n_clients_is_refused():
+    config = setup([np.ones(2)] * 3, threshold=2).config
+    with pytest.raises(WrapAroundError):  # 3 * 8 * 2^30 > 2^31 - 1
+        dataclasses.replace(config, encoding=FixedPoint(32, 8.0, 30))
+
+
+def test_the_sparse_graph_comes_from_the_advertised_keys_not_the_server_seed():
+    inputs = [np.ones(2)] * 12
+    first, second = (simulate(inputs, threshold=0.6, graph="sparse", degree=4, seed=7) for _ in range(2))
+    assert first.graph != second.graph  # same seed, different graphs
+    deployment = setup(inputs, threshold=0.6, graph="sparse", degree=4, seed=7)
+    router = Router(deployment)
+    _rounds(router, [Stage.ADVERTISE, Stage.SHARE])
+    server_view = ServerView(tuple(deployment.server.view)).decoded()
+    advertised = [m.entry() for m in server_view if isinstance(m, AdvertiseKeys)]
+    recomputed = derive_graph(12, 4, key_set_digest(deployment.config.session_id, advertised))
+    assert recomputed == deployment.server.topology.graph
+    assert all(client.state.topology == deployment.server.topology for client in deployment.clients)

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from privacy.secagg import shamir
-from privacy.secagg.constants import SERVER, SESSION_ID_BYTES
+from privacy.secagg.constants import SERVER, SESSION_ID_BYTES, VERSION
 from privacy.secagg.crypto import MaskExpander, random_bytes
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.errors import (
@@ -24,7 +24,9 @@ from privacy.secagg.errors import (
     UnsupportedVersion,
     WrapAroundError,
 )
-from privacy.secagg.graph import complete_graph, default_degree, make_graph, prune, random_regular_graph
+from privacy.secagg import simulate
+from privacy.secagg.config import check_graph
+from privacy.secagg.graph import complete_graph, default_degree, derive_graph, prune, random_regular_graph
 from privacy.secagg.messages import (
     HEADER,
     SHARE_CIPHERTEXT_BYTES,
@@ -181,21 +183,39 @@ def test_non_finite_inputs_are_refused():
 # -- graph ----------------------------------------------------------------------------
 
 
+def _seed(i: int) -> bytes:
+    return i.to_bytes(32, "big")
+
+
 @settings(max_examples=40, deadline=None)
 @given(n=st.integers(3, 200), data=st.data(), seed=st.integers(0, 1000))
 def test_random_graph_is_regular_symmetric_and_loop_free(n, data, seed):
     degree = data.draw(st.integers(1, n - 2).filter(lambda k: k * n % 2 == 0))
-    graph = random_regular_graph(n, degree, np.random.default_rng(seed))
+    graph = random_regular_graph(n, degree, _seed(seed))
     assert graph.neighbourhood_size == degree + 1
     for u in range(n):
         assert u in graph.holders(u) and len(graph.holders(u)) == degree + 1
         assert all(u in graph.neighbours(v) for v in graph.neighbours(u))
-    again = random_regular_graph(n, degree, np.random.default_rng(seed))
+    again = random_regular_graph(n, degree, _seed(seed))
     assert again == graph
 
 
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(4, 60), data=st.data(), seed=st.integers(0, 1000))
+def test_derived_graph_is_connected_checked_and_a_function_of_the_digest(n, data, seed):
+    degree = data.draw(st.integers(2, n - 2).filter(lambda k: k * n % 2 == 0))
+    graph = derive_graph(n, degree, _seed(seed))
+    check_graph(graph, (degree + 1) // 2 + 1)  # symmetric, regular, connected
+    assert not graph.complete and graph == derive_graph(n, degree, _seed(seed))
+
+
+def test_the_seed_decides_the_graph():
+    graphs = {random_regular_graph(40, 6, _seed(i)) for i in range(5)}
+    assert len(graphs) == 5
+
+
 def test_sparse_graph_is_not_the_ring_it_starts_from():
-    graph = random_regular_graph(1000, 30, np.random.default_rng(0))
+    graph = random_regular_graph(1000, 30, _seed(0))
     # Neighbours in the ring lattice share ~3/4 of their neighbours (~22); in a random
     # 30-regular graph on 1000 clients they share k^2/n ~ 0.9 on average.
     common = [len(graph.neighbours(u) & graph.neighbours(v)) for u in range(100) for v in graph.neighbours(u)]
@@ -204,18 +224,17 @@ def test_sparse_graph_is_not_the_ring_it_starts_from():
 
 def test_default_degree_is_logarithmic_and_graph_kinds():
     assert default_degree(100) == 20 and default_degree(1000) == 30 and default_degree(5) == 4
-    assert make_graph("sparse", 5, None, np.random.default_rng(0)).complete
-    assert make_graph("complete", 5, None, np.random.default_rng(0)) == complete_graph(5)
+    assert derive_graph(5, 4, _seed(0)) == complete_graph(5)
+    assert simulate([np.ones(2)] * 5, threshold=3, graph="sparse").graph.complete
+    for options in ({"graph": "complete", "degree": 2}, {"graph": "star"}, {"graph": "sparse", "degree": 1}):
+        with pytest.raises(ConfigurationError):
+            simulate([np.ones(2)] * 6, threshold=0.6, **options)
     with pytest.raises(ConfigurationError):
-        make_graph("complete", 5, 2, np.random.default_rng(0))
-    with pytest.raises(ConfigurationError):
-        make_graph("star", 5, None, np.random.default_rng(0))
-    with pytest.raises(ConfigurationError):
-        random_regular_graph(9, 3, np.random.default_rng(0))  # 9 * 3 is odd
+        random_regular_graph(9, 3, _seed(0))  # 9 * 3 is odd
 
 
 def test_prune_removes_clients_below_threshold_transitively():
-    graph = random_regular_graph(12, 4, np.random.default_rng(3))
+    graph = random_regular_graph(12, 4, _seed(3))
     alive = set(range(12)) - set(graph.neighbours(0)) - {1}
     kept = prune(graph, alive, 3)
     assert all(len(graph.holders(u) & kept) >= 3 for u in kept)
@@ -280,7 +299,7 @@ def test_header_fields_are_checked():
     with pytest.raises(MalformedMessage, match="magic"):
         decode(b"XXXX" + bytes(raw[4:]))
     with pytest.raises(UnsupportedVersion):
-        decode(bytes(raw[:4]) + b"\x02" + bytes(raw[5:]))
+        decode(bytes(raw[:4]) + bytes([VERSION + 1]) + bytes(raw[5:]))
     with pytest.raises(MalformedMessage, match="unknown message type"):
         decode(bytes(raw[:5]) + b"\x63" + bytes(raw[6:]))
     with pytest.raises(MalformedMessage, match="belongs to stage"):

@@ -99,7 +99,11 @@ def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
     except ThresholdError:
         result = None
     event(f"{options['graph']} {'aborted' if result is None else 'completed'}")
-    expected = _expected_outcome(config.graph, config.threshold, config.min_survivors, fate)
+    # Anyone can rebuild the graph from the advertised keys in the server's view.
+    advertised = [m.entry() for m in ServerView(tuple(deployment.server.view)).decoded() if isinstance(m, AdvertiseKeys)]
+    graph = config.topology(advertised).graph
+    assert result is None or graph == result.graph
+    expected = _expected_outcome(graph, config.threshold, config.min_survivors, fate)
     if result is None:
         assert expected is None
         return

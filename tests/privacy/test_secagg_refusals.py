@@ -346,7 +346,9 @@ def _finish_from_uploads(router, stage, uploads, inputs):
     _finish(router, Stage(stage + 1), downloads, inputs)
 
 
-def test_survivor_list_payload_binds_session_and_list():
-    session = bytes(16)
-    assert survivors_payload(session, (0, 1, 2)) != survivors_payload(session, (0, 1, 3))
-    assert survivors_payload(session, (0, 1, 2)) != survivors_payload(bytes([1]) * 16, (0, 1, 2))
+def test_survivor_list_payload_binds_session_key_set_and_list():
+    session, keys = bytes(16), bytes(32)
+    payload = survivors_payload(session, keys, (0, 1, 2))
+    assert payload != survivors_payload(session, keys, (0, 1, 3))
+    assert payload != survivors_payload(bytes([1]) * 16, keys, (0, 1, 2))
+    assert payload != survivors_payload(session, bytes([1]) * 32, (0, 1, 2))
