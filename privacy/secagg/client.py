@@ -283,7 +283,7 @@ class Client:
         local = survivors & state.topology.graph.holders(me)
         if not local <= state.held.keys():
             raise InconsistentRequest("survivor list names neighbours that never shared keys")
-        config.require_floor(len(survivors), "are on the survivor list")
+        config.require_unmaskable(state.topology.graph, survivors, "are on the survivor list")
         if len(local) < config.threshold:
             raise ThresholdError(f"{len(local)} neighbours survived, threshold is {config.threshold}")
         payload = survivors_payload(config.session_id, state.topology.key_digest, message.survivors)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Sequence
+from typing import AbstractSet, Sequence
 
 from .constants import KEY_BYTES, SESSION_ID_BYTES
 from .encoding import FixedPoint
@@ -108,6 +108,20 @@ class SessionConfig:
         """Raise :class:`ThresholdError` if ``count`` clients (who ``what``) are below the floor."""
         if count < self.min_survivors:
             raise ThresholdError(f"{count} clients {what}; no sum may cover fewer than {self.min_survivors}")
+
+    def require_unmaskable(self, graph: Graph, survivors: AbstractSet[int], what: str) -> None:
+        """Refuse to unmask ``survivors``: fewer than the floor, or not connected in ``graph``.
+
+        Pairwise masks cancel only over a union of connected components of the survivors'
+        subgraph, so a disconnected survivor set would let the server unmask each piece's
+        sum on its own (Bell et al., CCS 2020, require the same of SecAgg+).
+        """
+        self.require_floor(len(survivors), what)
+        if not is_connected(graph, survivors):
+            raise ThresholdError(
+                f"the {len(survivors)} clients who {what} are not connected in the graph; "
+                f"unmasking them would reveal the sum of each separate piece"
+            )
 
     def topology(self, entries: Sequence[KeyEntry]) -> Topology:
         """The graph of this instance, from the advertised keys; checked before it is returned."""

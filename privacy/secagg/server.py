@@ -241,7 +241,7 @@ class Server:
     def _close_inputs(self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]):
         """MaskedInput -> ConsistencyCheck: sum the masked vectors, ask survivors to sign the list."""
         survivors = tuple(sorted(inbox))
-        self.config.require_floor(len(survivors), "sent masked inputs")
+        self.config.require_unmaskable(state.topology.graph, set(survivors), "sent masked inputs")
         self._require_recoverable(state.topology.graph, state.shared, set(survivors), "sent masked inputs")
         masked_sum = np.zeros(self.config.length, dtype=self.config.encoding.dtype)
         for u in survivors:

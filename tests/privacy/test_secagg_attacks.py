@@ -20,7 +20,7 @@ from privacy.secagg import (
     simulate,
 )
 from privacy.secagg.client import ListSigned
-from privacy.secagg.config import check_graph
+from privacy.secagg.config import SessionConfig, check_graph
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.graph import Graph, derive_graph
@@ -154,3 +154,101 @@ def test_the_sparse_graph_comes_from_the_advertised_keys_not_the_server_seed():
     recomputed = derive_graph(12, 4, key_set_digest(deployment.config.session_id, advertised))
     assert recomputed == deployment.server.topology.graph
     assert all(client.state.topology == deployment.server.topology for client in deployment.clients)
+
+
+# -- item 8: sparse survivors split into pieces ------------------------------------------
+
+
+class _LyingConfig(SessionConfig):
+    """The server's copy of the parameters, minus its own floor and connectivity checks."""
+
+    def require_floor(self, count, what):
+        pass
+
+    def require_unmaskable(self, graph, survivors, what):
+        pass
+
+
+def _lying_server(deployment) -> None:
+    fields = {f.name: getattr(deployment.config, f.name) for f in dataclasses.fields(SessionConfig)}
+    deployment.server.config = _LyingConfig(**fields)
+
+
+def _shortest_cycle(graph: Graph, allowed: set[int]) -> set[int]:
+    """The clients of a shortest cycle among ``allowed``: each has two neighbours on it."""
+    best: list[int] | None = None
+    for u in sorted(allowed):
+        for v in sorted(graph.neighbours(u) & allowed):
+            parent, frontier = {u: None}, [u]  # BFS from u to v without the edge u-v
+            while frontier and v not in parent:
+                reached = []
+                for a in frontier:
+                    for b in sorted(graph.neighbours(a) & allowed - parent.keys()):
+                        if {a, b} != {u, v}:
+                            parent[b] = a
+                            reached.append(b)
+                frontier = reached
+            if v in parent:
+                path = [v]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                best = path if best is None or len(path) < len(best) else best
+    return set(best)
+
+
+def _closure(graph: Graph, clients: set[int]) -> set[int]:
+    return set().union(*(graph.holders(u) for u in clients))
+
+
+_N, _SPARSE = 30, {"threshold": 0.6, "graph": "sparse", "degree": 4, "clip": 100.0}
+
+
+def _sparse_after_advertise():
+    deployment = setup([np.full(4, float(i)) for i in range(_N)], **_SPARSE)
+    assert (deployment.config.threshold, deployment.config.min_survivors) == (3, 18)
+    downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
+    return deployment, deployment.server.topology.graph, downloads
+
+
+def test_sparse_survivors_split_into_pieces_are_refused_by_every_client():
+    """The review's attack: the server claims everyone but two far-apart cycles dropped at
+    ShareKeys; each cycle keeps t = 3 holders per client, so each piece could be unmasked
+    on its own. Every client of both pieces refuses to sign the survivor list."""
+    deployment, graph, downloads = _sparse_after_advertise()
+    first = _shortest_cycle(graph, set(range(_N)))
+    second = _shortest_cycle(graph, set(range(_N)) - _closure(graph, first))
+    pieces = first | second
+    _lying_server(deployment)
+    router = Router(deployment, {"share": sorted(set(range(_N)) - pieces)})
+    downloads = _rounds(router, [Stage.SHARE, Stage.MASKED_INPUT], downloads)
+    assert set(downloads) == pieces  # the lying server asks the pieces to sign
+    for u in sorted(pieces):
+        with pytest.raises(ThresholdError, match="no sum may cover fewer than 18"):
+            deployment.clients[u].handle(downloads[u])
+
+
+def _disconnecting_survivors(graph: Graph) -> tuple[set[int], tuple[int, ...]]:
+    """A shortest cycle cut off from the rest: its outside neighbours dropped."""
+    island = _shortest_cycle(graph, set(range(_N)))
+    cut = _closure(graph, island) - island
+    return cut, tuple(sorted(set(range(_N)) - cut))
+
+
+def test_a_disconnected_survivor_list_above_the_floor_is_refused_by_every_client():
+    deployment, graph, downloads = _sparse_after_advertise()
+    cut, survivors = _disconnecting_survivors(graph)
+    assert len(survivors) >= 18
+    downloads = _rounds(Router(deployment), [Stage.SHARE, Stage.MASKED_INPUT], downloads)
+    for u in survivors:  # the server claims the cut dropped after ShareKeys
+        lie = dataclasses.replace(decode(downloads[u]), survivors=survivors).encode()
+        with pytest.raises(ThresholdError, match="not connected"):
+            deployment.clients[u].handle(lie)
+
+
+def test_the_server_refuses_to_unmask_disconnected_survivors():
+    deployment, graph, downloads = _sparse_after_advertise()
+    cut, survivors = _disconnecting_survivors(graph)
+    router = Router(deployment, {"masked_input": sorted(cut)})
+    with pytest.raises(ThresholdError, match="not connected"):
+        _rounds(router, [Stage.SHARE, Stage.MASKED_INPUT], downloads)
+    assert deployment.server.stage is Stage.MASKED_INPUT  # no survivor list went out

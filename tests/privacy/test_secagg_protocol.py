@@ -32,7 +32,7 @@ def _expected_outcome(graph: Graph, t: int, floor: int, fate: list[str]) -> tupl
 
     Mirrors the protocol's rules in their simplest form: clients that are present at a
     stage; before masking, clients with fewer than t live holders count as dropped; no
-    stage may go on with fewer than ``floor`` clients.
+    stage may go on with fewer than ``floor`` clients, and the survivors must be connected.
     """
     n = graph.num_clients
 
@@ -45,10 +45,16 @@ def _expected_outcome(graph: Graph, t: int, floor: int, fate: list[str]) -> tupl
             alive = alive - weak
         return alive
 
+    def connected(clients: set[int]) -> bool:
+        reached = {min(clients)}
+        while grown := {v for u in reached for v in graph.holders(u) & clients} - reached:
+            reached |= grown
+        return reached == clients
+
     u1 = prune(present_after("advertise"))
     u2 = prune(u1 & present_after("share"))
     u3 = u2 & present_after("masked_input")
-    if min(len(u1), len(u2), len(u3)) < floor:
+    if min(len(u1), len(u2), len(u3)) < floor or not connected(u3):
         return None
     u4 = u3 & present_after("consistency")
     asked = {u for u in u4 if len(graph.holders(u) & u4) >= t}
