@@ -46,6 +46,7 @@ from .messages import (
     AdvertiseKeys,
     EncryptedShares,
     KeyDirectory,
+    KeyEntry,
     ListSignature,
     MaskedInput,
     Message,
@@ -71,12 +72,12 @@ class Fresh:
 
 @dataclass(frozen=True)
 class Advertised:
-    """Keys advertised; waiting for the directory of the neighbours' keys."""
+    """Keys advertised; waiting for the directory of everyone's keys."""
 
     cipher_key: X25519PrivateKey
     mask_key: X25519PrivateKey
-    cipher_public: bytes
-    mask_public: bytes
+    self_mask_seed: bytes  # b_u, committed to in ``entry``
+    entry: KeyEntry  # what this client advertised
 
 
 @dataclass(frozen=True)
@@ -157,21 +158,17 @@ class Client:
     # -- entry points -------------------------------------------------------------------
 
     def advertise_keys(self) -> bytes:
-        """Stage AdvertiseKeys: two fresh X25519 key pairs, signed with the session id."""
+        """Stage AdvertiseKeys: two fresh X25519 key pairs and a commitment to a fresh b_u, signed."""
         if not isinstance(self.state, Fresh):
             raise WrongStage("keys are advertised once per instance")
+        session, me = self.config.session_id, self.index
         cipher_key, mask_key = crypto.new_agreement_key(), crypto.new_agreement_key()
-        cipher_public, mask_public = crypto.public_bytes(cipher_key), crypto.public_bytes(mask_key)
-        payload = advertise_payload(self.config.session_id, self.index, cipher_public, mask_public)
-        message = AdvertiseKeys(
-            session_id=self.config.session_id,
-            sender=self.index,
-            recipient=SERVER,
-            cipher_key=cipher_public,
-            mask_key=mask_public,
-            signature=crypto.sign(self._identity, payload),
-        )
-        self.state = Advertised(cipher_key, mask_key, cipher_public, mask_public)
+        self_mask_seed = crypto.random_bytes(KEY_BYTES)
+        public = (crypto.public_bytes(cipher_key), crypto.public_bytes(mask_key))
+        commitment = crypto.seed_commitment(session, me, self_mask_seed)
+        signature = crypto.sign(self._identity, advertise_payload(session, me, *public, commitment))
+        message = AdvertiseKeys(session, me, SERVER, *public, seed_commitment=commitment, signature=signature)
+        self.state = Advertised(cipher_key, mask_key, self_mask_seed, message.entry())
         return message.encode()
 
     def handle(self, raw: bytes) -> bytes:
@@ -204,8 +201,7 @@ class Client:
         entries = {entry.client: entry for entry in message.entries}
         if message.entries and message.entries[-1].client >= config.num_clients:
             raise InconsistentRequest("key directory lists clients outside the roster")
-        own = entries.get(me)
-        if own is None or (own.cipher_key, own.mask_key) != (state.cipher_public, state.mask_public):
+        if entries.get(me) != state.entry:
             raise InconsistentRequest("key directory does not carry this client's own keys")
         topology = config.topology(message.entries)
         alive = prune(topology.graph, entries.keys(), config.threshold)
@@ -215,11 +211,12 @@ class Client:
         holders = sorted(topology.graph.holders(me) & alive)
         for peer in holders:
             entry = entries[peer]
-            payload = advertise_payload(config.session_id, entry.client, entry.cipher_key, entry.mask_key)
+            payload = advertise_payload(
+                config.session_id, peer, entry.cipher_key, entry.mask_key, entry.seed_commitment
+            )
             crypto.verify(config.roster[peer], entry.signature, payload, what=f"keys of client {peer}")
 
-        self_mask_seed = crypto.random_bytes(KEY_BYTES)
-        secrets_ = [self_mask_seed, state.mask_key.private_bytes_raw()]
+        secrets_ = [state.self_mask_seed, state.mask_key.private_bytes_raw()]
         seed_shares, key_shares = shamir.split(
             [shamir.secret_to_element(s) for s in secrets_], [h + 1 for h in holders], config.threshold
         )
@@ -237,7 +234,7 @@ class Client:
             mask_shared = crypto.agree(state.mask_key, entries[peer].mask_key)
             mask_seeds[peer] = crypto.mask_seed(mask_shared, config.session_id, me, peer)
         reply = EncryptedShares(config.session_id, me, SERVER, shares=tuple(sealed))
-        return _Step(SharesSent(topology, receive_keys, mask_seeds, self_mask_seed, pairs[me]), reply)
+        return _Step(SharesSent(topology, receive_keys, mask_seeds, state.self_mask_seed, pairs[me]), reply)
 
     def _masked_input(self, state: SharesSent, message: ShareBundle) -> _Step:
         """Stage MaskedInput: y_u = x_u + PRG(b_u) + sum_{v>u} PRG(s_uv) - sum_{v<u} PRG(s_uv)."""

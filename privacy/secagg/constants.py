@@ -8,11 +8,12 @@ from __future__ import annotations
 from enum import IntEnum
 
 MAGIC = b"FSSA"  # FedSkill Secure Aggregation
-VERSION = 2  # 2: key directories list every advertiser; survivor lists bind the key-set digest
+VERSION = 2  # 2: keys commit to b_u; directories list every advertiser; survivor lists bind the key set
 SERVER = 0xFFFF_FFFF  # the server's address in message headers; clients are 0..n-1
 
 SESSION_ID_BYTES = 16
 KEY_BYTES = 32  # X25519 and Ed25519 public keys, private keys, seeds
+DIGEST_BYTES = 32  # SHA-256
 SIGNATURE_BYTES = 64
 NONCE_BYTES = 12
 TAG_BYTES = 16
@@ -42,4 +43,5 @@ LABEL_SHARE_KEY = _PREFIX + b"share-key"
 LABEL_SHARE_AD = _PREFIX + b"share-ad"
 LABEL_MASK_SEED = _PREFIX + b"mask-seed"
 LABEL_KEY_SET = _PREFIX + b"key-set"
+LABEL_SEED_COMMITMENT = _PREFIX + b"seed-commitment"
 LABEL_GRAPH = _PREFIX + b"graph"

@@ -4,6 +4,8 @@
 - Key agreement: X25519; raw shared secrets are never used directly, only through
   HKDF-SHA256 with the session id as salt and the purpose and party ids as info.
 - Share encryption: AES-256-GCM, random 96-bit nonce, caller-supplied associated data.
+- Self-mask commitment: SHA-256 over the session, the client and b_u, signed with the
+  advertised keys, so the server can check every b_u it reconstructs.
 - Mask PRG: AES-256-CTR keystream with the 32-byte seed as key and a zero IV. Every seed
   is used for exactly one keystream, so the fixed IV never repeats under one key. The
   same expansion of a public seed gives public randomness every party can recompute
@@ -28,7 +30,7 @@ from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
-from .constants import KEY_BYTES, LABEL_MASK_SEED, LABEL_SHARE_KEY, NONCE_BYTES
+from .constants import KEY_BYTES, LABEL_MASK_SEED, LABEL_SEED_COMMITMENT, LABEL_SHARE_KEY, NONCE_BYTES
 from .errors import BadSignature, DecryptionError, MalformedMessage
 
 _ZERO_IV = bytes(16)
@@ -91,6 +93,14 @@ def share_keys(shared_secret: bytes, session_id: bytes, me: int, peer: int) -> t
 def mask_seed(shared_secret: bytes, session_id: bytes, u: int, v: int) -> bytes:
     """Pairwise mask seed s_uv; symmetric in u and v, so both ends derive the same one."""
     return derive_key(shared_secret, session_id, LABEL_MASK_SEED, min(u, v), max(u, v))
+
+
+def seed_commitment(session_id: bytes, client: int, seed: bytes) -> bytes:
+    """SHA-256(label | session | client | b_u): binding, and hiding because b_u is 32 random bytes."""
+    digest = hashes.Hash(hashes.SHA256())
+    for part in (LABEL_SEED_COMMITMENT, session_id, struct.pack(">I", client), seed):
+        digest.update(part)
+    return digest.finalize()
 
 
 def encrypt(key: bytes, plaintext: bytes, associated_data: bytes) -> bytes:

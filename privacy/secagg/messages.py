@@ -24,6 +24,7 @@ from typing import Callable, ClassVar, NamedTuple, Sequence, TypeVar
 import numpy as np
 
 from .constants import (
+    DIGEST_BYTES,
     KEY_BYTES,
     LABEL_ADVERTISE,
     LABEL_KEY_SET,
@@ -58,11 +59,12 @@ class MessageType(IntEnum):
 
 
 class KeyEntry(NamedTuple):
-    """One client's advertised public keys and its identity signature over them."""
+    """One client's advertised public keys, its commitment to b_u, and its identity signature over them."""
 
     client: int
     cipher_key: bytes  # X25519 public key for share encryption
     mask_key: bytes  # X25519 public key for pairwise mask seeds
+    seed_commitment: bytes  # crypto.seed_commitment of its self-mask seed b_u
     signature: bytes
 
 
@@ -86,8 +88,10 @@ class SignatureEntry(NamedTuple):
 # -- signed payloads and associated data: what exactly is bound to what ---------------
 
 
-def advertise_payload(session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes) -> bytes:
-    return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key
+def advertise_payload(
+    session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes, seed_commitment: bytes
+) -> bytes:
+    return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key + seed_commitment
 
 
 def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
@@ -98,7 +102,7 @@ def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
     """
     digest = hashlib.sha256(LABEL_KEY_SET + session_id)
     for entry in sorted(entries):
-        digest.update(_U32.pack(entry.client) + entry.cipher_key + entry.mask_key)
+        digest.update(_U32.pack(entry.client) + entry.cipher_key + entry.mask_key + entry.seed_commitment)
     return digest.digest()
 
 
@@ -145,20 +149,23 @@ class Message:
 
 @dataclass(frozen=True)
 class AdvertiseKeys(Message):
-    """Client -> server, AdvertiseKeys: two fresh X25519 public keys, signed with the session id."""
+    """Client -> server, AdvertiseKeys: two fresh X25519 public keys and a commitment to b_u,
+    signed with the session id."""
 
     TYPE = MessageType.ADVERTISE_KEYS
     STAGE = Stage.ADVERTISE
     cipher_key: bytes
     mask_key: bytes
+    seed_commitment: bytes
     signature: bytes
 
     def entry(self) -> KeyEntry:
-        return KeyEntry(self.sender, self.cipher_key, self.mask_key, self.signature)
+        return KeyEntry(self.sender, self.cipher_key, self.mask_key, self.seed_commitment, self.signature)
 
     def _write_body(self, writer):
         writer.raw(self.cipher_key, KEY_BYTES)
         writer.raw(self.mask_key, KEY_BYTES)
+        writer.raw(self.seed_commitment, DIGEST_BYTES)
         writer.raw(self.signature, SIGNATURE_BYTES)
 
     @classmethod
@@ -167,6 +174,7 @@ class AdvertiseKeys(Message):
             **header,
             cipher_key=reader.raw(KEY_BYTES),
             mask_key=reader.raw(KEY_BYTES),
+            seed_commitment=reader.raw(DIGEST_BYTES),
             signature=reader.raw(SIGNATURE_BYTES),
         )
 
@@ -188,7 +196,7 @@ class KeyDirectory(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        entries = reader.records(reader.key_entry, 4 + 2 * KEY_BYTES + SIGNATURE_BYTES)
+        entries = reader.records(reader.key_entry, 4 + 2 * KEY_BYTES + DIGEST_BYTES + SIGNATURE_BYTES)
         return cls(**header, entries=tuple(entries))
 
 
@@ -404,6 +412,7 @@ class _Writer:
         self.u32(entry.client)
         self.raw(entry.cipher_key, KEY_BYTES)
         self.raw(entry.mask_key, KEY_BYTES)
+        self.raw(entry.seed_commitment, DIGEST_BYTES)
         self.raw(entry.signature, SIGNATURE_BYTES)
 
     def sealed(self, item: SealedShares) -> None:
@@ -468,7 +477,9 @@ class _Reader:
         return ids
 
     def key_entry(self) -> KeyEntry:
-        return KeyEntry(self.u32(), self.raw(KEY_BYTES), self.raw(KEY_BYTES), self.raw(SIGNATURE_BYTES))
+        return KeyEntry(
+            self.u32(), self.raw(KEY_BYTES), self.raw(KEY_BYTES), self.raw(DIGEST_BYTES), self.raw(SIGNATURE_BYTES)
+        )
 
     def sealed(self) -> SealedShares:
         return SealedShares(self.u32(), self.raw(SHARE_CIPHERTEXT_BYTES))

@@ -188,7 +188,7 @@ class Server:
 
     def _check_keys(self, message: AdvertiseKeys) -> None:
         session, sender = self.config.session_id, message.sender
-        payload = advertise_payload(session, sender, message.cipher_key, message.mask_key)
+        payload = advertise_payload(session, sender, message.cipher_key, message.mask_key, message.seed_commitment)
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
     def _check_shares(self, message: EncryptedShares) -> None:
@@ -288,8 +288,23 @@ class Server:
                 mask_key_shares[item.peer].append((holder + 1, item.share))
         survivors = set(state.survivors)
         dropped = sorted(state.shared - survivors)
-        seeds = {v: self._reconstruct(self_mask_shares[v], f"self-mask seed of client {v}") for v in survivors}
-        mask_keys = {v: self._reconstruct(mask_key_shares[v], f"mask key of client {v}") for v in dropped}
+        session, keys = self.config.session_id, state.keys
+        seeds = {
+            v: self._reconstruct(
+                self_mask_shares[v],
+                f"self-mask seed of client {v}",
+                lambda seed, v=v: crypto.seed_commitment(session, v, seed) == keys[v].seed_commitment,
+            )
+            for v in survivors
+        }
+        mask_keys = {
+            v: self._reconstruct(
+                mask_key_shares[v],
+                f"mask key of client {v}",
+                lambda key, v=v: crypto.public_bytes(X25519PrivateKey.from_private_bytes(key)) == keys[v].mask_key,
+            )
+            for v in dropped
+        }
 
         total = state.masked_sum.copy()
         expander = crypto.MaskExpander(self.config.length, self.config.encoding.dtype)
@@ -297,8 +312,6 @@ class Server:
             expander.subtract(total, seeds[v])
         for v in dropped:
             private = X25519PrivateKey.from_private_bytes(mask_keys[v])
-            if crypto.public_bytes(private) != state.keys[v].mask_key:
-                raise ReconstructionError(f"reconstructed mask key of client {v} contradicts its advertised key")
             for u in sorted(state.topology.graph.neighbours(v) & survivors):
                 shared_secret = crypto.agree(private, state.keys[u].mask_key)
                 seed = crypto.mask_seed(shared_secret, self.config.session_id, u, v)
@@ -324,12 +337,26 @@ class Server:
                 f"holders left, so the sum cannot be unmasked: aborting before anything is revealed"
             )
 
-    def _reconstruct(self, shares: list[tuple[int, int]], what: str) -> bytes:
+    def _reconstruct(self, shares: list[shamir.Share], what: str, valid: Callable[[bytes], bool]) -> bytes:
+        """The secret from t shares, checked by ``valid`` (its commitment, or its public key).
+
+        If the check fails, the other shares that arrived tell which holders sent a wrong
+        share; the error names them (a holder is client x - 1 for the share at x).
+        """
         t = self.config.threshold
         if len(shares) < t:
             raise ThresholdError(f"{len(shares)} shares of the {what} arrived, threshold is {t}")
-        xs, ys = zip(*shares[:t])
-        return shamir.element_to_secret(shamir.reconstruct(xs, ys))
+        secret = shamir.recover(shares[:t])
+        if secret is not None and valid(secret):
+            return secret
+        bad = shamir.corrupted_points(shares, t, valid)
+        if bad is None:
+            holders = [x - 1 for x, _ in shares]
+            blame = f"the {len(shares)} shares from holders {holders} cannot tell which of them are wrong"
+        else:
+            plural = "s" if len(bad) > 1 else ""
+            blame = f"corrupted share{plural} from holder{plural} {', '.join(str(x - 1) for x in bad)}"
+        raise ReconstructionError(f"reconstructed {what} fails its check: {blame}")
 
 
 _VALIDATORS: dict[type, Callable[[Server, Message], None]] = {

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import secrets
 from functools import lru_cache
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -70,6 +70,38 @@ def reconstruct(xs: Sequence[int], ys: Sequence[int]) -> int:
     """The secret shared at points ``xs``; exactly ``threshold`` shares should be passed."""
     weights = lagrange_at_zero(tuple(xs))
     return sum(w * y for w, y in zip(weights, ys, strict=True)) % PRIME
+
+
+Share = tuple[int, int]  # (x, y): the polynomial's value y at x
+
+
+def recover(shares: Sequence[Share]) -> bytes | None:
+    """The 32-byte secret ``shares`` interpolate to, or None if they give no 32-byte value."""
+    xs, ys = zip(*shares)
+    element = reconstruct(xs, ys)
+    return None if element >> (8 * SECRET_BYTES) else element_to_secret(element)
+
+
+def corrupted_points(shares: Sequence[Share], threshold: int, valid: Callable[[bytes], bool]) -> list[int] | None:
+    """The x of every share off the polynomial of the valid secret, or None if undecidable.
+
+    For when the first ``threshold`` shares give a secret that ``valid`` rejects: each
+    subset of ``threshold`` of the first ``threshold + 1`` shares is tried; one that gives
+    a valid secret fixes the true polynomial, and a share (x, y) lies on it exactly when
+    it and ``threshold - 1`` shares of that subset interpolate to the same secret. None
+    when there are only ``threshold`` shares, or more than one of the first
+    ``threshold + 1`` is wrong.
+    """
+    candidates = list(shares[: threshold + 1])
+    if len(candidates) <= threshold:
+        return None
+    for left_out in range(len(candidates)):
+        subset = candidates[:left_out] + candidates[left_out + 1 :]
+        secret = recover(subset)
+        if secret is not None and valid(secret):
+            anchors = subset[: threshold - 1]
+            return [x for x, y in shares if (x, y) not in subset and recover(anchors + [(x, y)]) != secret]
+    return None
 
 
 def secret_to_element(secret: bytes) -> int:

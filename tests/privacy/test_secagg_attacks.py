@@ -12,7 +12,9 @@ import pytest
 
 from privacy.clustering import KMeansClient, secure_kmeans
 from privacy.secagg import (
+    BadSignature,
     ConfigurationError,
+    ReconstructionError,
     SecureAggregator,
     ServerView,
     ThresholdError,
@@ -252,3 +254,50 @@ def test_the_server_refuses_to_unmask_disconnected_survivors():
     with pytest.raises(ThresholdError, match="not connected"):
         _rounds(router, [Stage.SHARE, Stage.MASKED_INPUT], downloads)
     assert deployment.server.stage is Stage.MASKED_INPUT  # no survivor list went out
+
+
+# -- item 11: reconstructed secrets are checked; a bad share is traced to its holder -------
+
+
+def _unmask_uploads(drop=None):
+    deployment = setup([np.full(4, float(i)) for i in range(5)], threshold=3, clip=8.0)
+    router = Router(deployment, drop)
+    downloads = _rounds(router, [*_UNTIL_CONSISTENCY, Stage.CONSISTENCY])
+    return deployment, router, router.client_round(Stage.UNMASK, downloads)
+
+
+def _corrupt(raw: bytes, field: str, peer: int) -> bytes:
+    response = decode(raw)
+    shares = tuple(s._replace(share=s.share + 1) if s.peer == peer else s for s in getattr(response, field))
+    return dataclasses.replace(response, **{field: shares}).encode()
+
+
+def test_a_corrupted_self_mask_share_is_detected_and_its_holder_named():
+    """It used to reconstruct a wrong b_3 and silently corrupt the sum."""
+    deployment, router, uploads = _unmask_uploads()
+    uploads[0] = _corrupt(uploads[0], "self_mask_shares", peer=3)
+    with pytest.raises(ReconstructionError, match="self-mask seed of client 3 fails its check: corrupted share from holder 0$"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_a_corrupted_mask_key_share_is_traced_to_its_holder_too():
+    deployment, router, uploads = _unmask_uploads({"masked_input": [4]})
+    uploads[1] = _corrupt(uploads[1], "mask_key_shares", peer=4)
+    with pytest.raises(ReconstructionError, match="mask key of client 4 fails its check: corrupted share from holder 1$"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_with_only_t_shares_the_failing_secret_is_still_named():
+    deployment, router, uploads = _unmask_uploads({"unmask": [3, 4]})
+    uploads[2] = _corrupt(uploads[2], "self_mask_shares", peer=0)
+    with pytest.raises(ReconstructionError, match=r"self-mask seed of client 0 fails its check: .* holders \[0, 1, 2\]"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_the_commitment_is_signed_with_the_keys():
+    deployment = setup([np.ones(2)] * 5, threshold=3)
+    downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
+    directory = decode(downloads[0])
+    entries = tuple(e._replace(seed_commitment=bytes(32)) if e.client == 2 else e for e in directory.entries)
+    with pytest.raises(BadSignature, match="client 2"):
+        deployment.clients[0].handle(dataclasses.replace(directory, entries=entries).encode())

@@ -266,8 +266,8 @@ _SESSION = bytes(range(SESSION_ID_BYTES))
 def _examples() -> list:
     key, sig = bytes(range(32)), bytes(range(64))
     return [
-        AdvertiseKeys(_SESSION, 3, SERVER, cipher_key=key, mask_key=key[::-1], signature=sig),
-        KeyDirectory(_SESSION, SERVER, 3, entries=(KeyEntry(1, key, key, sig), KeyEntry(3, key, key, sig))),
+        AdvertiseKeys(_SESSION, 3, SERVER, cipher_key=key, mask_key=key[::-1], seed_commitment=key, signature=sig),
+        KeyDirectory(_SESSION, SERVER, 3, entries=(KeyEntry(1, key, key, key, sig), KeyEntry(3, key, key, key, sig))),
         ShareBundle(_SESSION, SERVER, 3, shares=(SealedShares(0, bytes(SHARE_CIPHERTEXT_BYTES)),)),
         MaskedInput(_SESSION, 3, SERVER, vector=np.arange(5, dtype="<u8")),
         SurvivorList(_SESSION, SERVER, 3, survivors=(0, 3, 9)),

@@ -110,8 +110,8 @@ def test_substituted_key_is_refused():
     swapped = []
     for entry in directory.entries:
         if entry.client == 2:
-            payload = advertise_payload(deployment.config.session_id, 2, entry.cipher_key, mask_key)
-            entry = KeyEntry(2, entry.cipher_key, mask_key, crypto.sign(attacker, payload))
+            payload = advertise_payload(deployment.config.session_id, 2, entry.cipher_key, mask_key, entry.seed_commitment)
+            entry = entry._replace(mask_key=mask_key, signature=crypto.sign(attacker, payload))
         swapped.append(entry)
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=tuple(swapped)), BadSignature)
     _finish(router, Stage.SHARE, downloads, inputs)
@@ -135,7 +135,7 @@ def test_directory_without_own_keys_or_with_strangers_is_inconsistent():
     router, downloads = _run_until(deployment, Stage.SHARE)
     entries = decode(downloads[VICTIM]).entries
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=entries[1:]), InconsistentRequest)
-    stranger = KeyEntry(9, entries[1].cipher_key, entries[1].mask_key, entries[1].signature)
+    stranger = entries[1]._replace(client=9)
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=entries + (stranger,)), InconsistentRequest)
     _finish(router, Stage.SHARE, downloads, inputs)
 
