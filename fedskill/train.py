@@ -41,7 +41,7 @@ from fedskill.dropout import DropoutInjector
 from fedskill.recording import RunRecorder
 from audit.ledger import read_entries
 from privacy.aggregation import PlaintextAggregator, SumAggregator
-from privacy.secagg import SecureAggregator, ThresholdError
+from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
 
 CHECKPOINTS = "checkpoints"
 ACCOUNTANT_FILE = "accountant.json"  # a DP client's accountant, in its private directory
@@ -191,11 +191,15 @@ def resume_run_dir(run_dir: Path) -> Config:
 
 
 def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInjector) -> SumAggregator:
-    """Secure aggregation by default; the plaintext reference only when asked for."""
+    """Secure aggregation by default; the plaintext reference only when asked for.
+
+    Each client's participation log lives in its own directory of the run, so a resumed
+    run keeps it: a re-run round is never unmasked for a second survivor set."""
     if not config.secagg.enabled:
         return PlaintextAggregator(on_instance=recorder.plaintext_instance)
+    roster = range(config.federation.clients)
     return SecureAggregator(
-        roster=range(config.federation.clients),
+        roster=roster,
         threshold=config.secagg.threshold,
         graph=config.secagg.graph,
         degree=config.secagg.degree,
@@ -203,6 +207,7 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
         bits=config.secagg.bits,
         dropouts=dropouts,
         on_instance=recorder.secure_instance,
+        participation={c: ParticipationLog(recorder.client_dir(c) / "secagg_participation.json") for c in roster},
     )
 
 

@@ -20,6 +20,8 @@ from .errors import (
     InputError,
     MalformedMessage,
     Misaddressed,
+    ParticipationConflict,
+    ParticipationLogError,
     ProtocolError,
     ReconstructionError,
     ReplayedMessage,
@@ -30,6 +32,7 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
+from .participation import ParticipationLog
 from .server import ServerView
 from .simulation import DEFAULT_CLIP, SimulationResult, rounding_generator, simulate
 
@@ -44,6 +47,9 @@ __all__ = [
     "InputError",
     "MalformedMessage",
     "Misaddressed",
+    "ParticipationConflict",
+    "ParticipationLog",
+    "ParticipationLogError",
     "ProtocolError",
     "ReconstructionError",
     "ReplayedMessage",

@@ -19,6 +19,7 @@ from . import crypto
 from .config import ThresholdSpec, check_threshold, resolve_threshold
 from .encoding import FixedPoint
 from .errors import ConfigurationError, InputError
+from .participation import ParticipationLog, UnmaskGuard
 from .simulation import DEFAULT_CLIP, Router, SimulationResult, setup
 
 DropoutHook = Callable[[str, tuple[int, ...]], Mapping[str, Iterable[int]]]
@@ -44,6 +45,10 @@ class SecureAggregator:
     - ``dropouts``: called before every instance to inject dropouts (tests, experiments);
       :meth:`schedule_dropouts` does the same for the next instance only.
     - ``on_instance``: called after every completed instance with its full result.
+    - ``participation``: client id -> that client's :class:`ParticipationLog`, for every
+      roster id. A client then answers Unmask for each purpose for one survivor set only,
+      across instances and restarts (a re-run round cannot yield a second, different sum);
+      another set raises :class:`ParticipationConflict`, a :class:`ThresholdError`.
     - ``seed``: fixes the public random choices of every instance (graph, rounding), for
       reproducible experiments; secrets never depend on it.
 
@@ -62,6 +67,7 @@ class SecureAggregator:
         frac_bits: int | None = None,
         dropouts: DropoutHook | None = None,
         on_instance: InstanceHook | None = None,
+        participation: Mapping[int, ParticipationLog] | None = None,
         seed: int | None = None,
     ) -> None:
         self.roster = tuple(sorted(set(roster)))
@@ -79,6 +85,10 @@ class SecureAggregator:
         self.frac_bits = frac_bits
         self._dropouts = dropouts
         self._on_instance = on_instance
+        if participation is not None and not set(self.roster) <= participation.keys():
+            missing = sorted(set(self.roster) - participation.keys())
+            raise ConfigurationError(f"no participation log for roster clients {missing}")
+        self._participation = participation
         self._seed = seed
         self._identities = {client: crypto.new_identity_key() for client in self.roster}
         self._scheduled: Mapping[str, Iterable[int]] | None = None
@@ -107,6 +117,9 @@ class SecureAggregator:
             frac_bits=self.frac_bits,
             seed=self._instance_seed(),
             identities=[self._identities[client] for client in ids],
+            guards=None if self._participation is None else [
+                UnmaskGuard(self._participation[client], purpose, ids) for client in ids
+            ],
         )
         result = Router(deployment, self._drop_schedule(purpose, ids)).run()
         self.instances += 1

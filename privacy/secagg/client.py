@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import time
 from dataclasses import dataclass
-from typing import Callable, Mapping, NamedTuple
+from typing import AbstractSet, Callable, Mapping, NamedTuple
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -144,13 +144,19 @@ class Client:
         identity: Ed25519PrivateKey,
         data: np.ndarray,
         rounding: np.random.Generator,
+        unmask_guard: Callable[[AbstractSet[int]], None] | None = None,
     ) -> None:
-        """``identity`` must match ``config.roster[index]``; ``rounding`` drives stochastic rounding."""
+        """``identity`` must match ``config.roster[index]``; ``rounding`` drives stochastic rounding.
+
+        ``unmask_guard`` is called with the survivor list just before the client answers
+        Unmask, and may refuse by raising (see :class:`participation.UnmaskGuard`).
+        """
         self.config = config
         self.index = index
         self._identity = identity
         self._data = data
         self._rounding = rounding
+        self._unmask_guard = unmask_guard
         self.state: ClientState = Fresh()
         self.report: MaskingReport | None = None
         self._accepted: frozenset[bytes] = frozenset()
@@ -307,6 +313,8 @@ class Client:
             crypto.verify(config.roster[entry.signer], entry.signature, state.signed_payload, what=what)
         if len(signers) < config.threshold:
             raise ThresholdError(f"{len(signers)} valid signatures on the survivor list, threshold {config.threshold}")
+        if self._unmask_guard is not None:
+            self._unmask_guard(state.survivors)
         reply = UnmaskResponse(
             config.session_id,
             self.index,

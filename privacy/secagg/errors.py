@@ -32,6 +32,18 @@ class ThresholdError(SecAggError):
     """
 
 
+class ParticipationConflict(ThresholdError):
+    """A client refuses to unmask a purpose for a second, different survivor set.
+
+    The two sums would differ by individual uploads. To the server this is a dropout: the
+    instance cannot be unmasked, and the caller skips it like any other threshold failure.
+    """
+
+
+class ParticipationLogError(SecAggError):
+    """A client's participation log cannot be read; nothing is unmasked until it is fixed."""
+
+
 class ReconstructionError(SecAggError):
     """Shares that passed every check reconstruct to a secret that contradicts its key."""
 

@@ -29,6 +29,7 @@ from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
 from .errors import ConfigurationError, InputError
 from .graph import Graph, default_degree
+from .participation import UnmaskGuard
 from .server import Server, ServerView
 
 DEFAULT_CLIP = 2.0**16
@@ -143,10 +144,13 @@ def setup(
     frac_bits: int | None = None,
     seed: int | None = None,
     identities: Sequence[Ed25519PrivateKey] | None = None,
+    guards: Sequence[UnmaskGuard | None] | None = None,
 ) -> Deployment:
     """Check the configuration, then create the roster, the clients and the server.
 
     ``identities`` are long-term Ed25519 keys, one per client; fresh ones if omitted.
+    ``guards`` are the clients' participation checks (:class:`UnmaskGuard`), one per
+    client (None: no check).
     ``federation_size`` is the number of clients in the whole federation (default: these
     inputs' clients); thresholds are resolved against it. Raises :class:`ConfigurationError`
     (or :class:`WrapAroundError`) for an unusable or insecure configuration,
@@ -164,8 +168,10 @@ def setup(
     chosen = default_degree(num_clients) if degree is None else degree
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
-    if len(identities) != num_clients:
-        raise ConfigurationError(f"{len(identities)} identities for {num_clients} clients")
+    if guards is None:
+        guards = [None] * num_clients
+    if len(identities) != num_clients or len(guards) != num_clients:
+        raise ConfigurationError(f"{len(identities)} identities and {len(guards)} guards for {num_clients} clients")
     config = SessionConfig(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
         roster=tuple(crypto.public_bytes(key) for key in identities),
@@ -177,7 +183,8 @@ def setup(
         length=vectors[0].shape[0],
     )
     clients = [
-        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i)) for i in range(num_clients)
+        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i), guards[i])
+        for i in range(num_clients)
     ]
     return Deployment(config, clients, Server(config), time.perf_counter() - start)
 

@@ -100,6 +100,12 @@ def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp
                       for stage, ids in e["dropouts"].items() if ids}
     assert dropped_stages, "dropouts must show in the ledger by stage"
     assert set(metrics["clients"]) == {str(i) for i in range(10)}
+    # Each client's participation log (its own directory) holds the survivor set of every
+    # instance it answered Unmask for: a resumed run cannot unmask another one.
+    for entry in (e for e in entries if e["kind"] == "secagg_instance"):
+        for client in entry["participants"]["unmask"]:
+            log = json.loads((run / "clients" / str(client) / "secagg_participation.json").read_text())
+            assert log["purposes"][entry["purpose"]] == entry["included"]
 
 
 def test_rounds_below_threshold_are_skipped_from_the_last_good_state(tmp_path):

@@ -6,6 +6,7 @@ review notes); each now shows the attack refused with a typed error.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -14,6 +15,9 @@ from privacy.clustering import KMeansClient, secure_kmeans
 from privacy.secagg import (
     BadSignature,
     ConfigurationError,
+    ParticipationConflict,
+    ParticipationLog,
+    ParticipationLogError,
     ReconstructionError,
     SecureAggregator,
     ServerView,
@@ -26,7 +30,8 @@ from privacy.secagg.config import SessionConfig, check_graph
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.graph import Graph, derive_graph
-from privacy.secagg.messages import AdvertiseKeys, decode, key_set_digest
+from privacy.secagg.messages import AdvertiseKeys, MaskedInput, UnmaskResponse, decode, key_set_digest
+from privacy.secagg.server import Server
 from privacy.secagg.simulation import Router, setup
 
 
@@ -301,3 +306,58 @@ def test_the_commitment_is_signed_with_the_keys():
     entries = tuple(e._replace(seed_commitment=bytes(32)) if e.client == 2 else e for e in directory.entries)
     with pytest.raises(BadSignature, match="client 2"):
         deployment.clients[0].handle(dataclasses.replace(directory, entries=entries).encode())
+
+
+# -- item 10: a re-run round cannot be unmasked for a second survivor set -----------------
+
+
+def _logs(directory) -> dict[int, ParticipationLog]:
+    return {c: ParticipationLog(directory / f"client{c}.json") for c in range(5)}
+
+
+def test_a_resumed_round_is_not_unmasked_for_other_survivors(tmp_path, monkeypatch):
+    """Without DP a re-run round uploads the same vectors: with client 4 gone the second
+    time, the difference of the two sums would be client 4's upload exactly."""
+    inputs = {c: np.linspace(-1, 1, 6) * (c + 1) for c in range(5)}
+    options = {"roster": range(5), "threshold": 0.6, "clip": 8.0}
+    first = SecureAggregator(participation=_logs(tmp_path), **options).aggregate(inputs, purpose="round3/weights")
+    assert first.included == (0, 1, 2, 3, 4)
+
+    received: list[type] = []
+    original = Server.receive
+
+    def spy(self, raw, sender):  # test-only: what reaches the server
+        received.append(type(decode(raw)))
+        original(self, raw, sender)
+
+    monkeypatch.setattr(Server, "receive", spy)
+    resumed = SecureAggregator(participation=_logs(tmp_path), **options)  # a new process: logs read back
+    resumed.schedule_dropouts({"masked_input": [4]})
+    with pytest.raises(ParticipationConflict, match="round3/weights: this client already helped unmask"):
+        resumed.aggregate(inputs, purpose="round3/weights")
+    assert MaskedInput in received and UnmaskResponse not in received  # no second sum
+    assert issubclass(ParticipationConflict, ThresholdError)  # fedskill.train skips the round
+
+    again = resumed.aggregate(inputs, purpose="round3/weights")  # the same survivors: the same sum
+    assert again.included == first.included and np.allclose(again.sum, first.sum)
+    resumed.schedule_dropouts({"masked_input": [4]})
+    assert resumed.aggregate(inputs, purpose="round4/weights").included == (0, 1, 2, 3)  # another purpose
+
+
+def test_the_participation_log_is_atomic_json_and_refuses_a_corrupt_file(tmp_path):
+    path = tmp_path / "secagg_participation.json"
+    log = ParticipationLog(path)
+    log.admit("round0/weights", [3, 1, 2])
+    log.admit("round0/weights", (1, 2, 3))
+    assert json.loads(path.read_text()) == {"format": 1, "purposes": {"round0/weights": [1, 2, 3]}}
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # the temporary file was renamed
+    assert ParticipationLog(path).survivors("round0/weights") == (1, 2, 3)
+    with pytest.raises(ParticipationConflict):
+        ParticipationLog(path).admit("round0/weights", [1, 2])
+    for text in ('{"format": 1, "purposes": {"r": [1, "2"]}}', "[]", '{"purposes": {}}', "{not json"):
+        path.write_text(text)
+        with pytest.raises(ParticipationLogError, match=f"^{path}: .*") as error:
+            ParticipationLog(path)
+        assert "\n" not in str(error.value)
+    with pytest.raises(ConfigurationError, match=r"no participation log for roster clients \[4\]"):
+        SecureAggregator(roster=range(5), participation={c: log for c in range(4)})
