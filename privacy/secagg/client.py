@@ -40,7 +40,6 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
-from .graph import prune
 from .messages import (
     SHARE_PLAINTEXT_BYTES,
     AdvertiseKeys,
@@ -209,12 +208,11 @@ class Client:
             raise InconsistentRequest("key directory lists clients outside the roster")
         if entries.get(me) != state.entry:
             raise InconsistentRequest("key directory does not carry this client's own keys")
+        config.require_floor(len(entries), "advertised keys")
         topology = config.topology(message.entries)
-        alive = prune(topology.graph, entries.keys(), config.threshold)
-        if me not in alive:
-            raise ThresholdError(f"this client has fewer than {config.threshold} live holders")
-        config.require_floor(len(alive), f"advertised keys and have {config.threshold} live holders")
-        holders = sorted(topology.graph.holders(me) & alive)
+        holders = sorted(topology.graph.holders(me) & entries.keys())
+        if len(holders) < config.threshold:
+            raise ThresholdError(f"{len(holders)} of this client's holders advertised keys, threshold {config.threshold}")
         for peer in holders:
             entry = entries[peer]
             payload = advertise_payload(

@@ -2,7 +2,7 @@
 
 A :class:`SessionConfig` is fixed at set-up. It does not contain the sparse graph: that is
 derived after AdvertiseKeys from the keys the clients advertised (:meth:`SessionConfig.topology`),
-by the server and by every client on its own, and checked (:func:`check_graph`) before use.
+by the server and by every client on its own, and checked (:func:`graph.check_graph`) before use.
 """
 from __future__ import annotations
 
@@ -117,7 +117,7 @@ class SessionConfig:
         sum on its own (Bell et al., CCS 2020, require the same of SecAgg+).
         """
         self.require_floor(len(survivors), what)
-        if not is_connected(graph, survivors):
+        if not is_connected(graph, frozenset(survivors)):
             raise ThresholdError(
                 f"the {len(survivors)} clients who {what} are not connected in the graph; "
                 f"unmasking them would reveal the sum of each separate piece"
@@ -126,32 +126,9 @@ class SessionConfig:
     def topology(self, entries: Sequence[KeyEntry]) -> Topology:
         """The graph of this instance, from the advertised keys; checked before it is returned."""
         digest = key_set_digest(self.session_id, entries)
-        graph = derive_graph(self.num_clients, self.degree, digest)
-        check_graph(graph, self.threshold)
+        graph = derive_graph(self.num_clients, self.degree, digest)  # checked: symmetric, regular, connected
+        check_threshold(self.threshold, graph.neighbourhood_size)  # hence a majority of every neighbourhood
         return Topology(digest, graph)
-
-
-def check_graph(graph: Graph, threshold: int) -> None:
-    """Refuse a graph the protocol's guarantees do not cover.
-
-    It must be undirected (holding is mutual), regular with every client among its own
-    holders (one threshold fits every neighbourhood, and it is a strict majority of each:
-    :func:`check_threshold`) and connected (in a graph of several components an honest
-    run would reveal the sum of each).
-    """
-    n = graph.num_clients
-    for u, holders in enumerate(graph.holder_sets):
-        if u not in holders or not holders <= set(range(n)):
-            raise ConfigurationError(f"client {u}'s holders must include itself and only clients 0..{n - 1}")
-        if any(u not in graph.holder_sets[v] for v in holders):
-            raise ConfigurationError(f"the graph is not symmetric at client {u}")
-        if len(holders) != len(graph.holder_sets[0]):
-            raise ConfigurationError(
-                f"the graph is not regular: client {u} has {len(holders)} holders, client 0 {len(graph.holder_sets[0])}"
-            )
-    if not is_connected(graph, range(n)):
-        raise ConfigurationError("the graph is not connected")
-    check_threshold(threshold, graph.neighbourhood_size)
 
 
 def check_threshold(threshold: int, holders: int) -> None:

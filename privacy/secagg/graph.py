@@ -121,16 +121,17 @@ def derive_graph(num_clients: int, degree: int, key_digest: bytes) -> Graph:
 
     ``degree >= num_clients - 1`` is the complete graph. Otherwise the first connected
     graph among :func:`random_regular_graph` draws seeded by
-    SHA-256(label | key digest | attempt). Cached: in the in-process simulation every
-    client asks for the same graph, which is then built once; in a deployment each party
-    builds it once per instance.
+    SHA-256(label | key digest | attempt), checked by :func:`check_graph`. Cached: in the
+    in-process simulation every client asks for the same graph, which is then built and
+    checked once; in a deployment each party does both once per instance.
     """
     if degree >= num_clients - 1:
         return complete_graph(num_clients)
     for attempt in range(_CONNECTED_ATTEMPTS):
         seed = hashlib.sha256(LABEL_GRAPH + key_digest + struct.pack(">I", attempt)).digest()
         graph = random_regular_graph(num_clients, degree, seed)
-        if is_connected(graph, range(num_clients)):
+        if is_connected(graph, frozenset(range(num_clients))):
+            check_graph(graph)  # what the construction promises, checked before anyone uses it
             return graph
     raise ConfigurationError(
         f"no connected {degree}-regular graph on {num_clients} clients in {_CONNECTED_ATTEMPTS} draws; "
@@ -138,17 +139,43 @@ def derive_graph(num_clients: int, degree: int, key_digest: bytes) -> Graph:
     )
 
 
-def is_connected(graph: Graph, clients: AbstractSet[int] | range) -> bool:
-    """Whether ``clients`` induce a connected subgraph of ``graph`` (the empty set does not)."""
-    members = set(clients)
+def check_graph(graph: Graph) -> None:
+    """Refuse a graph the protocol's guarantees do not cover.
+
+    It must be undirected (holding is mutual), regular with every client among its own
+    holders (so one threshold is a strict majority of every neighbourhood) and connected
+    (in a graph of several components an honest run would reveal the sum of each).
+    """
+    n, size = graph.num_clients, len(graph.holder_sets[0])
+    everyone = frozenset(range(n))
+    for u, holders in enumerate(graph.holder_sets):
+        if u not in holders or not holders <= everyone:
+            raise ConfigurationError(f"client {u}'s holders must include itself and only clients 0..{n - 1}")
+        if len(holders) != size:
+            raise ConfigurationError(f"the graph is not regular: client {u} has {len(holders)} holders, client 0 {size}")
+        for v in holders:
+            if u not in graph.holder_sets[v]:
+                raise ConfigurationError(f"the graph is not symmetric: {v} holds for {u}, not {u} for {v}")
+    if not is_connected(graph, everyone):
+        raise ConfigurationError("the graph is not connected")
+
+
+@lru_cache(maxsize=16)
+def is_connected(graph: Graph, members: frozenset[int]) -> bool:
+    """Whether ``members`` induce a connected subgraph of ``graph`` (the empty set does not).
+
+    Cached, as a pure function of public values: in the in-process simulation every
+    client checks the same survivor list.
+    """
     if not members:
         return False
     start = min(members)
     seen, queue = {start}, deque([start])
     while queue:
-        for v in (graph.neighbours(queue.popleft()) & members) - seen:
-            seen.add(v)
-            queue.append(v)
+        for v in graph.holder_sets[queue.popleft()]:
+            if v in members and v not in seen:
+                seen.add(v)
+                queue.append(v)
     return len(seen) == len(members)
 
 

@@ -44,6 +44,11 @@ HEADER = struct.Struct(">4sBBB16sII")
 _U32 = struct.Struct(">I")
 SHARE_PLAINTEXT_BYTES = 2 * ELEMENT_BYTES  # self-mask share || mask-key share
 SHARE_CIPHERTEXT_BYTES = NONCE_BYTES + SHARE_PLAINTEXT_BYTES + TAG_BYTES
+# Fixed-size records of the u32-counted lists, each led by its u32 client id.
+_KEY_ENTRY = struct.Struct(f">I{KEY_BYTES}s{KEY_BYTES}s{DIGEST_BYTES}s{SIGNATURE_BYTES}s")
+_SEALED = struct.Struct(f">I{SHARE_CIPHERTEXT_BYTES}s")
+_SIGNATURE_ENTRY = struct.Struct(f">I{SIGNATURE_BYTES}s")
+_REVEALED = struct.Struct(f">I{ELEMENT_BYTES}s")
 
 
 class MessageType(IntEnum):
@@ -100,10 +105,8 @@ def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
     The keys are fresh for the instance and drawn by the clients after the session id
     was fixed, so nobody can choose the digest.
     """
-    digest = hashlib.sha256(LABEL_KEY_SET + session_id)
-    for entry in sorted(entries):
-        digest.update(_U32.pack(entry.client) + entry.cipher_key + entry.mask_key + entry.seed_commitment)
-    return digest.digest()
+    keys = b"".join(_U32.pack(e.client) + e.cipher_key + e.mask_key + e.seed_commitment for e in sorted(entries))
+    return hashlib.sha256(LABEL_KEY_SET + session_id + keys).digest()
 
 
 def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int]) -> bytes:
@@ -196,7 +199,7 @@ class KeyDirectory(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        entries = reader.records(reader.key_entry, 4 + 2 * KEY_BYTES + DIGEST_BYTES + SIGNATURE_BYTES)
+        entries = reader.records(_KEY_ENTRY, KeyEntry._make)
         return cls(**header, entries=tuple(entries))
 
 
@@ -209,7 +212,7 @@ class _SealedSharesMessage(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        return cls(**header, shares=tuple(reader.records(reader.sealed, 4 + SHARE_CIPHERTEXT_BYTES)))
+        return cls(**header, shares=tuple(reader.records(_SEALED, SealedShares._make)))
 
 
 @dataclass(frozen=True)
@@ -303,7 +306,7 @@ class UnmaskRequest(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        signatures = tuple(reader.records(reader.list_signature, 4 + SIGNATURE_BYTES))
+        signatures = tuple(reader.records(_SIGNATURE_ENTRY, SignatureEntry._make))
         return cls(
             **header,
             signatures=signatures,
@@ -327,11 +330,10 @@ class UnmaskResponse(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        size = 4 + ELEMENT_BYTES
         return cls(
             **header,
-            self_mask_shares=tuple(reader.records(reader.revealed, size)),
-            mask_key_shares=tuple(reader.records(reader.revealed, size)),
+            self_mask_shares=tuple(reader.records(_REVEALED, _revealed)),
+            mask_key_shares=tuple(reader.records(_REVEALED, _revealed)),
         )
 
 
@@ -459,12 +461,12 @@ class _Reader:
         self._offset += count * dtype.itemsize
         return words
 
-    def records(self, read: Callable[[], R], size: int) -> list[R]:
+    def records(self, layout: struct.Struct, make: Callable[[tuple], R]) -> list[R]:
         """A u32-counted list of fixed-size records, keyed by a strictly increasing id."""
         count = self.u32()
-        if count * size > self._remaining():
+        if count * layout.size > self._remaining():
             raise MalformedMessage("record count exceeds message length")
-        items = [read() for _ in range(count)]
+        items = [make(fields) for fields in layout.iter_unpack(self.raw(count * layout.size))]
         _require_increasing([item[0] for item in items])
         return items
 
@@ -476,23 +478,13 @@ class _Reader:
         _require_increasing(ids)
         return ids
 
-    def key_entry(self) -> KeyEntry:
-        return KeyEntry(
-            self.u32(), self.raw(KEY_BYTES), self.raw(KEY_BYTES), self.raw(DIGEST_BYTES), self.raw(SIGNATURE_BYTES)
-        )
-
-    def sealed(self) -> SealedShares:
-        return SealedShares(self.u32(), self.raw(SHARE_CIPHERTEXT_BYTES))
-
-    def revealed(self) -> RevealedShare:
-        return RevealedShare(self.u32(), element_from_bytes(self.raw(ELEMENT_BYTES)))
-
-    def list_signature(self) -> SignatureEntry:
-        return SignatureEntry(self.u32(), self.raw(SIGNATURE_BYTES))
-
     def finish(self) -> None:
         if self._remaining():
             raise MalformedMessage(f"{self._remaining()} trailing bytes")
+
+
+def _revealed(fields: tuple[int, bytes]) -> RevealedShare:
+    return RevealedShare(fields[0], element_from_bytes(fields[1]))
 
 
 def _require_increasing(ids: Sequence[int]) -> None:

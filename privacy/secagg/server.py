@@ -69,7 +69,8 @@ class CollectingKeys:
 class CollectingShares:
     stage = Stage.SHARE
     topology: Topology  # derived from every advertised key
-    keys: Mapping[int, KeyEntry]  # U1: clients that can go on (enough live holders)
+    keys: Mapping[int, KeyEntry]  # every client that advertised keys
+    alive: frozenset[int]  # U1: those with enough live holders to go on
 
 
 @dataclass(frozen=True)
@@ -179,7 +180,7 @@ class Server:
         if isinstance(state, CollectingKeys):
             return range(self.config.num_clients)
         if isinstance(state, CollectingShares):
-            return state.keys.keys()
+            return state.alive
         if isinstance(state, CollectingInputs):
             return state.shared
         if isinstance(state, CollectingSignatures):
@@ -192,10 +193,9 @@ class Server:
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
     def _check_shares(self, message: EncryptedShares) -> None:
-        live_holders = self.state.topology.graph.holders(message.sender) & self.state.keys.keys()
-        expected = sorted(live_holders - {message.sender})
-        if [item.peer for item in message.shares] != expected:
-            raise MalformedMessage("shares must go to exactly the sender's live neighbours")
+        advertised = self.state.topology.graph.neighbours(message.sender) & self.state.keys.keys()
+        if [item.peer for item in message.shares] != sorted(advertised):
+            raise MalformedMessage("shares must go to exactly the sender's neighbours that advertised keys")
 
     def _check_masked_input(self, message: MaskedInput) -> None:
         vector, encoding = message.vector, self.config.encoding
@@ -224,7 +224,7 @@ class Server:
         topology = self.config.topology(entries)
         alive = self._prune_or_abort(topology.graph, inbox.keys(), "advertised keys")
         outgoing = {u: KeyDirectory(self.config.session_id, SERVER, u, entries=entries) for u in sorted(alive)}
-        return CollectingShares(topology, {u: inbox[u].entry() for u in sorted(alive)}), outgoing
+        return CollectingShares(topology, {entry.client: entry for entry in entries}, alive), outgoing
 
     def _close_shares(self, state: CollectingShares, inbox: Mapping[int, EncryptedShares]):
         """ShareKeys -> MaskedInput: forward to each client the shares addressed to it."""

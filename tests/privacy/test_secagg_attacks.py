@@ -25,11 +25,11 @@ from privacy.secagg import (
     WrapAroundError,
     simulate,
 )
-from privacy.secagg.client import ListSigned
-from privacy.secagg.config import SessionConfig, check_graph
+from privacy.secagg.client import Advertised, ListSigned
+from privacy.secagg.config import SessionConfig, check_threshold
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
-from privacy.secagg.graph import Graph, derive_graph
+from privacy.secagg.graph import Graph, check_graph, derive_graph
 from privacy.secagg.messages import AdvertiseKeys, MaskedInput, UnmaskResponse, decode, key_set_digest
 from privacy.secagg.server import Server
 from privacy.secagg.simulation import Router, setup
@@ -121,26 +121,28 @@ def test_an_irregular_or_asymmetric_graph_is_refused():
     """Client 0's neighbourhood of 5 has a majority of 3, the others' of 3 do not."""
     irregular = _graph([{0, 1, 2, 3, 4}, {0, 1, 2}, {0, 1, 2}, {0, 3, 4}, {0, 3, 4}])
     with pytest.raises(ConfigurationError, match="not regular"):
-        check_graph(irregular, 3)
+        check_graph(irregular)
     asymmetric = _graph([{0, 1, 2}, {1, 2, 3}, {2, 3, 0}, {3, 0, 1}])
     with pytest.raises(ConfigurationError, match="not symmetric"):
-        check_graph(asymmetric, 2)
+        check_graph(asymmetric)
     with pytest.raises(ConfigurationError, match="strict majority"):
-        check_graph(_graph([set(range(4))] * 4), 2)
+        check_threshold(2, 4)  # run by every party on its derived graph's neighbourhoods
 
 
 def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
-    """Two disjoint K5: an honest run would reveal each half's sum. The client's own
-    check of the graph it derived refuses it before sharing anything."""
+    """Two disjoint K5: an honest run would reveal each half's sum. A client deriving the
+    graph (in its own process: nothing cached) never accepts a disconnected one."""
     two_k5 = _graph([range(5)] * 5 + [range(5, 10)] * 5)
     with pytest.raises(ConfigurationError, match="not connected"):
-        check_graph(two_k5, 3)
+        check_graph(two_k5)
     deployment = setup([np.ones(2)] * 10, threshold=3, graph="sparse", degree=4)
     downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
-    monkeypatch.setattr("privacy.secagg.config.derive_graph", lambda n, degree, digest: two_k5)
+    derive_graph.cache_clear()
+    monkeypatch.setattr("privacy.secagg.graph.random_regular_graph", lambda n, degree, seed: two_k5)
     for u in (0, 7):
-        with pytest.raises(ConfigurationError, match="not connected"):
+        with pytest.raises(ConfigurationError, match="no connected 4-regular graph"):
             deployment.clients[u].handle(downloads[u])
+        assert isinstance(deployment.clients[u].state, Advertised)  # nothing shared
 
 
 def test_an_encoding_that_wraps_for_n_clients_is_refused():

@@ -25,8 +25,14 @@ from privacy.secagg.errors import (
     WrapAroundError,
 )
 from privacy.secagg import simulate
-from privacy.secagg.config import check_graph
-from privacy.secagg.graph import complete_graph, default_degree, derive_graph, prune, random_regular_graph
+from privacy.secagg.graph import (
+    check_graph,
+    complete_graph,
+    default_degree,
+    derive_graph,
+    prune,
+    random_regular_graph,
+)
 from privacy.secagg.messages import (
     HEADER,
     SHARE_CIPHERTEXT_BYTES,
@@ -205,7 +211,7 @@ def test_random_graph_is_regular_symmetric_and_loop_free(n, data, seed):
 def test_derived_graph_is_connected_checked_and_a_function_of_the_digest(n, data, seed):
     degree = data.draw(st.integers(2, n - 2).filter(lambda k: k * n % 2 == 0))
     graph = derive_graph(n, degree, _seed(seed))
-    check_graph(graph, (degree + 1) // 2 + 1)  # symmetric, regular, connected
+    check_graph(graph)  # symmetric, regular, connected
     assert not graph.complete and graph == derive_graph(n, degree, _seed(seed))
 
 

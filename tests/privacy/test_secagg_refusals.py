@@ -31,7 +31,6 @@ from privacy.secagg import (
 from privacy.secagg import crypto
 from privacy.secagg.constants import SERVER, Stage
 from privacy.secagg.messages import (
-    KeyEntry,
     ListSignature,
     MaskedInput,
     SealedShares,
