@@ -98,73 +98,6 @@ def test_clients_and_server_refuse_to_unmask_below_the_floor():
     assert honest.server.stage is Stage.MASKED_INPUT  # aborted before sending any survivor list
 
 
-# -- item 11: unusable encodings are configuration errors ------------------------------
-
-
-@pytest.mark.parametrize(
-    "options", [{"clip": 1e-320}, {"clip": 1.0, "frac_bits": 2000}, {"clip": 1e300, "frac_bits": 100}]
-)
-def test_unusable_encodings_are_configuration_errors(options):
-    """These raised a bare OverflowError from float arithmetic."""
-    with pytest.raises(ConfigurationError):
-        FixedPoint.for_clients(3, **options)
-
-
-# -- item 9: clients check the graph and the encoding; nobody chooses the graph ---------
-
-
-def _graph(holders) -> Graph:
-    return Graph(tuple(frozenset(h) for h in holders), complete=False)
-
-
-def test_an_irregular_or_asymmetric_graph_is_refused():
-    """Client 0's neighbourhood of 5 has a majority of 3, the others' of 3 do not."""
-    irregular = _graph([{0, 1, 2, 3, 4}, {0, 1, 2}, {0, 1, 2}, {0, 3, 4}, {0, 3, 4}])
-    with pytest.raises(ConfigurationError, match="not regular"):
-        check_graph(irregular)
-    asymmetric = _graph([{0, 1, 2}, {1, 2, 3}, {2, 3, 0}, {3, 0, 1}])
-    with pytest.raises(ConfigurationError, match="not symmetric"):
-        check_graph(asymmetric)
-    with pytest.raises(ConfigurationError, match="strict majority"):
-        check_threshold(2, 4)  # run by every party on its derived graph's neighbourhoods
-
-
-def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
-    """Two disjoint K5: an honest run would reveal each half's sum. A client deriving the
-    graph (in its own process: nothing cached) never accepts a disconnected one."""
-    two_k5 = _graph([range(5)] * 5 + [range(5, 10)] * 5)
-    with pytest.raises(ConfigurationError, match="not connected"):
-        check_graph(two_k5)
-    deployment = setup([np.ones(2)] * 10, threshold=3, graph="sparse", degree=4)
-    downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
-    derive_graph.cache_clear()
-    monkeypatch.setattr("privacy.secagg.graph.random_regular_graph", lambda n, degree, seed: two_k5)
-    for u in (0, 7):
-        with pytest.raises(ConfigurationError, match="no connected 4-regular graph"):
-            deployment.clients[u].handle(downloads[u])
-        assert isinstance(deployment.clients[u].state, Advertised)  # nothing shared
-
-
-def test_an_encoding_that_wraps_for_n_clients_is_refused():
-    config = setup([np.ones(2)] * 3, threshold=2).config
-    with pytest.raises(WrapAroundError):  # 3 * 8 * 2^30 > 2^31 - 1
-        dataclasses.replace(config, encoding=FixedPoint(32, 8.0, 30))
-
-
-def test_the_sparse_graph_comes_from_the_advertised_keys_not_the_server_seed():
-    inputs = [np.ones(2)] * 12
-    first, second = (simulate(inputs, threshold=0.6, graph="sparse", degree=4, seed=7) for _ in range(2))
-    assert first.graph != second.graph  # same seed, different graphs
-    deployment = setup(inputs, threshold=0.6, graph="sparse", degree=4, seed=7)
-    router = Router(deployment)
-    _rounds(router, [Stage.ADVERTISE, Stage.SHARE])
-    server_view = ServerView(tuple(deployment.server.view)).decoded()
-    advertised = [m.entry() for m in server_view if isinstance(m, AdvertiseKeys)]
-    recomputed = derive_graph(12, 4, key_set_digest(deployment.config.session_id, advertised))
-    assert recomputed == deployment.server.topology.graph
-    assert all(client.state.topology == deployment.server.topology for client in deployment.clients)
-
-
 # -- item 8: sparse survivors split into pieces ------------------------------------------
 
 
@@ -263,51 +196,59 @@ def test_the_server_refuses_to_unmask_disconnected_survivors():
     assert deployment.server.stage is Stage.MASKED_INPUT  # no survivor list went out
 
 
-# -- item 11: reconstructed secrets are checked; a bad share is traced to its holder -------
+# -- item 9: clients check the graph and the encoding; nobody chooses the graph ---------
 
 
-def _unmask_uploads(drop=None):
-    deployment = setup([np.full(4, float(i)) for i in range(5)], threshold=3, clip=8.0)
-    router = Router(deployment, drop)
-    downloads = _rounds(router, [*_UNTIL_CONSISTENCY, Stage.CONSISTENCY])
-    return deployment, router, router.client_round(Stage.UNMASK, downloads)
+def _graph(holders) -> Graph:
+    return Graph(tuple(frozenset(h) for h in holders), complete=False)
 
 
-def _corrupt(raw: bytes, field: str, peer: int) -> bytes:
-    response = decode(raw)
-    shares = tuple(s._replace(share=s.share + 1) if s.peer == peer else s for s in getattr(response, field))
-    return dataclasses.replace(response, **{field: shares}).encode()
+def test_an_irregular_or_asymmetric_graph_is_refused():
+    """Client 0's neighbourhood of 5 has a majority of 3, the others' of 3 do not."""
+    irregular = _graph([{0, 1, 2, 3, 4}, {0, 1, 2}, {0, 1, 2}, {0, 3, 4}, {0, 3, 4}])
+    with pytest.raises(ConfigurationError, match="not regular"):
+        check_graph(irregular)
+    asymmetric = _graph([{0, 1, 2}, {1, 2, 3}, {2, 3, 0}, {3, 0, 1}])
+    with pytest.raises(ConfigurationError, match="not symmetric"):
+        check_graph(asymmetric)
+    with pytest.raises(ConfigurationError, match="strict majority"):
+        check_threshold(2, 4)  # run by every party on its derived graph's neighbourhoods
 
 
-def test_a_corrupted_self_mask_share_is_detected_and_its_holder_named():
-    """It used to reconstruct a wrong b_3 and silently corrupt the sum."""
-    deployment, router, uploads = _unmask_uploads()
-    uploads[0] = _corrupt(uploads[0], "self_mask_shares", peer=3)
-    with pytest.raises(ReconstructionError, match="self-mask seed of client 3 fails its check: corrupted share from holder 0$"):
-        router.server_round(Stage.UNMASK, uploads)
-
-
-def test_a_corrupted_mask_key_share_is_traced_to_its_holder_too():
-    deployment, router, uploads = _unmask_uploads({"masked_input": [4]})
-    uploads[1] = _corrupt(uploads[1], "mask_key_shares", peer=4)
-    with pytest.raises(ReconstructionError, match="mask key of client 4 fails its check: corrupted share from holder 1$"):
-        router.server_round(Stage.UNMASK, uploads)
-
-
-def test_with_only_t_shares_the_failing_secret_is_still_named():
-    deployment, router, uploads = _unmask_uploads({"unmask": [3, 4]})
-    uploads[2] = _corrupt(uploads[2], "self_mask_shares", peer=0)
-    with pytest.raises(ReconstructionError, match=r"self-mask seed of client 0 fails its check: .* holders \[0, 1, 2\]"):
-        router.server_round(Stage.UNMASK, uploads)
-
-
-def test_the_commitment_is_signed_with_the_keys():
-    deployment = setup([np.ones(2)] * 5, threshold=3)
+def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
+    """Two disjoint K5: an honest run would reveal each half's sum. A client deriving the
+    graph (in its own process: nothing cached) never accepts a disconnected one."""
+    two_k5 = _graph([range(5)] * 5 + [range(5, 10)] * 5)
+    with pytest.raises(ConfigurationError, match="not connected"):
+        check_graph(two_k5)
+    deployment = setup([np.ones(2)] * 10, threshold=3, graph="sparse", degree=4)
     downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
-    directory = decode(downloads[0])
-    entries = tuple(e._replace(seed_commitment=bytes(32)) if e.client == 2 else e for e in directory.entries)
-    with pytest.raises(BadSignature, match="client 2"):
-        deployment.clients[0].handle(dataclasses.replace(directory, entries=entries).encode())
+    derive_graph.cache_clear()
+    monkeypatch.setattr("privacy.secagg.graph.random_regular_graph", lambda n, degree, seed: two_k5)
+    for u in (0, 7):
+        with pytest.raises(ConfigurationError, match="no connected 4-regular graph"):
+            deployment.clients[u].handle(downloads[u])
+        assert isinstance(deployment.clients[u].state, Advertised)  # nothing shared
+
+
+def test_an_encoding_that_wraps_for_n_clients_is_refused():
+    config = setup([np.ones(2)] * 3, threshold=2).config
+    with pytest.raises(WrapAroundError):  # 3 * 8 * 2^30 > 2^31 - 1
+        dataclasses.replace(config, encoding=FixedPoint(32, 8.0, 30))
+
+
+def test_the_sparse_graph_comes_from_the_advertised_keys_not_the_server_seed():
+    inputs = [np.ones(2)] * 12
+    first, second = (simulate(inputs, threshold=0.6, graph="sparse", degree=4, seed=7) for _ in range(2))
+    assert first.graph != second.graph  # same seed, different graphs
+    deployment = setup(inputs, threshold=0.6, graph="sparse", degree=4, seed=7)
+    router = Router(deployment)
+    _rounds(router, [Stage.ADVERTISE, Stage.SHARE])
+    server_view = ServerView(tuple(deployment.server.view)).decoded()
+    advertised = [m.entry() for m in server_view if isinstance(m, AdvertiseKeys)]
+    recomputed = derive_graph(12, 4, key_set_digest(deployment.config.session_id, advertised))
+    assert recomputed == deployment.server.topology.graph
+    assert all(client.state.topology == deployment.server.topology for client in deployment.clients)
 
 
 # -- item 10: a re-run round cannot be unmasked for a second survivor set -----------------
@@ -363,3 +304,59 @@ def test_the_participation_log_is_atomic_json_and_refuses_a_corrupt_file(tmp_pat
         assert "\n" not in str(error.value)
     with pytest.raises(ConfigurationError, match=r"no participation log for roster clients \[4\]"):
         SecureAggregator(roster=range(5), participation={c: log for c in range(4)})
+
+
+# -- item 11: reconstructed secrets are checked, a bad share traced to its holder; encodings --
+
+
+def _unmask_uploads(drop=None):
+    deployment = setup([np.full(4, float(i)) for i in range(5)], threshold=3, clip=8.0)
+    router = Router(deployment, drop)
+    downloads = _rounds(router, [*_UNTIL_CONSISTENCY, Stage.CONSISTENCY])
+    return deployment, router, router.client_round(Stage.UNMASK, downloads)
+
+
+def _corrupt(raw: bytes, field: str, peer: int) -> bytes:
+    response = decode(raw)
+    shares = tuple(s._replace(share=s.share + 1) if s.peer == peer else s for s in getattr(response, field))
+    return dataclasses.replace(response, **{field: shares}).encode()
+
+
+def test_a_corrupted_self_mask_share_is_detected_and_its_holder_named():
+    """It used to reconstruct a wrong b_3 and silently corrupt the sum."""
+    deployment, router, uploads = _unmask_uploads()
+    uploads[0] = _corrupt(uploads[0], "self_mask_shares", peer=3)
+    with pytest.raises(ReconstructionError, match="self-mask seed of client 3 fails its check: corrupted share from holder 0$"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_a_corrupted_mask_key_share_is_traced_to_its_holder_too():
+    deployment, router, uploads = _unmask_uploads({"masked_input": [4]})
+    uploads[1] = _corrupt(uploads[1], "mask_key_shares", peer=4)
+    with pytest.raises(ReconstructionError, match="mask key of client 4 fails its check: corrupted share from holder 1$"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_with_only_t_shares_the_failing_secret_is_still_named():
+    deployment, router, uploads = _unmask_uploads({"unmask": [3, 4]})
+    uploads[2] = _corrupt(uploads[2], "self_mask_shares", peer=0)
+    with pytest.raises(ReconstructionError, match=r"self-mask seed of client 0 fails its check: .* holders \[0, 1, 2\]"):
+        router.server_round(Stage.UNMASK, uploads)
+
+
+def test_the_commitment_is_signed_with_the_keys():
+    deployment = setup([np.ones(2)] * 5, threshold=3)
+    downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
+    directory = decode(downloads[0])
+    entries = tuple(e._replace(seed_commitment=bytes(32)) if e.client == 2 else e for e in directory.entries)
+    with pytest.raises(BadSignature, match="client 2"):
+        deployment.clients[0].handle(dataclasses.replace(directory, entries=entries).encode())
+
+
+@pytest.mark.parametrize(
+    "options", [{"clip": 1e-320}, {"clip": 1.0, "frac_bits": 2000}, {"clip": 1e300, "frac_bits": 100}]
+)
+def test_unusable_encodings_are_configuration_errors(options):
+    """These raised a bare OverflowError from float arithmetic."""
+    with pytest.raises(ConfigurationError):
+        FixedPoint.for_clients(3, **options)
