@@ -201,7 +201,7 @@ class Client:
     # -- stages -------------------------------------------------------------------------
 
     def _share_keys(self, state: Advertised, message: KeyDirectory) -> _Step:
-        """Stage ShareKeys: derive the graph, verify the live holders' keys, share b_u and the mask key."""
+        """Stage ShareKeys: derive the graph, verify its holders' keys, share b_u and the mask key."""
         config, me = self.config, self.index
         entries = {entry.client: entry for entry in message.entries}
         if message.entries and message.entries[-1].client >= config.num_clients:

@@ -8,11 +8,16 @@
 dropped) computes the next state and the messages that open the next stage. A refused
 message or an aborted close leaves the state as it was.
 
-Dropouts are handled at every close: clients that did not answer are dropped, and the
-server keeps only clients that still have at least t live holders (:func:`graph.prune`).
-Once masked inputs have arrived nothing can be pruned any more; if some secret could no
-longer be reconstructed the server aborts with :class:`ThresholdError` *before* asking any
-client to reveal anything, so an aborted instance reveals nothing beyond masked vectors.
+Closing AdvertiseKeys derives the graph from the advertised keys, exactly as every
+client does (:meth:`SessionConfig.topology`). Dropouts are handled at every close:
+clients that did not answer are dropped, and the server keeps only clients that still
+have at least t live holders (:func:`graph.prune`). Once masked inputs have arrived
+nothing can be pruned any more; if fewer survivors than the floor remain, if they are not
+connected in the graph, or if some secret could no longer be reconstructed, the server
+aborts with :class:`ThresholdError` *before* asking any client to reveal anything, so an
+aborted instance reveals nothing beyond masked vectors. Every reconstructed secret is
+checked (b_v against its signed commitment, a mask key against its public key), and a
+wrong share is traced to its holder.
 
 Everything the server received, accepted or not, is kept as raw bytes in
 :attr:`Server.view` (see :class:`ServerView`), so an audit can later replay it.
