@@ -22,13 +22,16 @@ from pathlib import Path
 from fedskill.config import Config, override
 from fedskill.federation import federated_round
 from fedskill.metrics import METRIC_NAMES
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.recording import RunRecorder
+from fedskill.train import build_federation, build_local_training, prepare_run_dir, train
 from privacy.aggregation import PlaintextAggregator
 from privacy.secagg import SecureAggregator
 
 
 def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     federation = build_federation(config)
+    recorder = RunRecorder(Path(tempfile.mkdtemp(prefix="bench-round-")))
+    trainers = build_local_training(federation, config, recorder).trainers
     aggregators = {
         "plaintext": PlaintextAggregator,
         "secure": lambda: SecureAggregator(roster=range(config.federation.clients),
@@ -40,7 +43,7 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
         for name, make in aggregators.items():
             server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
             start = time.perf_counter()
-            federated_round(0, server, clients, federation.model, config, make())
+            federated_round(0, server, clients, trainers, federation.model, config, make())
             best[name] = min(best.get(name, float("inf")), time.perf_counter() - start)
     return {**best, "ratio": best["secure"] / best["plaintext"]}
 
