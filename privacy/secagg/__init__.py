@@ -8,6 +8,8 @@ quantization bound.
 Entry points:
 - :func:`simulate`: run one instance in-process over a list of float vectors.
 - :class:`SecureAggregator`: the ``privacy.aggregation.SumAggregator`` the system uses.
+- :class:`ParticipationLog`: a client's record of the survivor sets it unmasked, so that a
+  re-run round is never unmasked for a second one.
 """
 from .aggregator import SecureAggregator
 from .encoding import FixedPoint

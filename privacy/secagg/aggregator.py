@@ -49,10 +49,11 @@ class SecureAggregator:
       roster id. A client then answers Unmask for each purpose for one survivor set only,
       across instances and restarts (a re-run round cannot yield a second, different sum);
       another set raises :class:`ParticipationConflict`, a :class:`ThresholdError`.
-    - ``seed``: fixes the public random choices of every instance (graph, rounding), for
-      reproducible experiments; secrets never depend on it.
+    - ``seed``: fixes the stochastic rounding of every instance, for reproducible
+      experiments; secrets never depend on it, nor does the sparse graph (derived from
+      the advertised keys).
 
-    An instance that falls below the threshold raises :class:`ThresholdError`.
+    An instance that falls below the threshold or the floor raises :class:`ThresholdError`.
     """
 
     def __init__(

@@ -312,7 +312,8 @@ def simulate(
       3 log2 n).
     - ``clip``, ``bits``, ``frac_bits``: fixed-point encoding (see ``encoding``);
       ``frac_bits=None`` is the finest scale that cannot wrap for n clients.
-    - ``seed``: fixes only the public random choices (graph, rounding), never a secret.
+    - ``seed``: fixes only the stochastic rounding, never a secret (nor the graph, which
+      is derived from the advertised keys).
 
     Raises :class:`ThresholdError` if too few clients remain, before anything is unmasked.
     """
