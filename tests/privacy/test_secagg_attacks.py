@@ -1,7 +1,8 @@
 """Review issue 12: attacks on secure aggregation, each reproduced, each refused.
 
-Every test here failed on the code before the fix (the failing output is kept in the
-review notes); each now shows the attack refused with a typed error.
+The reproductions of the review's findings were run first on the code before the fixes
+and failed there (the attack succeeded, or a bare OverflowError escaped); they now show
+the attack refused with a typed error. The other tests cover the rest of each fix.
 """
 from __future__ import annotations
 
