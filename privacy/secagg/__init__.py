@@ -8,6 +8,8 @@ quantization bound.
 Entry points:
 - :func:`simulate`: run one instance in-process over a list of float vectors.
 - :class:`SecureAggregator`: the ``privacy.aggregation.SumAggregator`` the system uses.
+- :class:`ParticipationLog`: a client's record of the survivor sets it unmasked, so that a
+  re-run round is never unmasked for a second one.
 """
 from .aggregator import SecureAggregator
 from .encoding import FixedPoint
@@ -20,6 +22,8 @@ from .errors import (
     InputError,
     MalformedMessage,
     Misaddressed,
+    ParticipationConflict,
+    ParticipationLogError,
     ProtocolError,
     ReconstructionError,
     ReplayedMessage,
@@ -30,6 +34,7 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
+from .participation import ParticipationLog
 from .server import ServerView
 from .simulation import DEFAULT_CLIP, SimulationResult, rounding_generator, simulate
 
@@ -44,6 +49,9 @@ __all__ = [
     "InputError",
     "MalformedMessage",
     "Misaddressed",
+    "ParticipationConflict",
+    "ParticipationLog",
+    "ParticipationLogError",
     "ProtocolError",
     "ReconstructionError",
     "ReplayedMessage",

@@ -10,9 +10,10 @@ incoming message, checks everything, and returns the next state and the reply. O
 :meth:`Client.handle` assigns the new state, after the method returned; so a message that
 is refused, for whatever reason, leaves the client exactly as it was.
 
-The client trusts nobody but the roster: every peer key must carry a valid identity
-signature bound to the session, share ciphertexts are authenticated, it unmasks only for
-a survivor list at least t neighbours signed, and it never reveals both shares of a peer.
+The client trusts nobody but the roster: it derives the graph itself from the advertised
+keys and checks it, every key it uses must carry a valid identity signature bound to the
+session, share ciphertexts are authenticated, it unmasks only for a survivor list (and a
+key set) at least t neighbours signed, and it never reveals both shares of a peer.
 Secrets are erased from the state as soon as they are no longer needed: b_u and the mask
 seeds after MaskedInput; after that the client keeps only the shares it holds.
 """
@@ -21,14 +22,14 @@ from __future__ import annotations
 import hashlib
 import time
 from dataclasses import dataclass
-from typing import Callable, Mapping, NamedTuple
+from typing import AbstractSet, Callable, Mapping, NamedTuple
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 from . import crypto, shamir
-from .config import SessionConfig
+from .config import SessionConfig, Topology
 from .constants import KEY_BYTES, SERVER
 from .errors import (
     BothSharesRequested,
@@ -44,6 +45,7 @@ from .messages import (
     AdvertiseKeys,
     EncryptedShares,
     KeyDirectory,
+    KeyEntry,
     ListSignature,
     MaskedInput,
     Message,
@@ -69,18 +71,19 @@ class Fresh:
 
 @dataclass(frozen=True)
 class Advertised:
-    """Keys advertised; waiting for the directory of the neighbours' keys."""
+    """Keys advertised; waiting for the directory of everyone's keys."""
 
     cipher_key: X25519PrivateKey
     mask_key: X25519PrivateKey
-    cipher_public: bytes
-    mask_public: bytes
+    self_mask_seed: bytes  # b_u, committed to in ``entry``
+    entry: KeyEntry  # what this client advertised
 
 
 @dataclass(frozen=True)
 class SharesSent:
     """Shares sent; waiting for the shares the neighbours sent to this client."""
 
+    topology: Topology
     receive_keys: Mapping[int, bytes]  # peer -> AES-GCM key for shares from that peer
     mask_seeds: Mapping[int, bytes]  # peer -> s_uv
     self_mask_seed: bytes  # b_u
@@ -91,6 +94,7 @@ class SharesSent:
 class InputSent:
     """Masked input sent; only the shares held for U2 (including itself) are kept."""
 
+    topology: Topology
     held: Mapping[int, SharePair]
 
 
@@ -98,6 +102,7 @@ class InputSent:
 class ListSigned:
     """Survivor list signed; waiting for the unmask request."""
 
+    topology: Topology
     held: Mapping[int, SharePair]
     survivors: frozenset[int]
     signed_payload: bytes
@@ -138,14 +143,19 @@ class Client:
         identity: Ed25519PrivateKey,
         data: np.ndarray,
         rounding: np.random.Generator,
+        unmask_guard: Callable[[AbstractSet[int]], None] | None = None,
     ) -> None:
-        """``identity`` must match ``config.roster[index]``; ``rounding`` drives stochastic rounding."""
+        """``identity`` must match ``config.roster[index]``; ``rounding`` drives stochastic rounding.
+
+        ``unmask_guard`` is called with the survivor list just before the client answers
+        Unmask, and may refuse by raising (see :class:`participation.UnmaskGuard`).
+        """
         self.config = config
         self.index = index
         self._identity = identity
         self._data = data
         self._rounding = rounding
-        self._holders = config.graph.holders(index)
+        self._unmask_guard = unmask_guard
         self.state: ClientState = Fresh()
         self.report: MaskingReport | None = None
         self._accepted: frozenset[bytes] = frozenset()
@@ -153,21 +163,17 @@ class Client:
     # -- entry points -------------------------------------------------------------------
 
     def advertise_keys(self) -> bytes:
-        """Stage AdvertiseKeys: two fresh X25519 key pairs, signed with the session id."""
+        """Stage AdvertiseKeys: two fresh X25519 key pairs and a commitment to a fresh b_u, signed."""
         if not isinstance(self.state, Fresh):
             raise WrongStage("keys are advertised once per instance")
+        session, me = self.config.session_id, self.index
         cipher_key, mask_key = crypto.new_agreement_key(), crypto.new_agreement_key()
-        cipher_public, mask_public = crypto.public_bytes(cipher_key), crypto.public_bytes(mask_key)
-        payload = advertise_payload(self.config.session_id, self.index, cipher_public, mask_public)
-        message = AdvertiseKeys(
-            session_id=self.config.session_id,
-            sender=self.index,
-            recipient=SERVER,
-            cipher_key=cipher_public,
-            mask_key=mask_public,
-            signature=crypto.sign(self._identity, payload),
-        )
-        self.state = Advertised(cipher_key, mask_key, cipher_public, mask_public)
+        self_mask_seed = crypto.random_bytes(KEY_BYTES)
+        public = (crypto.public_bytes(cipher_key), crypto.public_bytes(mask_key))
+        commitment = crypto.seed_commitment(session, me, self_mask_seed)
+        signature = crypto.sign(self._identity, advertise_payload(session, me, *public, commitment))
+        message = AdvertiseKeys(session, me, SERVER, *public, seed_commitment=commitment, signature=signature)
+        self.state = Advertised(cipher_key, mask_key, self_mask_seed, message.entry())
         return message.encode()
 
     def handle(self, raw: bytes) -> bytes:
@@ -195,24 +201,26 @@ class Client:
     # -- stages -------------------------------------------------------------------------
 
     def _share_keys(self, state: Advertised, message: KeyDirectory) -> _Step:
-        """Stage ShareKeys: verify the neighbours' keys, share b_u and the mask key, derive seeds."""
+        """Stage ShareKeys: derive the graph, verify its holders' keys, share b_u and the mask key."""
         config, me = self.config, self.index
         entries = {entry.client: entry for entry in message.entries}
-        if not entries.keys() <= self._holders:
-            raise InconsistentRequest("key directory lists clients outside this client's neighbourhood")
-        own = entries.get(me)
-        if own is None or (own.cipher_key, own.mask_key) != (state.cipher_public, state.mask_public):
+        if message.entries and message.entries[-1].client >= config.num_clients:
+            raise InconsistentRequest("key directory lists clients outside the roster")
+        if entries.get(me) != state.entry:
             raise InconsistentRequest("key directory does not carry this client's own keys")
-        for entry in entries.values():
-            payload = advertise_payload(config.session_id, entry.client, entry.cipher_key, entry.mask_key)
-            what = f"keys of client {entry.client}"
-            crypto.verify(config.roster[entry.client], entry.signature, payload, what=what)
-        if len(entries) < config.threshold:
-            raise ThresholdError(f"{len(entries)} neighbours advertised keys, threshold {config.threshold}")
+        config.require_floor(len(entries), "advertised keys")
+        topology = config.topology(message.entries)
+        holders = sorted(topology.graph.holders(me) & entries.keys())
+        if len(holders) < config.threshold:
+            raise ThresholdError(f"{len(holders)} of this client's holders advertised keys, threshold {config.threshold}")
+        for peer in holders:
+            entry = entries[peer]
+            payload = advertise_payload(
+                config.session_id, peer, entry.cipher_key, entry.mask_key, entry.seed_commitment
+            )
+            crypto.verify(config.roster[peer], entry.signature, payload, what=f"keys of client {peer}")
 
-        holders = sorted(entries)
-        self_mask_seed = crypto.random_bytes(KEY_BYTES)
-        secrets_ = [self_mask_seed, state.mask_key.private_bytes_raw()]
+        secrets_ = [state.self_mask_seed, state.mask_key.private_bytes_raw()]
         seed_shares, key_shares = shamir.split(
             [shamir.secret_to_element(s) for s in secrets_], [h + 1 for h in holders], config.threshold
         )
@@ -230,7 +238,7 @@ class Client:
             mask_shared = crypto.agree(state.mask_key, entries[peer].mask_key)
             mask_seeds[peer] = crypto.mask_seed(mask_shared, config.session_id, me, peer)
         reply = EncryptedShares(config.session_id, me, SERVER, shares=tuple(sealed))
-        return _Step(SharesSent(receive_keys, mask_seeds, self_mask_seed, pairs[me]), reply)
+        return _Step(SharesSent(topology, receive_keys, mask_seeds, state.self_mask_seed, pairs[me]), reply)
 
     def _masked_input(self, state: SharesSent, message: ShareBundle) -> _Step:
         """Stage MaskedInput: y_u = x_u + PRG(b_u) + sum_{v>u} PRG(s_uv) - sum_{v<u} PRG(s_uv)."""
@@ -263,7 +271,7 @@ class Client:
             mask_cpu_seconds=time.thread_time() - cpu,
         )
         reply = MaskedInput(config.session_id, me, SERVER, vector=vector)
-        return _Step(InputSent(held), reply, report)
+        return _Step(InputSent(state.topology, held), reply, report)
 
     def _consistency_check(self, state: InputSent, message: SurvivorList) -> _Step:
         """Stage ConsistencyCheck: sign the survivor list, after checking it is plausible."""
@@ -273,14 +281,15 @@ class Client:
             raise InconsistentRequest("survivor list names clients outside the roster")
         if me not in survivors:
             raise InconsistentRequest("survivor list omits this client, which sent its masked input")
-        local = survivors & self._holders
+        local = survivors & state.topology.graph.holders(me)
         if not local <= state.held.keys():
             raise InconsistentRequest("survivor list names neighbours that never shared keys")
+        config.require_unmaskable(state.topology.graph, survivors, "are on the survivor list")
         if len(local) < config.threshold:
             raise ThresholdError(f"{len(local)} neighbours survived, threshold is {config.threshold}")
-        payload = survivors_payload(config.session_id, message.survivors)
+        payload = survivors_payload(config.session_id, state.topology.key_digest, message.survivors)
         reply = ListSignature(config.session_id, me, SERVER, signature=crypto.sign(self._identity, payload))
-        return _Step(ListSigned(state.held, survivors, payload), reply)
+        return _Step(ListSigned(state.topology, state.held, survivors, payload), reply)
 
     def _unmask(self, state: ListSigned, message: UnmaskRequest) -> _Step:
         """Stage Unmask: reveal b-shares of survivors and key shares of dropped peers, never both."""
@@ -295,13 +304,15 @@ class Client:
         if mask_key_peers & state.survivors:
             raise InconsistentRequest("mask-key share requested for a client on the signed survivor list")
         signers = {entry.signer for entry in message.signatures}
-        if not signers <= (state.survivors & self._holders):
+        if not signers <= (state.survivors & state.topology.graph.holders(self.index)):
             raise InconsistentRequest("survivor-list signature from a client that is not a surviving neighbour")
         for entry in message.signatures:
             what = f"survivor list (signer {entry.signer})"
             crypto.verify(config.roster[entry.signer], entry.signature, state.signed_payload, what=what)
         if len(signers) < config.threshold:
             raise ThresholdError(f"{len(signers)} valid signatures on the survivor list, threshold {config.threshold}")
+        if self._unmask_guard is not None:
+            self._unmask_guard(state.survivors)
         reply = UnmaskResponse(
             config.session_id,
             self.index,

@@ -24,8 +24,10 @@ from typing import Callable, ClassVar, NamedTuple, Sequence, TypeVar
 import numpy as np
 
 from .constants import (
+    DIGEST_BYTES,
     KEY_BYTES,
     LABEL_ADVERTISE,
+    LABEL_KEY_SET,
     LABEL_SHARE_AD,
     LABEL_SURVIVORS,
     MAGIC,
@@ -42,6 +44,11 @@ HEADER = struct.Struct(">4sBBB16sII")
 _U32 = struct.Struct(">I")
 SHARE_PLAINTEXT_BYTES = 2 * ELEMENT_BYTES  # self-mask share || mask-key share
 SHARE_CIPHERTEXT_BYTES = NONCE_BYTES + SHARE_PLAINTEXT_BYTES + TAG_BYTES
+# Fixed-size records of the u32-counted lists, each led by its u32 client id.
+_KEY_ENTRY = struct.Struct(f">I{KEY_BYTES}s{KEY_BYTES}s{DIGEST_BYTES}s{SIGNATURE_BYTES}s")
+_SEALED = struct.Struct(f">I{SHARE_CIPHERTEXT_BYTES}s")
+_SIGNATURE_ENTRY = struct.Struct(f">I{SIGNATURE_BYTES}s")
+_REVEALED = struct.Struct(f">I{ELEMENT_BYTES}s")
 
 
 class MessageType(IntEnum):
@@ -57,11 +64,12 @@ class MessageType(IntEnum):
 
 
 class KeyEntry(NamedTuple):
-    """One client's advertised public keys and its identity signature over them."""
+    """One client's advertised public keys, its commitment to b_u, and its identity signature over them."""
 
     client: int
     cipher_key: bytes  # X25519 public key for share encryption
     mask_key: bytes  # X25519 public key for pairwise mask seeds
+    seed_commitment: bytes  # crypto.seed_commitment of its self-mask seed b_u
     signature: bytes
 
 
@@ -85,13 +93,26 @@ class SignatureEntry(NamedTuple):
 # -- signed payloads and associated data: what exactly is bound to what ---------------
 
 
-def advertise_payload(session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes) -> bytes:
-    return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key
+def advertise_payload(
+    session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes, seed_commitment: bytes
+) -> bytes:
+    return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key + seed_commitment
 
 
-def survivors_payload(session_id: bytes, survivors: Sequence[int]) -> bytes:
+def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
+    """SHA-256 over the session id and every advertised key, in client order: the graph's seed.
+
+    The keys are fresh for the instance and drawn by the clients after the session id
+    was fixed, so nobody can choose the digest.
+    """
+    keys = b"".join(_U32.pack(e.client) + e.cipher_key + e.mask_key + e.seed_commitment for e in sorted(entries))
+    return hashlib.sha256(LABEL_KEY_SET + session_id + keys).digest()
+
+
+def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int]) -> bytes:
+    """What a client signs at ConsistencyCheck: the survivor list and the key set it saw."""
     digest = hashlib.sha256(_pack_ids(survivors)).digest()
-    return LABEL_SURVIVORS + session_id + digest
+    return LABEL_SURVIVORS + session_id + key_digest + digest
 
 
 def share_associated_data(session_id: bytes, sender: int, recipient: int) -> bytes:
@@ -131,20 +152,23 @@ class Message:
 
 @dataclass(frozen=True)
 class AdvertiseKeys(Message):
-    """Client -> server, AdvertiseKeys: two fresh X25519 public keys, signed with the session id."""
+    """Client -> server, AdvertiseKeys: two fresh X25519 public keys and a commitment to b_u,
+    signed with the session id."""
 
     TYPE = MessageType.ADVERTISE_KEYS
     STAGE = Stage.ADVERTISE
     cipher_key: bytes
     mask_key: bytes
+    seed_commitment: bytes
     signature: bytes
 
     def entry(self) -> KeyEntry:
-        return KeyEntry(self.sender, self.cipher_key, self.mask_key, self.signature)
+        return KeyEntry(self.sender, self.cipher_key, self.mask_key, self.seed_commitment, self.signature)
 
     def _write_body(self, writer):
         writer.raw(self.cipher_key, KEY_BYTES)
         writer.raw(self.mask_key, KEY_BYTES)
+        writer.raw(self.seed_commitment, DIGEST_BYTES)
         writer.raw(self.signature, SIGNATURE_BYTES)
 
     @classmethod
@@ -153,13 +177,18 @@ class AdvertiseKeys(Message):
             **header,
             cipher_key=reader.raw(KEY_BYTES),
             mask_key=reader.raw(KEY_BYTES),
+            seed_commitment=reader.raw(DIGEST_BYTES),
             signature=reader.raw(SIGNATURE_BYTES),
         )
 
 
 @dataclass(frozen=True)
 class KeyDirectory(Message):
-    """Server -> client, opens ShareKeys: the advertised keys of the client's live holders."""
+    """Server -> client, opens ShareKeys: the advertised keys of every client that advertised.
+
+    The recipient hashes all of them into the key-set digest that seeds the graph, and
+    checks the signatures of its live holders, the keys it will use.
+    """
 
     TYPE = MessageType.KEY_DIRECTORY
     STAGE = Stage.SHARE
@@ -170,7 +199,7 @@ class KeyDirectory(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        entries = reader.records(reader.key_entry, 4 + 2 * KEY_BYTES + SIGNATURE_BYTES)
+        entries = reader.records(_KEY_ENTRY, KeyEntry._make)
         return cls(**header, entries=tuple(entries))
 
 
@@ -183,7 +212,7 @@ class _SealedSharesMessage(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        return cls(**header, shares=tuple(reader.records(reader.sealed, 4 + SHARE_CIPHERTEXT_BYTES)))
+        return cls(**header, shares=tuple(reader.records(_SEALED, SealedShares._make)))
 
 
 @dataclass(frozen=True)
@@ -277,7 +306,7 @@ class UnmaskRequest(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        signatures = tuple(reader.records(reader.list_signature, 4 + SIGNATURE_BYTES))
+        signatures = tuple(reader.records(_SIGNATURE_ENTRY, SignatureEntry._make))
         return cls(
             **header,
             signatures=signatures,
@@ -301,11 +330,10 @@ class UnmaskResponse(Message):
 
     @classmethod
     def _read_body(cls, reader, header):
-        size = 4 + ELEMENT_BYTES
         return cls(
             **header,
-            self_mask_shares=tuple(reader.records(reader.revealed, size)),
-            mask_key_shares=tuple(reader.records(reader.revealed, size)),
+            self_mask_shares=tuple(reader.records(_REVEALED, _revealed)),
+            mask_key_shares=tuple(reader.records(_REVEALED, _revealed)),
         )
 
 
@@ -386,6 +414,7 @@ class _Writer:
         self.u32(entry.client)
         self.raw(entry.cipher_key, KEY_BYTES)
         self.raw(entry.mask_key, KEY_BYTES)
+        self.raw(entry.seed_commitment, DIGEST_BYTES)
         self.raw(entry.signature, SIGNATURE_BYTES)
 
     def sealed(self, item: SealedShares) -> None:
@@ -432,12 +461,12 @@ class _Reader:
         self._offset += count * dtype.itemsize
         return words
 
-    def records(self, read: Callable[[], R], size: int) -> list[R]:
+    def records(self, layout: struct.Struct, make: Callable[[tuple], R]) -> list[R]:
         """A u32-counted list of fixed-size records, keyed by a strictly increasing id."""
         count = self.u32()
-        if count * size > self._remaining():
+        if count * layout.size > self._remaining():
             raise MalformedMessage("record count exceeds message length")
-        items = [read() for _ in range(count)]
+        items = [make(fields) for fields in layout.iter_unpack(self.raw(count * layout.size))]
         _require_increasing([item[0] for item in items])
         return items
 
@@ -449,21 +478,13 @@ class _Reader:
         _require_increasing(ids)
         return ids
 
-    def key_entry(self) -> KeyEntry:
-        return KeyEntry(self.u32(), self.raw(KEY_BYTES), self.raw(KEY_BYTES), self.raw(SIGNATURE_BYTES))
-
-    def sealed(self) -> SealedShares:
-        return SealedShares(self.u32(), self.raw(SHARE_CIPHERTEXT_BYTES))
-
-    def revealed(self) -> RevealedShare:
-        return RevealedShare(self.u32(), element_from_bytes(self.raw(ELEMENT_BYTES)))
-
-    def list_signature(self) -> SignatureEntry:
-        return SignatureEntry(self.u32(), self.raw(SIGNATURE_BYTES))
-
     def finish(self) -> None:
         if self._remaining():
             raise MalformedMessage(f"{self._remaining()} trailing bytes")
+
+
+def _revealed(fields: tuple[int, bytes]) -> RevealedShare:
+    return RevealedShare(fields[0], element_from_bytes(fields[1]))
 
 
 def _require_increasing(ids: Sequence[int]) -> None:

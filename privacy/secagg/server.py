@@ -8,11 +8,16 @@
 dropped) computes the next state and the messages that open the next stage. A refused
 message or an aborted close leaves the state as it was.
 
-Dropouts are handled at every close: clients that did not answer are dropped, and the
-server keeps only clients that still have at least t live holders (:func:`graph.prune`).
-Once masked inputs have arrived nothing can be pruned any more; if some secret could no
-longer be reconstructed the server aborts with :class:`ThresholdError` *before* asking any
-client to reveal anything, so an aborted instance reveals nothing beyond masked vectors.
+Closing AdvertiseKeys derives the graph from the advertised keys, exactly as every
+client does (:meth:`SessionConfig.topology`). Dropouts are handled at every close:
+clients that did not answer are dropped, and the server keeps only clients that still
+have at least t live holders (:func:`graph.prune`). Once masked inputs have arrived
+nothing can be pruned any more; if fewer survivors than the floor remain, if they are not
+connected in the graph, or if some secret could no longer be reconstructed, the server
+aborts with :class:`ThresholdError` *before* asking any client to reveal anything, so an
+aborted instance reveals nothing beyond masked vectors. Every reconstructed secret is
+checked (b_v against its signed commitment, a mask key against its public key), and a
+wrong share is traced to its holder.
 
 Everything the server received, accepted or not, is kept as raw bytes in
 :attr:`Server.view` (see :class:`ServerView`), so an audit can later replay it.
@@ -28,7 +33,7 @@ import numpy as np
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 from . import crypto, shamir
-from .config import SessionConfig
+from .config import SessionConfig, Topology
 from .constants import SERVER, Stage
 from .errors import (
     MalformedMessage,
@@ -39,7 +44,7 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
-from .graph import prune
+from .graph import Graph, prune
 from .messages import (
     AdvertiseKeys,
     EncryptedShares,
@@ -68,12 +73,15 @@ class CollectingKeys:
 @dataclass(frozen=True)
 class CollectingShares:
     stage = Stage.SHARE
-    keys: Mapping[int, KeyEntry]  # U1: clients whose keys were forwarded
+    topology: Topology  # derived from every advertised key
+    keys: Mapping[int, KeyEntry]  # every client that advertised keys
+    alive: frozenset[int]  # U1: those with enough live holders to go on
 
 
 @dataclass(frozen=True)
 class CollectingInputs:
     stage = Stage.MASKED_INPUT
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]  # U2: clients whose shares were forwarded
 
@@ -81,6 +89,7 @@ class CollectingInputs:
 @dataclass(frozen=True, eq=False)  # holds arrays
 class CollectingSignatures:
     stage = Stage.CONSISTENCY
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]
     survivors: tuple[int, ...]  # U3: clients whose masked inputs are in ``masked_sum``
@@ -91,6 +100,7 @@ class CollectingSignatures:
 @dataclass(frozen=True, eq=False)  # holds arrays
 class CollectingUnmasking:
     stage = Stage.UNMASK
+    topology: Topology
     keys: Mapping[int, KeyEntry]
     shared: frozenset[int]
     survivors: tuple[int, ...]
@@ -107,6 +117,7 @@ class AggregationOutput:
 @dataclass(frozen=True)
 class Done:
     stage = None
+    topology: Topology
     output: AggregationOutput
 
 
@@ -129,6 +140,11 @@ class Server:
     def stage(self) -> Stage | None:
         """The stage whose messages are being collected; ``None`` once done."""
         return self.state.stage
+
+    @property
+    def topology(self) -> Topology | None:
+        """The graph and key digest, once AdvertiseKeys is closed."""
+        return None if isinstance(self.state, CollectingKeys) else self.state.topology
 
     def receive(self, raw: bytes, sender: int) -> None:
         """File one message that arrived on ``sender``'s authenticated channel."""
@@ -169,7 +185,7 @@ class Server:
         if isinstance(state, CollectingKeys):
             return range(self.config.num_clients)
         if isinstance(state, CollectingShares):
-            return state.keys.keys()
+            return state.alive
         if isinstance(state, CollectingInputs):
             return state.shared
         if isinstance(state, CollectingSignatures):
@@ -178,14 +194,13 @@ class Server:
 
     def _check_keys(self, message: AdvertiseKeys) -> None:
         session, sender = self.config.session_id, message.sender
-        payload = advertise_payload(session, sender, message.cipher_key, message.mask_key)
+        payload = advertise_payload(session, sender, message.cipher_key, message.mask_key, message.seed_commitment)
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
     def _check_shares(self, message: EncryptedShares) -> None:
-        live_holders = self.config.graph.holders(message.sender) & self.state.keys.keys()
-        expected = sorted(live_holders - {message.sender})
-        if [item.peer for item in message.shares] != expected:
-            raise MalformedMessage("shares must go to exactly the sender's live neighbours")
+        advertised = self.state.topology.graph.neighbours(message.sender) & self.state.keys.keys()
+        if [item.peer for item in message.shares] != sorted(advertised):
+            raise MalformedMessage("shares must go to exactly the sender's neighbours that advertised keys")
 
     def _check_masked_input(self, message: MaskedInput) -> None:
         vector, encoding = message.vector, self.config.encoding
@@ -209,20 +224,16 @@ class Server:
     # -- closing stages -----------------------------------------------------------------
 
     def _close_keys(self, state: CollectingKeys, inbox: Mapping[int, AdvertiseKeys]):
-        """AdvertiseKeys -> ShareKeys: send each client the keys of its live holders."""
-        alive = self._prune_or_abort(inbox.keys(), "advertised keys")
-        keys = {u: inbox[u].entry() for u in sorted(alive)}
-        outgoing = {
-            u: KeyDirectory(
-                self.config.session_id, SERVER, u, entries=tuple(keys[v] for v in self._live_holders(u, alive))
-            )
-            for u in keys
-        }
-        return CollectingShares(keys), outgoing
+        """AdvertiseKeys -> ShareKeys: derive the graph; send every advertised key to each client that can go on."""
+        entries = tuple(inbox[u].entry() for u in sorted(inbox))
+        topology = self.config.topology(entries)
+        alive = self._prune_or_abort(topology.graph, inbox.keys(), "advertised keys")
+        outgoing = {u: KeyDirectory(self.config.session_id, SERVER, u, entries=entries) for u in sorted(alive)}
+        return CollectingShares(topology, {entry.client: entry for entry in entries}, alive), outgoing
 
     def _close_shares(self, state: CollectingShares, inbox: Mapping[int, EncryptedShares]):
         """ShareKeys -> MaskedInput: forward to each client the shares addressed to it."""
-        shared = self._prune_or_abort(inbox.keys(), "shared keys")
+        shared = self._prune_or_abort(state.topology.graph, inbox.keys(), "shared keys")
         bundles: dict[int, list[SealedShares]] = {v: [] for v in shared}
         for sender in sorted(shared):
             for item in inbox[sender].shares:
@@ -230,29 +241,34 @@ class Server:
                     bundles[item.peer].append(SealedShares(sender, item.ciphertext))
         session = self.config.session_id
         outgoing = {v: ShareBundle(session, SERVER, v, shares=tuple(items)) for v, items in bundles.items()}
-        return CollectingInputs(state.keys, shared), outgoing
+        return CollectingInputs(state.topology, state.keys, shared), outgoing
 
     def _close_inputs(self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]):
         """MaskedInput -> ConsistencyCheck: sum the masked vectors, ask survivors to sign the list."""
         survivors = tuple(sorted(inbox))
-        self._require_recoverable(state.shared, set(survivors), "sent masked inputs")
+        self.config.require_unmaskable(state.topology.graph, set(survivors), "sent masked inputs")
+        self._require_recoverable(state.topology.graph, state.shared, set(survivors), "sent masked inputs")
         masked_sum = np.zeros(self.config.length, dtype=self.config.encoding.dtype)
         for u in survivors:
             masked_sum += inbox[u].vector
-        payload = survivors_payload(self.config.session_id, survivors)
         session = self.config.session_id
+        payload = survivors_payload(session, state.topology.key_digest, survivors)
         outgoing = {u: SurvivorList(session, SERVER, u, survivors=survivors) for u in survivors}
-        return CollectingSignatures(state.keys, state.shared, survivors, masked_sum, payload), outgoing
+        return (
+            CollectingSignatures(state.topology, state.keys, state.shared, survivors, masked_sum, payload),
+            outgoing,
+        )
 
     def _close_signatures(self, state: CollectingSignatures, inbox: Mapping[int, ListSignature]):
         """ConsistencyCheck -> Unmask: send t signatures and the share request to each signer."""
         t, signed, survivors = self.config.threshold, set(inbox), set(state.survivors)
+        graph = state.topology.graph
         # A signer can be convinced only by t signatures from its own neighbourhood.
-        askable = {u for u in signed if len(self.config.graph.holders(u) & signed) >= t}
-        self._require_recoverable(state.shared, askable, "signed the survivor list")
+        askable = {u for u in signed if len(graph.holders(u) & signed) >= t}
+        self._require_recoverable(graph, state.shared, askable, "signed the survivor list")
         requests = {}
         for u in sorted(askable):
-            holders = self.config.graph.holders(u)
+            holders = graph.holders(u)
             signers = sorted(holders & signed)[:t]
             requests[u] = UnmaskRequest(
                 self.config.session_id,
@@ -262,7 +278,10 @@ class Server:
                 self_mask_peers=tuple(sorted(holders & survivors)),
                 mask_key_peers=tuple(sorted((holders & state.shared) - survivors)),
             )
-        return CollectingUnmasking(state.keys, state.shared, state.survivors, state.masked_sum, requests), requests
+        unmasking = CollectingUnmasking(
+            state.topology, state.keys, state.shared, state.survivors, state.masked_sum, requests
+        )
+        return unmasking, requests
 
     def _close_unmasking(self, state: CollectingUnmasking, inbox: Mapping[int, UnmaskResponse]):
         """Unmask -> done: reconstruct b_v of survivors and mask keys of the dropped; remove masks."""
@@ -274,8 +293,23 @@ class Server:
                 mask_key_shares[item.peer].append((holder + 1, item.share))
         survivors = set(state.survivors)
         dropped = sorted(state.shared - survivors)
-        seeds = {v: self._reconstruct(self_mask_shares[v], f"self-mask seed of client {v}") for v in survivors}
-        mask_keys = {v: self._reconstruct(mask_key_shares[v], f"mask key of client {v}") for v in dropped}
+        session, keys = self.config.session_id, state.keys
+        seeds = {
+            v: self._reconstruct(
+                self_mask_shares[v],
+                f"self-mask seed of client {v}",
+                lambda seed, v=v: crypto.seed_commitment(session, v, seed) == keys[v].seed_commitment,
+            )
+            for v in survivors
+        }
+        mask_keys = {
+            v: self._reconstruct(
+                mask_key_shares[v],
+                f"mask key of client {v}",
+                lambda key, v=v: crypto.public_bytes(X25519PrivateKey.from_private_bytes(key)) == keys[v].mask_key,
+            )
+            for v in dropped
+        }
 
         total = state.masked_sum.copy()
         expander = crypto.MaskExpander(self.config.length, self.config.encoding.dtype)
@@ -283,45 +317,51 @@ class Server:
             expander.subtract(total, seeds[v])
         for v in dropped:
             private = X25519PrivateKey.from_private_bytes(mask_keys[v])
-            if crypto.public_bytes(private) != state.keys[v].mask_key:
-                raise ReconstructionError(f"reconstructed mask key of client {v} contradicts its advertised key")
-            for u in sorted(self.config.graph.neighbours(v) & survivors):
+            for u in sorted(state.topology.graph.neighbours(v) & survivors):
                 shared_secret = crypto.agree(private, state.keys[u].mask_key)
                 seed = crypto.mask_seed(shared_secret, self.config.session_id, u, v)
                 # u added PRG(s_uv) if u < v and subtracted it otherwise; undo that.
                 (expander.subtract if u < v else expander.add)(total, seed)
         self.keystream_bytes += expander.bytes_generated
-        return Done(AggregationOutput(total, state.survivors)), {}
+        return Done(state.topology, AggregationOutput(total, state.survivors)), {}
 
     # -- helpers ------------------------------------------------------------------------
 
-    def _live_holders(self, client: int, alive: frozenset[int]) -> list[int]:
-        return sorted(self.config.graph.holders(client) & alive)
-
-    def _prune_or_abort(self, answered: AbstractSet[int], what: str) -> frozenset[int]:
-        alive = prune(self.config.graph, answered, self.config.threshold)
-        if not alive:
-            raise ThresholdError(
-                f"only {len(answered)} clients {what}; no client has {self.config.threshold} live holders"
-            )
+    def _prune_or_abort(self, graph: Graph, answered: AbstractSet[int], what: str) -> frozenset[int]:
+        alive = prune(graph, answered, self.config.threshold)
+        self.config.require_floor(len(alive), f"{what} and have {self.config.threshold} live holders")
         return alive
 
-    def _require_recoverable(self, shared: frozenset[int], holders_left: set[int], what: str) -> None:
+    def _require_recoverable(self, graph: Graph, shared: frozenset[int], holders_left: set[int], what: str) -> None:
         """Abort unless every secret still needed has >= t holders among ``holders_left``."""
         t = self.config.threshold
-        short = [v for v in sorted(shared) if len(self.config.graph.holders(v) & holders_left) < t]
+        short = [v for v in sorted(shared) if len(graph.holders(v) & holders_left) < t]
         if short:
             raise ThresholdError(
                 f"only {len(holders_left)} clients {what}; clients {short[:10]} have fewer than {t} "
                 f"holders left, so the sum cannot be unmasked: aborting before anything is revealed"
             )
 
-    def _reconstruct(self, shares: list[tuple[int, int]], what: str) -> bytes:
+    def _reconstruct(self, shares: list[shamir.Share], what: str, valid: Callable[[bytes], bool]) -> bytes:
+        """The secret from t shares, checked by ``valid`` (its commitment, or its public key).
+
+        If the check fails, the other shares that arrived tell which holders sent a wrong
+        share; the error names them (a holder is client x - 1 for the share at x).
+        """
         t = self.config.threshold
         if len(shares) < t:
             raise ThresholdError(f"{len(shares)} shares of the {what} arrived, threshold is {t}")
-        xs, ys = zip(*shares[:t])
-        return shamir.element_to_secret(shamir.reconstruct(xs, ys))
+        secret = shamir.recover(shares[:t])
+        if secret is not None and valid(secret):
+            return secret
+        bad = shamir.corrupted_points(shares, t, valid)
+        if bad is None:
+            holders = [x - 1 for x, _ in shares]
+            blame = f"the {len(shares)} shares from holders {holders} cannot tell which of them are wrong"
+        else:
+            plural = "s" if len(bad) > 1 else ""
+            blame = f"corrupted share{plural} from holder{plural} {', '.join(str(x - 1) for x in bad)}"
+        raise ReconstructionError(f"reconstructed {what} fails its check: {blame}")
 
 
 _VALIDATORS: dict[type, Callable[[Server, Message], None]] = {

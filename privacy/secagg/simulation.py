@@ -7,10 +7,11 @@ messages one round at a time (:meth:`Router.client_round`, :meth:`Router.server_
 so a test can alter, drop or replay any message between two rounds.
 
 Randomness. Secrets (keys, seeds, Shamir coefficients, nonces) always come from the OS
-CSPRNG, whatever ``seed`` is. ``seed`` only fixes the two public random choices: the
-sparse graph (:func:`graph_generator`) and the stochastic rounding of each client's input
-(:func:`rounding_generator`), so that a test can recompute the exact encodings. With
-``seed=None`` (what production code passes) both are seeded from the OS too.
+CSPRNG, whatever ``seed`` is. The sparse graph is no party's choice: it is derived from the
+advertised keys (:meth:`SessionConfig.topology`). ``seed`` only fixes the stochastic
+rounding of each client's input (:func:`rounding_generator`), which hides nothing (the
+masks do), so that experiments are reproducible and a test can recompute the exact
+encodings. With ``seed=None`` (what production code passes) it is seeded from the OS.
 """
 from __future__ import annotations
 
@@ -23,11 +24,12 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from . import crypto
 from .client import Client, MaskingReport
-from .config import SessionConfig, resolve_threshold
+from .config import SessionConfig, ThresholdSpec
 from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
 from .errors import ConfigurationError, InputError
-from .graph import Graph, make_graph
+from .graph import Graph, default_degree
+from .participation import UnmaskGuard
 from .server import Server, ServerView
 
 DEFAULT_CLIP = 2.0**16
@@ -36,11 +38,6 @@ model weights multiplied by per-client sample counts; callers who know their ran
 pass it, since a smaller clip buys fractional bits (precision)."""
 
 DropSchedule = Mapping[str, Iterable[int]]
-
-
-def graph_generator(seed: int | None) -> np.random.Generator:
-    """The public generator that draws the sparse graph."""
-    return np.random.default_rng(None if seed is None else [seed, 0])
 
 
 def rounding_generator(seed: int | None, client: int) -> np.random.Generator:
@@ -112,8 +109,9 @@ class SimulationResult:
     session_id: bytes
     roster: tuple[bytes, ...]  # Ed25519 public keys: with session_id, enough to re-verify the view
     encoding: FixedPoint
-    threshold: int  # absolute, per neighbourhood
-    graph: Graph
+    threshold: int  # absolute: shares per secret (of the federation, or per neighbourhood if sparse)
+    min_survivors: int  # the floor: no sum may cover fewer inputs
+    graph: Graph  # derived from the advertised keys
     responded: Mapping[str, tuple[int, ...]]  # stage -> clients whose message the server accepted
     masking: tuple[MaskingReport | None, ...]  # per client; None if it never masked
     server_keystream_bytes: int
@@ -137,7 +135,8 @@ class Deployment:
 def setup(
     inputs: Sequence[np.ndarray],
     *,
-    threshold: int | float,
+    threshold: ThresholdSpec,
+    federation_size: int | None = None,
     graph: str = "complete",
     degree: int | None = None,
     clip: float = DEFAULT_CLIP,
@@ -145,12 +144,18 @@ def setup(
     frac_bits: int | None = None,
     seed: int | None = None,
     identities: Sequence[Ed25519PrivateKey] | None = None,
+    guards: Sequence[UnmaskGuard | None] | None = None,
 ) -> Deployment:
     """Check the configuration, then create the roster, the clients and the server.
 
     ``identities`` are long-term Ed25519 keys, one per client; fresh ones if omitted.
-    Raises :class:`ConfigurationError` (or :class:`WrapAroundError`) for an unusable or
-    insecure configuration and :class:`InputError` for bad inputs.
+    ``guards`` are the clients' participation checks (:class:`UnmaskGuard`), one per
+    client (None: no check).
+    ``federation_size`` is the number of clients in the whole federation (default: these
+    inputs' clients); thresholds are resolved against it. Raises :class:`ConfigurationError`
+    (or :class:`WrapAroundError`) for an unusable or insecure configuration,
+    :class:`ThresholdError` if fewer clients take part than any sum may cover, and
+    :class:`InputError` for bad inputs.
     """
     start = time.perf_counter()
     if len(inputs) == 0:
@@ -158,21 +163,28 @@ def setup(
     first = check_vector(inputs[0])
     vectors = [first] + [check_vector(x, first.shape[0]) for x in inputs[1:]]
     num_clients = len(vectors)
-    topology = make_graph(graph, num_clients, degree, graph_generator(seed))
+    if graph == "complete" and degree is not None:
+        raise ConfigurationError("degree applies only to graph='sparse'")
+    chosen = default_degree(num_clients) if degree is None else degree
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
-    if len(identities) != num_clients:
-        raise ConfigurationError(f"{len(identities)} identities for {num_clients} clients")
+    if guards is None:
+        guards = [None] * num_clients
+    if len(identities) != num_clients or len(guards) != num_clients:
+        raise ConfigurationError(f"{len(identities)} identities and {len(guards)} guards for {num_clients} clients")
     config = SessionConfig(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
         roster=tuple(crypto.public_bytes(key) for key in identities),
-        graph=topology,
-        threshold=resolve_threshold(threshold, topology.neighbourhood_size),
+        federation_size=num_clients if federation_size is None else federation_size,
+        threshold_spec=threshold,
+        graph=graph,
+        degree=num_clients - 1 if graph == "complete" else min(chosen, num_clients - 1),
         encoding=FixedPoint.for_clients(num_clients, clip=clip, bits=bits, frac_bits=frac_bits),
         length=vectors[0].shape[0],
     )
     clients = [
-        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i)) for i in range(num_clients)
+        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i), guards[i])
+        for i in range(num_clients)
     ]
     return Deployment(config, clients, Server(config), time.perf_counter() - start)
 
@@ -261,7 +273,8 @@ class Router:
             roster=config.roster,
             encoding=config.encoding,
             threshold=config.threshold,
-            graph=config.graph,
+            min_survivors=config.min_survivors,
+            graph=server.topology.graph,
             responded=dict(self._responded),
             masking=tuple(c.report for c in clients),
             server_keystream_bytes=server.keystream_bytes,
@@ -275,7 +288,8 @@ class Router:
 def simulate(
     inputs: Sequence[np.ndarray],
     *,
-    threshold: int | float,
+    threshold: ThresholdSpec,
+    federation_size: int | None = None,
     drop: DropSchedule | None = None,
     graph: str = "complete",
     degree: int | None = None,
@@ -287,22 +301,26 @@ def simulate(
     """Run one secure aggregation instance over ``inputs``, all parties in this process.
 
     - ``inputs``: equal-length 1-D float vectors, one per client (client i = ``inputs[i]``).
-    - ``threshold``: shares needed to reconstruct a secret, out of a client's holders (all
-      n clients for the complete graph, ``degree + 1`` for the sparse one); an int, or a
-      fraction in (0, 1]. Must be a strict majority of the holders.
+    - ``threshold``: shares needed to reconstruct a secret, out of the federation's clients
+      (complete graph) or out of a client's ``degree + 1`` holders (sparse graph); an int,
+      or a fraction in (0, 1]. Must be a strict majority of every neighbourhood. No sum
+      covers fewer than max(2, the threshold resolved against the federation) inputs.
+    - ``federation_size``: clients in the whole federation (default: ``len(inputs)``).
     - ``drop``: stage label (``"advertise"``, ``"share"``, ``"masked_input"``,
       ``"consistency"``, ``"unmask"``) -> clients that vanish at that stage.
     - ``graph``: ``"complete"`` or ``"sparse"`` (SecAgg+, ``degree`` defaults to about
       3 log2 n).
     - ``clip``, ``bits``, ``frac_bits``: fixed-point encoding (see ``encoding``);
       ``frac_bits=None`` is the finest scale that cannot wrap for n clients.
-    - ``seed``: fixes only the public random choices (graph, rounding), never a secret.
+    - ``seed``: fixes only the stochastic rounding, never a secret (nor the graph, which
+      is derived from the advertised keys).
 
     Raises :class:`ThresholdError` if too few clients remain, before anything is unmasked.
     """
     deployment = setup(
         inputs,
         threshold=threshold,
+        federation_size=federation_size,
         graph=graph,
         degree=degree,
         clip=clip,

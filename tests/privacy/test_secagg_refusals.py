@@ -31,7 +31,6 @@ from privacy.secagg import (
 from privacy.secagg import crypto
 from privacy.secagg.constants import SERVER, Stage
 from privacy.secagg.messages import (
-    KeyEntry,
     ListSignature,
     MaskedInput,
     SealedShares,
@@ -110,8 +109,8 @@ def test_substituted_key_is_refused():
     swapped = []
     for entry in directory.entries:
         if entry.client == 2:
-            payload = advertise_payload(deployment.config.session_id, 2, entry.cipher_key, mask_key)
-            entry = KeyEntry(2, entry.cipher_key, mask_key, crypto.sign(attacker, payload))
+            payload = advertise_payload(deployment.config.session_id, 2, entry.cipher_key, mask_key, entry.seed_commitment)
+            entry = entry._replace(mask_key=mask_key, signature=crypto.sign(attacker, payload))
         swapped.append(entry)
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=tuple(swapped)), BadSignature)
     _finish(router, Stage.SHARE, downloads, inputs)
@@ -135,7 +134,7 @@ def test_directory_without_own_keys_or_with_strangers_is_inconsistent():
     router, downloads = _run_until(deployment, Stage.SHARE)
     entries = decode(downloads[VICTIM]).entries
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=entries[1:]), InconsistentRequest)
-    stranger = KeyEntry(9, entries[1].cipher_key, entries[1].mask_key, entries[1].signature)
+    stranger = entries[1]._replace(client=9)
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=entries + (stranger,)), InconsistentRequest)
     _finish(router, Stage.SHARE, downloads, inputs)
 
@@ -346,7 +345,9 @@ def _finish_from_uploads(router, stage, uploads, inputs):
     _finish(router, Stage(stage + 1), downloads, inputs)
 
 
-def test_survivor_list_payload_binds_session_and_list():
-    session = bytes(16)
-    assert survivors_payload(session, (0, 1, 2)) != survivors_payload(session, (0, 1, 3))
-    assert survivors_payload(session, (0, 1, 2)) != survivors_payload(bytes([1]) * 16, (0, 1, 2))
+def test_survivor_list_payload_binds_session_key_set_and_list():
+    session, keys = bytes(16), bytes(32)
+    payload = survivors_payload(session, keys, (0, 1, 2))
+    assert payload != survivors_payload(session, keys, (0, 1, 3))
+    assert payload != survivors_payload(bytes([1]) * 16, keys, (0, 1, 2))
+    assert payload != survivors_payload(session, bytes([1]) * 32, (0, 1, 2))
