@@ -8,6 +8,7 @@ See ``docs/audit.md``.
 - :func:`run_checks` (``audit.checks``): the five checks, as typed results.
 - :func:`write_report` (``audit.report``): the privacy-budget report (md, html, json).
 """
+
 from .checks import CheckResult, format_line, run_checks
 from .findings import Finding, Verdict
 from .ledger import PrivacyLedger

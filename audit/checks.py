@@ -15,6 +15,7 @@ parsed from the raw message bytes.
 4. masking: the server never held an unmasked individual upload.
 5. selftest: the DP-mode decomposability self-test passed at start-up.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -152,7 +153,9 @@ def _completeness(lines: tuple[LedgerLine, ...]) -> list[Finding]:
 # -- 2. epsilon ---------------------------------------------------------------------------
 
 
-@register(2, "epsilon", "each client's epsilon, recomputed with dp_accounting (PLD), is within target and matches the ledger")
+@register(
+    2, "epsilon", "each client's epsilon, recomputed with dp_accounting (PLD), is within target and matches the ledger"
+)
 def check_epsilon(run: Run) -> Verdict:
     undeclared = _undeclared_privacy(run)
     if undeclared is not None:
@@ -191,7 +194,11 @@ def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Findin
         label = f"client {spend.client} round {spend.round}"
         steps_so_far += 0 if spend.skipped else spend.steps
         if spend.total_steps != steps_so_far:
-            findings.append(Finding(spend.where, f"{label}: total_steps {spend.total_steps}, but the steps so far sum to {steps_so_far}"))
+            findings.append(
+                Finding(
+                    spend.where, f"{label}: total_steps {spend.total_steps}, but the steps so far sum to {steps_so_far}"
+                )
+            )
         for name, value in (("target_epsilon", spend.target), ("delta", spend.delta)):
             declared = run.privacy.get(name)
             if declared is not None and value != declared:
@@ -206,7 +213,9 @@ def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Findin
                 )
             )
         if not result.within_target:
-            findings.append(Finding(spend.where, f"{label}: PLD epsilon {result.pld:.3f} exceeds the target {spend.target}"))
+            findings.append(
+                Finding(spend.where, f"{label}: PLD epsilon {result.pld:.3f} exceeds the target {spend.target}")
+            )
     return findings
 
 
@@ -221,7 +230,10 @@ def _unaccounted_uploads(run: Run, by_client: dict[int, tuple[Spend, ...]]) -> l
         for client in included(line):
             if (client, number) not in trained:
                 findings.append(
-                    Finding(line.where, f"round {number}: client {client} is in the aggregate without a dp_round entry that trained")
+                    Finding(
+                        line.where,
+                        f"round {number}: client {client} is in the aggregate without a dp_round entry that trained",
+                    )
                 )
     return findings
 
@@ -237,7 +249,9 @@ class Secret:
     vector: np.ndarray  # float64, 1-D
 
 
-@register(3, "projection", "projection ran once per client after the last round, and none of its outputs reached the server")
+@register(
+    3, "projection", "projection ran once per client after the last round, and none of its outputs reached the server"
+)
 def check_projection(run: Run) -> Verdict:
     projections = run.entries("projection")
     rounds = [line.field("round", int) for line in run.entries("round")]
@@ -269,12 +283,19 @@ def _projection_schedule(run: Run, projections: list[LedgerLine], last_round: in
         if not lines:
             findings.append(Finding(LEDGER_FILE, f"client {client} took part in the run but has no projection entry"))
         for repeat in lines[1:]:
-            findings.append(Finding(repeat.where, f"client {client}'s projection ran again (first at {lines[0].where})"))
+            findings.append(
+                Finding(repeat.where, f"client {client}'s projection ran again (first at {lines[0].where})")
+            )
     training = run.entries("round", "secagg_instance", "dp_round")
     for line in projections:
         later = next((entry for entry in training if entry.number > line.number), None)
         if later is not None:
-            findings.append(Finding(later.where, f"{later.kind} entry after the projection at {line.where}: no round may follow projection"))
+            findings.append(
+                Finding(
+                    later.where,
+                    f"{later.kind} entry after the projection at {line.where}: no round may follow projection",
+                )
+            )
         after = line.field("after_round", int)
         if last_round is not None and after != last_round:
             findings.append(Finding(line.where, f"after_round is {after}, but the last round is {last_round}"))
@@ -285,7 +306,11 @@ def _projection_secrets(run: Run, line: LedgerLine) -> list[Secret]:
     """The projected prototypes, the chosen segments' windows and their representations."""
     client, relative = line.field("client", int), line.field("file", str)
     arrays = load_projection(run.client_file(relative, line.where), relative)
-    named = {"projected prototype": "prototypes", "segment window": "segment_windows", "representation": "representations"}
+    named = {
+        "projected prototype": "prototypes",
+        "segment window": "segment_windows",
+        "representation": "representations",
+    }
     return [
         Secret(f"client {client}'s {label} {i} ({relative})", np.asarray(row, dtype=np.float64).reshape(-1))
         for label, array in named.items()
@@ -312,7 +337,10 @@ def _search_server_view(instances: Iterable[InstanceView], secrets: list[Secret]
                 if hit is not None:
                     offset, dtype = hit
                     findings.append(
-                        Finding(view.item("messages", message.index), f"bytes from offset {offset} are {secret.label} as {dtype}")
+                        Finding(
+                            view.item("messages", message.index),
+                            f"bytes from offset {offset} are {secret.label} as {dtype}",
+                        )
                     )
     return findings, f"{files} server-view files ({vectors} float vectors, {messages} messages as bytes)"
 
@@ -355,14 +383,20 @@ def _instances_recorded(run: Run) -> list[Finding]:
             rounds_with_instances.add(line.field("round", int))
         view = views.get(file)
         if view is None:
-            findings.append(Finding(line.where, f"names {file}, which is missing or unreadable: that view cannot be checked"))
+            findings.append(
+                Finding(line.where, f"names {file}, which is missing or unreadable: that view cannot be checked")
+            )
         elif (view.purpose, view.session) != (line.entry.get("purpose"), line.entry.get("session")):
             findings.append(Finding(line.where, f"purpose/session differ from those in {file}"))
     for line in run.entries("round"):
         number = line.field("round", int)
         if included(line) and number not in rounds_with_instances:
             findings.append(
-                Finding(line.where, f"round {number} released an aggregate but no completed secure-aggregation instance is recorded for it")
+                Finding(
+                    line.where,
+                    f"round {number} released an aggregate but no completed secure-aggregation instance "
+                    "is recorded for it",
+                )
             )
     return findings
 
@@ -371,7 +405,12 @@ def _judge_instance(view: InstanceView) -> tuple[list[Finding], int]:
     """Findings for one instance file, and how many masked inputs it held."""
     if view.plaintext:
         senders = sorted({upload.sender for upload in view.uploads})
-        return [Finding(view.file, f"plaintext instance: the server held {len(view.uploads)} unmasked uploads (clients {senders})")], 0
+        return [
+            Finding(
+                view.file,
+                f"plaintext instance: the server held {len(view.uploads)} unmasked uploads (clients {senders})",
+            )
+        ], 0
     findings, masked = [], 0
     labels: dict[int, int] = {}  # protocol index in the header -> sender label in the file
     revealed_self: set[int] = set()
@@ -391,7 +430,9 @@ def _judge_instance(view: InstanceView) -> tuple[list[Finding], int]:
             masked += 1
             verdict = assess(message.vector)
             if not verdict.uniform:
-                findings.append(Finding(where, f"MaskedInput from client {listed.sender} does not look masked: {verdict.explain()}"))
+                findings.append(
+                    Finding(where, f"MaskedInput from client {listed.sender} does not look masked: {verdict.explain()}")
+                )
         elif isinstance(message, UnmaskResponse):
             revealed_self.update(share.peer for share in message.self_mask_shares)
             revealed_key.update(share.peer for share in message.mask_key_shares)
@@ -405,7 +446,10 @@ def _judge_instance(view: InstanceView) -> tuple[list[Finding], int]:
         )
     if view.decoded_sum is not None and len(view.included) < 2:
         findings.append(
-            Finding(f"{view.file}: decoded_sum", f"decoded over clients {list(view.included)}: a sum of one is an individual upload")
+            Finding(
+                f"{view.file}: decoded_sum",
+                f"decoded over clients {list(view.included)}: a sum of one is an individual upload",
+            )
         )
     return findings, masked
 
@@ -445,7 +489,9 @@ def check_selftest(run: Run) -> Verdict:
             findings.append(Finding(line.where, f"self-test failed: {_selftest_summary(line.entry)}"))
         missed = [name for name, seen in line.entry.get("controls_detected", {}).items() if not seen]
         if missed or not line.entry.get("controls_detected"):
-            findings.append(Finding(line.where, f"the self-test could not see coupling: missed {missed or 'every control'}"))
+            findings.append(
+                Finding(line.where, f"the self-test could not see coupling: missed {missed or 'every control'}")
+            )
         if first_training is not None and line.number > first_training.number:
             findings.append(Finding(line.where, f"recorded after training began ({first_training.where})"))
     test = tests[0]

@@ -19,6 +19,7 @@ Two recomputations, because the trainer may use either kind of accountant:
   default orders, if it used "rdp". RDP is a valid but looser upper bound (about 10% above
   PLD at epsilon 8), so comparing an RDP report with PLD would flag an honest run.
 """
+
 from __future__ import annotations
 
 import functools
@@ -70,7 +71,7 @@ class Spend:
 
     @property
     def accountant_family(self) -> str:
-        """"prv", "rdp", ...: the name without its library prefix."""
+        """ "prv", "rdp", ...: the name without its library prefix."""
         return self.accountant.rsplit(".", 1)[-1].lower()
 
     @classmethod

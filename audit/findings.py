@@ -7,6 +7,7 @@ raises :class:`AuditDataError` carrying such a finding, and the check registry t
 into a failed verdict instead of a traceback: malformed run data is an audit result, not
 a crash.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

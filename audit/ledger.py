@@ -17,6 +17,7 @@ also rewrite every later hash. SHA-256 is unkeyed, so someone who rewrites the w
 consistently is caught only by comparing the final hash (:attr:`ChainStatus.head`, which
 the audit prints) with a copy kept elsewhere.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -194,10 +195,7 @@ def _link_problem(line: LedgerLine, *, expected_seq: int, expected_prev: str) ->
     if missing:
         return f"entry has no {', '.join(missing)}"
     if entry["seq"] != expected_seq:
-        return (
-            f"seq is {entry['seq']!r}, expected {expected_seq} "
-            "(a line was deleted, inserted or moved here)"
-        )
+        return f"seq is {entry['seq']!r}, expected {expected_seq} (a line was deleted, inserted or moved here)"
     if entry["prev"] != expected_prev:
         return "prev does not match the hash of the entry before it (the chain was spliced)"
     try:

@@ -7,6 +7,7 @@ Two forms are searched, because a leak could take either:
 - as bytes: the needle's little-endian float64 or float32 encoding anywhere inside a raw
   protocol message, at any offset.
 """
+
 from __future__ import annotations
 
 import numpy as np

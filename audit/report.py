@@ -14,6 +14,7 @@ ML: A Practical Guide to Machine Learning with Differential Privacy" (JAIR 2023,
 accounting (type, assumptions such as the sampling), the formal statement, and what it
 does not cover.
 """
+
 from __future__ import annotations
 
 import base64
@@ -158,9 +159,8 @@ def build_report(run: Run) -> PrivacyReport:
 def _audit_accountant(recomputed: dict[int, tuple[Recomputed, ...]]) -> str:
     version = importlib.metadata.version("dp-accounting")
     extra = any(r.reference_name == "RDP" for results in recomputed.values() for r in results)
-    return (
-        f"audit: dp_accounting {version} PLD (pessimistic, discretization {PLD_DISCRETIZATION:g})"
-        + ("; RDP with Opacus' orders to compare RDP-reported values" if extra else "")
+    return f"audit: dp_accounting {version} PLD (pessimistic, discretization {PLD_DISCRETIZATION:g})" + (
+        "; RDP with Opacus' orders to compare RDP-reported values" if extra else ""
     )
 
 
@@ -222,11 +222,17 @@ def _empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, 
         stale = audited_as != (c.sample_rate, c.noise_multiplier, c.max_grad_norm, c.steps, c.delta)
         lines.append(
             f"client {c.client}: claimed epsilon {c.epsilon:.3f} at delta {c.delta:g}, measured lower bound "
-            f"{a['epsilon_lower_bound']:.2f} ({a['confidence']:.0%} confidence, {a['trials_per_world']} trials per world); "
+            f"{a['epsilon_lower_bound']:.2f} ({a['confidence']:.0%} confidence, "
+            f"{a['trials_per_world']} trials per world); "
             f"power check (sigma x {a['power_check_scale']:g}): lower bound {a['power_check_lower_bound']:.2f} "
             f"{'exceeds' if a['power_check_exceeds_claim'] else 'does NOT exceed'} the claim; "
-            + ("STALE: audited other settings than the ledger's, rerun the audit" if stale
-               else "PASS" if a["passed"] else "FAIL")
+            + (
+                "STALE: audited other settings than the ledger's, rerun the audit"
+                if stale
+                else "PASS"
+                if a["passed"]
+                else "FAIL"
+            )
         )
     return tuple(lines)
 
@@ -319,7 +325,10 @@ def _statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             )
         )
         return (
-            StatementItem("DP setting", "None: this run was trained without differential privacy. No epsilon applies to any client."),
+            StatementItem(
+                "DP setting",
+                "None: this run was trained without differential privacy. No epsilon applies to any client.",
+            ),
             server,
             projected,
             verifiable,
@@ -349,7 +358,9 @@ def _statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             "and hence, as post-processing, the global model after each round and the prototype centroids.",
         ),
         projected,
-        StatementItem("Privacy unit and adjacency", f"Unit: one {unit}. {adjacency_statement(unit).capitalize()}.{weaker}"),
+        StatementItem(
+            "Privacy unit and adjacency", f"Unit: one {unit}. {adjacency_statement(unit).capitalize()}.{weaker}"
+        ),
         StatementItem("Assumed public", public_statement(unit, report.public_units).capitalize() + "."),
         StatementItem(
             "Accounting",
@@ -438,7 +449,9 @@ def document(report: PrivacyReport) -> list[Block]:
 
 def _privacy_table(report: PrivacyReport) -> Table:
     if not report.private:
-        return Table(("", ""), (("differential privacy", "no: no privacy unit, adjacency, target or accountant applies"),))
+        return Table(
+            ("", ""), (("differential privacy", "no: no privacy unit, adjacency, target or accountant applies"),)
+        )
     return Table(
         ("", ""),
         (
@@ -531,7 +544,9 @@ def plot_epsilon(report: PrivacyReport) -> bytes:
         if not client.history:
             continue
         rounds = [point.round for point in client.history]
-        (line,) = axes.plot(rounds, [p.reported for p in client.history], marker="o", label=f"client {client.client} (reported)")
+        (line,) = axes.plot(
+            rounds, [p.reported for p in client.history], marker="o", label=f"client {client.client} (reported)"
+        )
         axes.plot(rounds, [p.recomputed_pld for p in client.history], linestyle="--", color=line.get_color())
     axes.plot([], [], color="gray", linestyle="--", label="recomputed (PLD)")  # legend entry for the dashes
     if report.target_epsilon is not None:

@@ -13,6 +13,7 @@ The layout the audit reads (written by the trainer):
     server_view/NNNNNN.json         everything the server received (audit.server_view)
     clients/<id>/projection.npz     client-private projection outputs (never sent anywhere)
 """
+
 from __future__ import annotations
 
 import zipfile

@@ -20,6 +20,7 @@ Loading only checks that the files have this shape; judging them is the checks' 
 A file that cannot be read becomes a :class:`Finding`, so one bad file does not hide the
 others.
 """
+
 from __future__ import annotations
 
 import base64
@@ -103,7 +104,9 @@ def _parse_instance(file: str, data: Any) -> InstanceView:
         purpose=_require(data, "purpose", str, file),
         session=None if plaintext else _require(data, "session", str, file),
         plaintext=plaintext,
-        messages=() if plaintext else tuple(
+        messages=()
+        if plaintext
+        else tuple(
             _parse_message(f"{file}: messages[{i}]", i, item)
             for i, item in enumerate(_require(data, "messages", list, file))
         ),

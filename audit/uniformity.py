@@ -22,6 +22,7 @@ or all 1). Two tests, each rejecting a uniform vector with probability at most
 With ALPHA = 1e-9 per test, a run with ten thousand masked vectors flags an honest one
 with probability below 2e-5.
 """
+
 from __future__ import annotations
 
 import math

@@ -27,6 +27,7 @@ Sections of the output:
   paper's batch-minimum L_e, the per-unit replacement used under DP (at the paper's
   weight and at ``dp.evidence_weight``), and l2 = 0.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -120,7 +121,9 @@ def step_time(config: Config, repeats: int) -> dict:
         "dp_like_for_like_ratio": round(median["dp_like_for_like"] / median["non_private"], 3),
         "dp_like_for_like_units_per_step": like_for_like,
         "dp_like_for_like_ratio_paired": {
-            "median": round(statistics.median(paired), 3), "min": round(min(paired), 3), "max": round(max(paired), 3)
+            "median": round(statistics.median(paired), 3),
+            "min": round(min(paired), 3),
+            "max": round(max(paired), 3),
         },
         "dp_guard_ms": round(statistics.median(guard_ms[1:]), 1),
         "repeats": repeats,
@@ -154,8 +157,9 @@ def run_train(config: Config) -> dict:
         "seconds": round(seconds, 1),
     }
     if "privacy" in metrics:
-        result["clients"] = {c: {"epsilon": round(p["epsilon"], 4), "delta": p["delta"]}
-                             for c, p in metrics["privacy"].items()}
+        result["clients"] = {
+            c: {"epsilon": round(p["epsilon"], 4), "delta": p["delta"]} for c, p in metrics["privacy"].items()
+        }
     return result
 
 
@@ -209,8 +213,9 @@ def run_ablation(config: Config, evidence: str, batch_units: int) -> dict:
     trainers = {c.id: ablation_trainer(c, config, evidence, batch_units) for c in federation.clients}
     aggregator = PlaintextAggregator()
     for round_index in range(config.federation.rounds):
-        federated_round(round_index, federation.server, federation.clients, trainers, federation.model,
-                        config, aggregator)
+        federated_round(
+            round_index, federation.server, federation.clients, trainers, federation.model, config, aggregator
+        )
     projections = project_clients(federation)
     return {
         "metrics": _average(evaluate(federation, projections)),

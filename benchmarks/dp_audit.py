@@ -47,6 +47,7 @@ leaks no more than the accountant says, as far as this canary and this test at t
 trial count can tell. It is a lower bound, not a proof, and it does not test the
 per-unit gradients and clipping of a real model (the canary is clipped by construction).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,7 +56,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -170,7 +171,9 @@ def clopper_pearson(k, n: int, confidence: float = CONFIDENCE) -> tuple[np.ndarr
     return lower, upper
 
 
-def epsilon_bounds(fp, n0: int, fn, n1: int, delta: float, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+def epsilon_bounds(
+    fp, n0: int, fn, n1: int, delta: float, confidence: float = CONFIDENCE
+) -> tuple[np.ndarray, np.ndarray]:
     """The two lower bounds on epsilon, log((1-delta-FNR+)/FPR+) and log((1-delta-FPR+)/FNR+),
     from the Clopper-Pearson upper ends FPR+ and FNR+ (-inf when vacuous)."""
     fpr_hi = clopper_pearson(fp, n0, confidence)[1]
@@ -196,8 +199,9 @@ class Threshold:
     selection_bound: float  # on the half it was chosen on (biased upwards)
 
 
-def select_threshold(absent: np.ndarray, present: np.ndarray, delta: float, confidence: float = CONFIDENCE,
-                     margin: float = MARGIN) -> Threshold:
+def select_threshold(
+    absent: np.ndarray, present: np.ndarray, delta: float, confidence: float = CONFIDENCE, margin: float = MARGIN
+) -> Threshold:
     """The direction and tau of the best bound on these trials, moved as far into the tail
     as costs at most ``margin``: larger tau for the FPR form, smaller for the FNR form."""
     candidates = np.unique(np.concatenate([absent, present]))
@@ -210,15 +214,18 @@ def select_threshold(absent: np.ndarray, present: np.ndarray, delta: float, conf
     return Threshold("fnr", float(candidates[by_fnr >= best - margin].min()), float(best))
 
 
-def evaluate(absent: np.ndarray, present: np.ndarray, threshold: Threshold, delta: float,
-             confidence: float = CONFIDENCE) -> dict:
+def evaluate(
+    absent: np.ndarray, present: np.ndarray, threshold: Threshold, delta: float, confidence: float = CONFIDENCE
+) -> dict:
     fp, fn = errors(absent, present, threshold.tau)
     n0, n1 = len(absent), len(present)
     by_fpr, by_fnr = epsilon_bounds(fp, n0, fn, n1, delta, confidence)
     bound = float(by_fpr if threshold.direction == "fpr" else by_fnr)
     return {
         "epsilon_lower_bound": max(0.0, bound),
-        "form": "log((1-delta-FNR_upper)/FPR_upper)" if threshold.direction == "fpr" else "log((1-delta-FPR_upper)/FNR_upper)",
+        "form": "log((1-delta-FNR_upper)/FPR_upper)"
+        if threshold.direction == "fpr"
+        else "log((1-delta-FPR_upper)/FNR_upper)",
         "threshold": threshold.tau,
         "false_positives": int(fp),
         "false_negatives": int(fn),
@@ -250,9 +257,16 @@ def _worker_statistics(task: tuple[Mechanism, bool, int]) -> np.ndarray:
     return statistics_of(mechanism, present, trials, SecureRandom())
 
 
-def audit_claim(mechanism: Mechanism, claimed_epsilon: float, delta: float, trials: int,
-                power_scale: float = POWER_SCALE, random: SecureRandom | None = None,
-                confidence: float = CONFIDENCE, jobs: int = 1) -> dict:
+def audit_claim(
+    mechanism: Mechanism,
+    claimed_epsilon: float,
+    delta: float,
+    trials: int,
+    power_scale: float = POWER_SCALE,
+    random: SecureRandom | None = None,
+    confidence: float = CONFIDENCE,
+    jobs: int = 1,
+) -> dict:
     """The audit of the mechanism, its power check (sigma x ``power_scale``), and whether
     the claim passes. ``jobs`` > 1 draws the four (mechanism, world) sets of trials in that
     many processes, each with a fresh CSPRNG key; ``random`` (a fixed key, for tests) only
@@ -348,14 +362,20 @@ def claims_of_run(run_dir: Path) -> list[Claim]:
             continue  # no DP-SGD step, nothing released by DP-SGD to audit
         settings = {(s.sample_rate, s.noise_multiplier, s.max_grad_norm) for s in trained}
         if len(settings) > 1:
-            raise AuditError(f"client {client} changed (sample_rate, noise_multiplier, max_grad_norm) mid-run; "
-                             "this audit covers one mechanism per client")
+            raise AuditError(
+                f"client {client} changed (sample_rate, noise_multiplier, max_grad_norm) mid-run; "
+                "this audit covers one mechanism per client"
+            )
         last = spends[-1]
         if last.total_steps != sum(s.steps for s in trained):
-            raise AuditError(f"client {client}: total_steps {last.total_steps} is not the sum of its rounds' steps "
-                             f"(run `fedskill-secure audit {run_dir}`)")
+            raise AuditError(
+                f"client {client}: total_steps {last.total_steps} is not the sum of its rounds' steps "
+                f"(run `fedskill-secure audit {run_dir}`)"
+            )
         ((q, sigma, clip),) = settings
-        claims.append(Claim(client, Mechanism(q, sigma, clip, last.total_steps), last.delta, last.reported, last.accountant))
+        claims.append(
+            Claim(client, Mechanism(q, sigma, clip, last.total_steps), last.delta, last.reported, last.accountant)
+        )
     if not claims:
         raise AuditError(f"{ledger}: no client took a DP-SGD step")
     return claims
@@ -388,11 +408,17 @@ def audit_claims(claims: list[Claim], trials: int, power_scale: float = POWER_SC
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir", type=Path, nargs="?", metavar="RUN_DIR", help="a DP run directory")
-    parser.add_argument("--trials", type=int, default=DEFAULT_TRIALS, help=f"trials per world (default {DEFAULT_TRIALS})")
+    parser.add_argument(
+        "--trials", type=int, default=DEFAULT_TRIALS, help=f"trials per world (default {DEFAULT_TRIALS})"
+    )
     parser.add_argument("--client", type=int, help="audit this client only (default: every DP client)")
     parser.add_argument("--power-scale", type=float, default=POWER_SCALE, help="sigma factor of the power check")
-    parser.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1),
-                        help="processes drawing trials (default: up to 4, one per core)")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=min(4, os.cpu_count() or 1),
+        help="processes drawing trials (default: up to 4, one per core)",
+    )
     explicit = parser.add_argument_group("without a run directory")
     explicit.add_argument("--sample-rate", type=float, help="Poisson rate q")
     explicit.add_argument("--noise-multiplier", type=float, help="sigma")
@@ -407,8 +433,13 @@ def _explicit_claim(args: argparse.Namespace, parser: argparse.ArgumentParser) -
     missing = [name for name in ("sample_rate", "noise_multiplier", "steps", "delta") if getattr(args, name) is None]
     if missing:
         parser.error("without RUN_DIR, give " + ", ".join("--" + name.replace("_", "-") for name in missing))
-    if not (0 < args.sample_rate <= 1 and args.noise_multiplier > 0 and args.steps >= 1 and 0 < args.delta < 1
-            and args.max_grad_norm > 0):
+    if not (
+        0 < args.sample_rate <= 1
+        and args.noise_multiplier > 0
+        and args.steps >= 1
+        and 0 < args.delta < 1
+        and args.max_grad_norm > 0
+    ):
         raise AuditError("need 0 < q <= 1, sigma > 0, steps >= 1, 0 < delta < 1 and C > 0")
     mechanism = Mechanism(args.sample_rate, args.noise_multiplier, args.max_grad_norm, args.steps)
     epsilon, accountant = args.epsilon, "given"

@@ -15,6 +15,7 @@ each layer):
 
 This is a diagnostic for docs/dp.md (why tanh helps under DP), not a benchmark target.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -5,6 +5,7 @@
 Targets (issue 2): local-model Jaccard, MI-AUC and MA-AUC each at least 0.97 of the
 window-Bayes predictor's; the whole run under 10 minutes on a 2-core machine.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,11 @@ def main() -> None:
     ratio = {name: local[name] / bayes[name] for name in METRIC_NAMES}
     json.dump(
         {
-            "config": {"rounds": config.federation.rounds, "clients": config.federation.clients,
-                       "secagg": config.secagg.enabled},
+            "config": {
+                "rounds": config.federation.rounds,
+                "clients": config.federation.clients,
+                "secagg": config.secagg.enabled,
+            },
             "global": metrics["average"]["global"],
             "local": local,
             "oracle": metrics["oracle"],

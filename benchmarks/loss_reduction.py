@@ -5,6 +5,7 @@
 For each reduction: how many prototypes are the nearest one of at least one training
 segment, and the test Jaccard of the model before and after local projection.
 """
+
 from __future__ import annotations
 
 import argparse

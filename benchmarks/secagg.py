@@ -13,6 +13,7 @@ needs to produce exactly as many keystreams of the same length as the clients (a
 separately, the server) expanded. ``masking.ratio`` is the clients' total masking time
 over that floor.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,14 +30,16 @@ from privacy.secagg.crypto import keystream_floor_seconds
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, required=True)
     parser.add_argument("--dim", type=int, required=True)
     parser.add_argument("--dropout", type=float, default=0.0, help="fraction of clients that vanish")
-    parser.add_argument("--drop-stage", default="masked_input", choices=STAGE_LABELS,
-                        help="stage at which they vanish (masked_input = right after ShareKeys)")
+    parser.add_argument(
+        "--drop-stage",
+        default="masked_input",
+        choices=STAGE_LABELS,
+        help="stage at which they vanish (masked_input = right after ShareKeys)",
+    )
     parser.add_argument("--graph", default="complete", choices=("complete", "sparse"))
     parser.add_argument("--degree", type=int, default=None, help="sparse graph degree (default ~3 log2 n)")
     parser.add_argument("--threshold", type=float, default=2 / 3, help="fraction of each neighbourhood")
@@ -101,8 +104,7 @@ def run(args: argparse.Namespace) -> dict:
         "client_seconds_total": _per_stage_totals(timings.client),
         "client_cpu_seconds_total": _per_stage_totals(timings.client_cpu),
         "client_cpu_seconds_mean": {
-            stage: round(sum(s) / max(1, sum(1 for x in s if x > 0)), 5)
-            for stage, s in timings.client_cpu.items()
+            stage: round(sum(s) / max(1, sum(1 for x in s if x > 0)), 5) for stage, s in timings.client_cpu.items()
         },
         "client_seconds_per_client": round(sum(timings.client_total()) / len(participants), 5),
         "client_cpu_seconds_per_client": round(sum(timings.client_total(cpu=True)) / len(participants), 5),

@@ -9,6 +9,7 @@
 Targets (issue 4): every final metric within 0.005; a secure round at most 1.5x a
 plaintext round on the default configuration.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,9 +35,12 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     trainers = build_local_training(federation, config, recorder).trainers
     aggregators = {
         "plaintext": PlaintextAggregator,
-        "secure": lambda: SecureAggregator(roster=range(config.federation.clients),
-                                           threshold=config.secagg.threshold, clip=config.secagg.clip,
-                                           bits=config.secagg.bits),
+        "secure": lambda: SecureAggregator(
+            roster=range(config.federation.clients),
+            threshold=config.secagg.threshold,
+            clip=config.secagg.clip,
+            bits=config.secagg.bits,
+        ),
     }
     best: dict[str, float] = {}
     for _ in range(repeats):  # interleaved, so machine load affects both alike
@@ -71,10 +75,15 @@ def main() -> None:
         plain = final_metrics(override(default, {"secagg.enabled": False}))
         gaps = {
             f"{kind}.{name}": abs(secure["average"][kind][name] - plain["average"][kind][name])
-            for kind in ("global", "local") for name in METRIC_NAMES
+            for kind in ("global", "local")
+            for name in METRIC_NAMES
         }
-        report["training"] = {"secure": secure, "plaintext": plain, "abs_difference": gaps,
-                              "max_abs_difference": max(gaps.values())}
+        report["training"] = {
+            "secure": secure,
+            "plaintext": plain,
+            "abs_difference": gaps,
+            "max_abs_difference": max(gaps.values()),
+        }
     report["targets"] = {"max_abs_difference": 0.005, "round_ratio_default": 1.5}
     json.dump(report, sys.stdout, indent=2)
     print()

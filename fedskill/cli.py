@@ -3,6 +3,7 @@
 User mistakes (a bad config, flag or run directory) print one line, ``error: ...``, and
 exit with code 2; they never show a traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -10,13 +11,12 @@ import sys
 import time
 from pathlib import Path
 
+from audit import NotARunDir, format_line, open_run, run_checks, write_report
+from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.dp_client import public_units
 from fedskill.metrics import METRIC_NAMES
 from fedskill.train import RunDirError, prepare_run_dir, resume_run_dir, train
-
-from audit import NotARunDir, format_line, open_run, run_checks, write_report
-from audit.report import FORMATS
 from privacy.dp.record import adjacency_statement, public_statement
 
 EXIT_USAGE = 2
@@ -31,15 +31,22 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rounds", type=int, help="federated rounds")
     run.add_argument("--clients", type=int, help="number of clients")
     run.add_argument("--seed", type=int, help="seed for model init and training order")
-    run.add_argument("--no-secagg", action="store_true",
-                     help="plaintext aggregation (the paper's reference; the server sees every upload)")
-    run.add_argument("--dropout-rate", type=float, metavar="P",
-                     help="simulate each client vanishing in a round with probability P")
+    run.add_argument(
+        "--no-secagg",
+        action="store_true",
+        help="plaintext aggregation (the paper's reference; the server sees every upload)",
+    )
+    run.add_argument(
+        "--dropout-rate", type=float, metavar="P", help="simulate each client vanishing in a round with probability P"
+    )
     run.add_argument("--epsilon", type=float, help="DP-SGD: each client's (epsilon, delta) target for the run")
     run.add_argument("--delta", type=float, help="DP delta (default: 1 / (10 x each site's public size), one digit)")
     run.add_argument("--max-grad-norm", type=float, help="DP-SGD clipping norm of one unit's gradient")
-    run.add_argument("--privacy-unit", choices=("trajectory", "segment"),
-                     help="what DP protects: one trajectory (default) or one segment (weaker)")
+    run.add_argument(
+        "--privacy-unit",
+        choices=("trajectory", "segment"),
+        help="what DP protects: one trajectory (default) or one segment (weaker)",
+    )
     run.add_argument("--out", type=Path, help="run directory (default: runs/<timestamp>)")
     run.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue an interrupted run")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -73,8 +80,18 @@ def format_table(metrics: dict) -> str:
 
 def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
-        given = [args.config, args.rounds, args.clients, args.seed, args.out, args.dropout_rate,
-                 args.epsilon, args.delta, args.max_grad_norm, args.privacy_unit]
+        given = [
+            args.config,
+            args.rounds,
+            args.clients,
+            args.seed,
+            args.out,
+            args.dropout_rate,
+            args.epsilon,
+            args.delta,
+            args.max_grad_norm,
+            args.privacy_unit,
+        ]
         if any(value is not None for value in given) or args.no_secagg:
             raise ConfigError("--resume takes the run's own config; drop the other options")
         run_dir = args.resume
@@ -101,12 +118,16 @@ def _train(args: argparse.Namespace) -> int:
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
         weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""
-        print(f"\ndifferential privacy per client: everything a client released over the whole run is "
-              f"(epsilon, delta)-DP, where {adjacency_statement(unit)}{weaker}")
+        print(
+            f"\ndifferential privacy per client: everything a client released over the whole run is "
+            f"(epsilon, delta)-DP, where {adjacency_statement(unit)}{weaker}"
+        )
         print(f"assumed public: {public_statement(unit, public_units(config))}")
         for client, spent in metrics["privacy"].items():
-            print(f"client {client}: epsilon = {spent['epsilon']:.3f} at delta = {spent['delta']:.1g}"
-                  f" (target {config.dp.epsilon})")
+            print(
+                f"client {client}: epsilon = {spent['epsilon']:.3f} at delta = {spent['delta']:.1g}"
+                f" (target {config.dp.epsilon})"
+            )
     else:
         print("\nno differential privacy (use --epsilon): the released aggregates are not DP")
     print(f"\nrun directory: {run_dir}")

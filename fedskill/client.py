@@ -5,6 +5,7 @@ encoder and policy weights arrive from the server every round. Training randomne
 from generators seeded by (run seed, round, client), so any round can be replayed exactly,
 which is what makes ``--resume`` give the same result as an uninterrupted run.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -67,12 +68,9 @@ def local_update(
             output = model(batch.windows)
             loss = fedskill_loss(output, batch, model.prototypes, config.loss).total
             if proximal:
-                loss = loss + proximal / 2 * sum(
-                    (p - a).pow(2).sum() for p, a in zip(shared_parameters(model), anchor)
-                )
+                loss = loss + proximal / 2 * sum((p - a).pow(2).sum() for p, a in zip(shared_parameters(model), anchor))
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             on_step(loss.item())
     return LocalUpdate(shared=get_shared_vector(model), prototypes=model.prototypes.detach().numpy().copy())
-

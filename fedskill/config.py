@@ -5,12 +5,13 @@ are the grid-world values of the paper (Table 2) and mirror ``configs/gridworld.
 Every user mistake (missing file, bad YAML, unknown key, wrong type, out-of-range value)
 raises ``ConfigError`` with one line that names the key and the file.
 """
+
 from __future__ import annotations
 
 import dataclasses
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
-import types
 from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
@@ -89,7 +90,9 @@ class FederationConfig:
     lr: float = checked(0.01, POSITIVE)
     algorithm: Literal["fedavg", "fedprox"] = "fedavg"
     mu: float = checked(0.01, NON_NEGATIVE)  # FedProx proximal weight
-    prototype_aggregation: Literal["cluster", "average"] = "cluster"  # cluster (FedSkill) | average (FedSkill_Avg/_Prox)
+    prototype_aggregation: Literal["cluster", "average"] = (
+        "cluster"  # cluster (FedSkill) | average (FedSkill_Avg/_Prox)
+    )
     clustering: Literal["kmeans", "gmm"] = "kmeans"
     clusters: int = checked(20, at_least(1))  # K; the paper uses K = k
     clustering_max_iter: int = checked(100, at_least(1))
@@ -127,8 +130,12 @@ class DPConfig:
     # Where DP-SGD wants other values than non-private training (measured sweep in
     # docs/dp.md); None keeps the non-private setting. Read through ``dp_model_settings``
     # and ``dp_loss_settings``, and ``lr`` by the DP trainer.
-    lr: float | None = checked(0.03, POSITIVE)  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
-    hidden: int | None = checked(64, at_least(1))  # policy width (None: model.hidden); fewer weights take less total noise
+    lr: float | None = checked(
+        0.03, POSITIVE
+    )  # Adam's step (None: federation.lr); clipped, noised gradients want a larger one
+    hidden: int | None = checked(
+        64, at_least(1)
+    )  # policy width (None: model.hidden); fewer weights take less total noise
     activation: Activation | None = "tanh"  # policy nonlinearity (None: model.activation); bounded, it suits clipping
     evidence_weight: float | None = checked(0.5, NON_NEGATIVE)  # l2 of the per-unit L_e (None: loss.l2)
     accountant: Literal["prv", "rdp"] = "prv"  # prv (tight, agrees with a PLD audit) | rdp (a looser bound)
@@ -222,8 +229,7 @@ def _check_consistency(config: Config, source: str) -> None:
         )
     if config.federation.dropout_rate > 0 and not config.secagg.enabled:
         raise ConfigError(
-            f"{source}: federation.dropout_rate simulates secure-aggregation dropouts; "
-            "it needs secagg.enabled"
+            f"{source}: federation.dropout_rate simulates secure-aggregation dropouts; it needs secagg.enabled"
         )
     if config.model.prototypes < config.federation.clusters:
         raise ConfigError(

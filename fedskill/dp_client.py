@@ -26,6 +26,7 @@ gradient; its replacement takes the minimum over the unit's own segments: each u
 pulls each prototype towards the unit's closest segment. L_d and the FedProx term read no
 data: their gradients are added after clipping and noising (``SecureDPOptimizer``).
 """
+
 from __future__ import annotations
 
 import math

@@ -14,6 +14,7 @@ What the ledger gets is ``SelftestResult.ledger_fields()``: pass/fail, the relat
 change, the tolerance and the companion set sizes. No unit index, gradient entry or loss
 value: those are computed from the client's data without noise.
 """
+
 from __future__ import annotations
 
 import dataclasses

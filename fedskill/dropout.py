@@ -6,6 +6,7 @@ weights upload or the first clustering iterations). Once vanished it takes no pa
 rest of the round: every later instance sees it drop before AdvertiseKeys. The choice
 is non-secret experiment randomness, replayable from (seed, round).
 """
+
 from __future__ import annotations
 
 from typing import Iterable, Mapping

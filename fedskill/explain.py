@@ -6,6 +6,7 @@ the agent's path over the window (start marked by a dot, end by an arrow head) a
 target, on the four-rooms map. The figure shows real training data: it is written to the
 client's private directory only.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -38,8 +39,12 @@ def plot_prototype_segments(windows: np.ndarray, weights: np.ndarray, path: Path
         ax.plot(cols_, rows_, "-", color="tab:blue", lw=2)
         ax.plot(cols_[0], rows_[0], "o", color="tab:blue", ms=4)
         if len(real) > 1:
-            ax.annotate("", xy=(cols_[-1], rows_[-1]), xytext=(cols_[-2], rows_[-2]),
-                        arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 2})
+            ax.annotate(
+                "",
+                xy=(cols_[-1], rows_[-1]),
+                xytext=(cols_[-2], rows_[-2]),
+                arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 2},
+            )
         ax.plot(real[-1, 3], real[-1, 2], "*", color="tab:red", ms=9)
         ax.set_title(f"p{i}  {weights[i]:.0%}", fontsize=8)
     fig.suptitle(title, fontsize=10)

@@ -11,6 +11,7 @@
 Every upload goes through a ``SumAggregator``: the plaintext one is the paper's reference,
 the secure one reveals only sums. The round code is the same for both.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -11,6 +11,7 @@ The paper writes L_im = sum pi_E log pi_theta; with pi_E the expert's (one-hot) 
 is the log-likelihood, and minimising the objective means minimising its negation, the
 cross-entropy. We implement the cross-entropy.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -85,9 +86,7 @@ def diversity_loss(prototypes: torch.Tensor, d_min: float) -> torch.Tensor:
     return F.relu(d_min - squared)[off_diagonal].sum()
 
 
-def fedskill_loss(
-    output: ModelOutput, batch: UnitBatch, prototypes: torch.Tensor, config: LossConfig
-) -> LossTerms:
+def fedskill_loss(output: ModelOutput, batch: UnitBatch, prototypes: torch.Tensor, config: LossConfig) -> LossTerms:
     """L = L_im + l1 L_c + l2 L_e + l3 L_d."""
     segment_distance = last_step(output.distance, batch)
     mask = batch.segment_mask

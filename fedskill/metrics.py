@@ -11,6 +11,7 @@ the unweighted mean of per-action AUC-ROC, over the actions that occur in the te
 and do not occur everywhere (an action absent from a client's test set has no AUC, so it
 is skipped instead of failing).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,9 +29,7 @@ def action_metrics(actions: np.ndarray, probabilities: np.ndarray) -> dict[str, 
     return {
         "jaccard": float(jaccard_score(truth, predicted, average="samples")),
         "mi_auc": float(roc_auc_score(truth, probabilities, average="micro")),
-        "ma_auc": float(
-            np.mean([roc_auc_score(truth[:, a], probabilities[:, a]) for a in scoreable])
-        ),
+        "ma_auc": float(np.mean([roc_auc_score(truth[:, a], probabilities[:, a]) for a in scoreable])),
     }
 
 

@@ -9,6 +9,7 @@ covers the whole window produces a single output, so the layer is exactly a line
 the flattened window followed by tanh; we write it that way (nn.Linear), which also gives
 DP-SGD a layer with a simple per-unit gradient rule (``privacy.dp.grad_sample``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -94,9 +95,7 @@ class FedSkillModel(nn.Module):
     def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
         super().__init__()
         self.encoder = SegmentEncoder(window, state_dim, config.dim)
-        self.prototype_layer = PrototypeLayer(
-            config.prototypes, config.dim, config.hard_selection, config.gumbel_tau
-        )
+        self.prototype_layer = PrototypeLayer(config.prototypes, config.dim, config.hard_selection, config.gumbel_tau)
         self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions, config.activation)
 
     @property
@@ -119,4 +118,3 @@ class FedSkillModel(nn.Module):
             )
         self.train(was_training)
         return probs
-

@@ -8,6 +8,7 @@
 The server view is the *entire* view: the audit checks from it alone that no individual
 upload was ever held unmasked and that no projected prototype ever reached the server.
 """
+
 from __future__ import annotations
 
 import base64
@@ -54,16 +55,19 @@ class RunRecorder:
                 messages.append(entry)
                 continue
             sender = ids[message.sender] if 0 <= message.sender < len(ids) else message.sender
-            messages.append({**entry, "stage": message.STAGE.name.lower(), "sender": sender,
-                             "type": type(message).__name__})
+            messages.append(
+                {**entry, "stage": message.STAGE.name.lower(), "sender": sender, "type": type(message).__name__}
+            )
         included = [ids[i] for i in result.included]
-        name = self._write_view({
-            "purpose": purpose,
-            "session": result.session_id.hex(),
-            "messages": messages,
-            "included": included,
-            "decoded_sum": result.sum.tolist(),
-        })
+        name = self._write_view(
+            {
+                "purpose": purpose,
+                "session": result.session_id.hex(),
+                "messages": messages,
+                "included": included,
+                "decoded_sum": result.sum.tolist(),
+            }
+        )
         responded = {stage: [ids[i] for i in members] for stage, members in result.responded.items()}
         self.ledger.append(
             "secagg_instance",
@@ -85,14 +89,17 @@ class RunRecorder:
         )
 
     def plaintext_instance(self, purpose: str, inputs: Mapping[int, np.ndarray], result: AggregateResult) -> None:
-        name = self._write_view({
-            "purpose": purpose,
-            "plaintext": True,
-            "uploads": [{"sender": c, "vector": np.asarray(inputs[c]).tolist()} for c in sorted(inputs)],
-            "decoded_sum": result.sum.tolist(),
-        })
-        self.ledger.append("plaintext_instance", round=self.round, purpose=purpose,
-                           included=list(result.included), server_view=name)
+        name = self._write_view(
+            {
+                "purpose": purpose,
+                "plaintext": True,
+                "uploads": [{"sender": c, "vector": np.asarray(inputs[c]).tolist()} for c in sorted(inputs)],
+                "decoded_sum": result.sum.tolist(),
+            }
+        )
+        self.ledger.append(
+            "plaintext_instance", round=self.round, purpose=purpose, included=list(result.included), server_view=name
+        )
 
     def client_dir(self, client: int) -> Path:
         directory = self.run_dir / CLIENTS / str(client)

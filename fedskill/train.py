@@ -8,6 +8,7 @@ A run directory holds everything a run produced:
 training randomness is derived from (seed, round, client), so the result equals that of
 an uninterrupted run.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from audit.ledger import read_entries
 from fedskill.client import Client, LocalUpdate, local_update
 from fedskill.config import Config, config_to_dict, dp_model_settings, load_config, save_config
 from fedskill.data.gridworld import N_ACTIONS, Expert, generate_gridworld
@@ -29,17 +31,16 @@ from fedskill.data.segments import segment_trajectories
 from fedskill.data.splits import partition, split_trajectories
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import step_windows
-from fedskill.explain import plot_prototype_segments
 from fedskill.dp_client import PrivateTrainer, public_units
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
+from fedskill.dropout import DropoutInjector
+from fedskill.explain import plot_prototype_segments
 from fedskill.federation import LocalTrainer, NoUploads, RoundReport, ServerState, federated_round
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel
 from fedskill.projection import Projection, project_prototypes
-from fedskill.weights import get_shared_vector, set_shared_vector
-from fedskill.dropout import DropoutInjector
 from fedskill.recording import RunRecorder
-from audit.ledger import read_entries
+from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp import default_delta
 from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
@@ -128,17 +129,16 @@ def load_latest_checkpoint(run_dir: Path, federation: Federation) -> None:
 # --- evaluation --------------------------------------------------------------------------
 
 
-def _test_steps(
-    trajectories: list[Trajectory], m: int, expert: Expert
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _test_steps(trajectories: list[Trajectory], m: int, expert: Expert) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     windows = np.concatenate([step_windows(t.states, m) for t in trajectories])
     actions = np.concatenate([t.actions for t in trajectories])
     oracle = np.concatenate([oracle_action_probs(t.states, t.style, expert) for t in trajectories])
     return windows, actions, oracle
 
 
-def _model_metrics(model: FedSkillModel, shared: np.ndarray, prototypes: np.ndarray,
-                   windows: np.ndarray, actions: np.ndarray) -> dict[str, float]:
+def _model_metrics(
+    model: FedSkillModel, shared: np.ndarray, prototypes: np.ndarray, windows: np.ndarray, actions: np.ndarray
+) -> dict[str, float]:
     set_shared_vector(model, shared)
     with torch.no_grad():
         model.prototypes.copy_(torch.from_numpy(prototypes))
@@ -161,16 +161,12 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     for client in federation.clients:
         windows, actions, oracle = _test_steps(client.test_trajectories, m, expert)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
-        local_metrics = _model_metrics(
-            model, server.shared, projections[client.id].prototypes, windows, actions
-        )
+        local_metrics = _model_metrics(model, server.shared, projections[client.id].prototypes, windows, actions)
         clients[str(client.id)] = {"global": global_metrics, "local": local_metrics}
         references["oracle"].append(action_metrics(actions, oracle))
         references["window_bayes"].append(action_metrics(actions, bayes.predict(windows)))
     return {
-        "average": {
-            kind: mean_metrics([row[kind] for row in clients.values()]) for kind in ("global", "local")
-        },
+        "average": {kind: mean_metrics([row[kind] for row in clients.values()]) for kind in ("global", "local")},
         "clients": clients,
         "oracle": mean_metrics(references["oracle"]),
         "window_bayes": mean_metrics(references["window_bayes"]),
@@ -230,8 +226,14 @@ def privacy_declaration(config: Config) -> dict:
     explicit nulls for a non-private one. Every value comes from the configuration."""
     dp = config.dp
     if dp.epsilon is None:
-        return {"unit": None, "adjacency": None, "target_epsilon": None, "delta": None, "accountant": None,
-                "public_units": None}
+        return {
+            "unit": None,
+            "adjacency": None,
+            "target_epsilon": None,
+            "delta": None,
+            "accountant": None,
+            "public_units": None,
+        }
     public = public_units(config)
     return {
         "unit": dp.privacy_unit,
@@ -247,9 +249,7 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
     fed = config.federation
     if config.dp.epsilon is None:
         return LocalTraining(
-            trainers={
-                c.id: partial(_plain_update, c, config) for c in federation.clients
-            },
+            trainers={c.id: partial(_plain_update, c, config) for c in federation.clients},
             private={},
             steps_per_round=sum(
                 fed.local_epochs * -(-c.train_segments.n_segments // fed.batch_size) for c in federation.clients
@@ -260,8 +260,10 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
     for client_id, trainer in private.items():
         _restore_accountant(client_id, trainer, recorder.client_dir(client_id) / ACCOUNTANT_FILE, spent)
     return LocalTraining(
-        trainers={c: partial(_private_update, trainer, recorder.client_dir(c) / ACCOUNTANT_FILE)
-                  for c, trainer in private.items()},
+        trainers={
+            c: partial(_private_update, trainer, recorder.client_dir(c) / ACCOUNTANT_FILE)
+            for c, trainer in private.items()
+        },
         private=private,
         steps_per_round=sum(t.engine.plan.steps_per_round for t in private.values()),
     )
@@ -340,8 +342,12 @@ def train(
     fed = config.federation
     local = build_local_training(federation, config, recorder)
     if federation.server.rounds_done == 0 and not any(read_entries(recorder.ledger.path)):
-        recorder.ledger.append("run_start", config=config_to_dict(config), secagg=config.secagg.enabled,
-                               privacy=privacy_declaration(config))
+        recorder.ledger.append(
+            "run_start",
+            config=config_to_dict(config),
+            secagg=config.secagg.enabled,
+            privacy=privacy_declaration(config),
+        )
         if local.private:
             try:
                 selftest = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
@@ -374,8 +380,12 @@ def train(
 def _run_round(round_index, federation, local, config, aggregator, recorder, progress) -> RoundReport | None:
     """One round with a progress bar; a round that aborts is logged and leaves no trace."""
     fed = config.federation
-    with tqdm(total=local.steps_per_round, desc=f"round {round_index + 1}/{fed.rounds}", disable=not progress,
-              dynamic_ncols=True) as bar:
+    with tqdm(
+        total=local.steps_per_round,
+        desc=f"round {round_index + 1}/{fed.rounds}",
+        disable=not progress,
+        dynamic_ncols=True,
+    ) as bar:
         running: list[float] = []
 
         def on_step(loss: float) -> None:
@@ -385,8 +395,14 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
 
         try:
             report = federated_round(
-                round_index, federation.server, federation.clients, local.trainers, federation.model,
-                config, aggregator, on_step,
+                round_index,
+                federation.server,
+                federation.clients,
+                local.trainers,
+                federation.model,
+                config,
+                aggregator,
+                on_step,
             )
         except (ThresholdError, NoUploads) as abort:
             # Nothing was committed: the next round starts from the last good state.
@@ -420,7 +436,9 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
         windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
         recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds - 1)
         plot_prototype_segments(
-            windows, projection.usage, recorder.client_dir(client.id) / "prototypes.png",
+            windows,
+            projection.usage,
+            recorder.client_dir(client.id) / "prototypes.png",
             f"client {client.id}: projected prototypes (share of its training segments)",
         )
     return projections

@@ -3,6 +3,7 @@
 Weights travel as one flat float64 vector in a fixed parameter order: that is the form
 secure aggregation sums.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -6,6 +6,7 @@ upload, as in the paper); the secure one (``privacy.secagg``) reveals only the s
 Both report which clients' inputs ended up in the sum, because under secure
 aggregation a client may drop out mid-protocol.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

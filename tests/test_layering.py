@@ -1,6 +1,7 @@
 """The layering: ``privacy/`` and ``audit/`` never import ``fedskill`` (the application is
 built on the privacy and audit layers, never the reverse), and the private Opacus API
 that ``privacy/dp/optimizer.py`` relies on is pinned to the releases it was checked on."""
+
 from __future__ import annotations
 
 import ast

@@ -10,6 +10,7 @@ Everything here is plain numpy and fully determined by the seed: this is benchma
 a secret, and the references in ``references.py`` compute exact quantities from the same
 tables the generator samples from.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -191,10 +192,7 @@ class Expert:
 
         waypoints = np.array(
             [
-                [
-                    [self._waypoint(pos, target, style) for pos in range(w.n_cells)]
-                    for target in self.targets
-                ]
+                [[self._waypoint(pos, target, style) for pos in range(w.n_cells)] for target in self.targets]
                 for style in range(N_STYLES)
             ]
         )  # (styles, target slots, cells)

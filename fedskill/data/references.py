@@ -27,6 +27,7 @@
   only selects which tables apply. Transition probabilities include exploration and wall
   bumps (several actions can leave the agent in the same cell).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -34,9 +35,7 @@ import numpy as np
 from fedskill.data.gridworld import MAX_STEPS, N_STYLES, STATE_DIM, Expert
 
 
-def oracle_action_probs(
-    states: np.ndarray, styles: np.ndarray | int, expert: Expert | None = None
-) -> np.ndarray:
+def oracle_action_probs(states: np.ndarray, styles: np.ndarray | int, expert: Expert | None = None) -> np.ndarray:
     """The expert's true action distribution (N, 4) at states (N, 4) under known styles.
 
     ``styles`` is one style per state, or a single int, as in

@@ -11,6 +11,7 @@ unit "segment" S is 1; with the unit "trajectory" a unit holds all the segments 
 trajectory, so that each unit's rows are what DP-SGD clips per sample. The model and the
 losses accept any leading shape, so one code path serves both.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -149,9 +150,7 @@ def trajectory_batch(segments: SegmentSet, trajectories: np.ndarray, row_width: 
     )
 
 
-def shuffled_segment_batches(
-    segments: SegmentSet, batch_size: int, rng: np.random.Generator
-) -> Iterator[UnitBatch]:
+def shuffled_segment_batches(segments: SegmentSet, batch_size: int, rng: np.random.Generator) -> Iterator[UnitBatch]:
     """One epoch of the paper's training: shuffled batches of ``batch_size`` segments."""
     order = rng.permutation(segments.n_segments)
     for start in range(0, len(order), batch_size):

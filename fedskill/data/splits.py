@@ -3,6 +3,7 @@
 Both functions depend only on the set of trajectory ids and the seed, not on the order of the
 input list, so the same data always splits the same way.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -38,19 +39,12 @@ def split_trajectories(
     shuffled = _shuffled(trajectories, seed)
     bounds = np.rint(np.cumsum(fractions) * len(shuffled)).astype(int)
     starts = np.concatenate([[0], bounds[:-1]])
-    return tuple(
-        sorted(shuffled[lo:hi], key=lambda t: t.id) for lo, hi in zip(starts, bounds)
-    )
+    return tuple(sorted(shuffled[lo:hi], key=lambda t: t.id) for lo, hi in zip(starts, bounds))
 
 
-def partition(
-    trajectories: Sequence[Trajectory], n_clients: int, seed: int = 0
-) -> list[list[Trajectory]]:
+def partition(trajectories: Sequence[Trajectory], n_clients: int, seed: int = 0) -> list[list[Trajectory]]:
     """Random partition into ``n_clients`` parts whose sizes differ by at most one, sorted by id."""
     if not 1 <= n_clients <= len(trajectories):
         raise ValueError(f"n_clients must be in 1..{len(trajectories)}, got {n_clients}")
     shuffled = _shuffled(trajectories, seed)
-    return [
-        sorted(part, key=lambda t: t.id)
-        for part in (shuffled[i::n_clients] for i in range(n_clients))
-    ]
+    return [sorted(part, key=lambda t: t.id) for part in (shuffled[i::n_clients] for i in range(n_clients))]

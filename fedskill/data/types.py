@@ -1,4 +1,5 @@
 """Data types shared by every data source: one expert demonstration and its segments."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,9 +26,7 @@ class Trajectory:
         if self.states.ndim != 2 or self.actions.ndim != 1:
             raise ValueError("states must be (T, d) and actions (T,)")
         if len(self.states) != len(self.actions) or len(self.actions) == 0:
-            raise ValueError(
-                f"trajectory {self.id}: {len(self.states)} states but {len(self.actions)} actions"
-            )
+            raise ValueError(f"trajectory {self.id}: {len(self.states)} states but {len(self.actions)} actions")
 
     def __len__(self) -> int:
         return len(self.actions)

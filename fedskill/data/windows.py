@@ -1,4 +1,5 @@
 """The model's input at each step: the last m states, zero-padded before the trajectory start."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -6,6 +6,7 @@ their prototypes and assignments in a ``KMeansClient`` / ``GaussianMixtureClient
 match locally. What is uploaded and what the server can learn from it is written down in
 docs/secure_clustering.md.
 """
+
 from privacy.clustering.gmm import (
     DiagonalGaussianMixture,
     GaussianMixtureClient,

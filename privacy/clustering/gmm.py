@@ -17,6 +17,7 @@ client uploads only [sum of squared distances of its prototypes to their nearest
 initial centroid, its number of prototypes]: every variance starts at that mean squared
 distance per coordinate (plus ``reg_covar``).
 """
+
 from __future__ import annotations
 
 import functools
@@ -200,9 +201,7 @@ def secure_gmm(
         lower_bound=-math.inf,
         converged=False,
     )
-    step = functools.partial(
-        gmm_server_step, tol=tol, reg_covar=reg_covar, min_responsibility=min_responsibility
-    )
+    step = functools.partial(gmm_server_step, tol=tol, reg_covar=reg_covar, min_responsibility=min_responsibility)
     run = run_iterations(clients, aggregator, start, step, max_iter=max_iter, purpose=purpose)
     return GaussianMixtureResult(
         mixture=run.state.mixture,

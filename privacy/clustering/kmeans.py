@@ -15,6 +15,7 @@ as long as no cluster empties it returns the centroids, ``n_iter_`` and (client-
 ``labels_`` of ``KMeans(init=..., n_init=1, algorithm="lloyd", tol=0)`` on the union of
 all prototypes. See docs/secure_clustering.md for the limits.
 """
+
 from __future__ import annotations
 
 import math
@@ -76,9 +77,7 @@ def kmeans_server_step(state: KMeansState, aggregate: AggregateResult) -> KMeans
     # Counts and change counts are integers; comparing with 0.5 keeps these decisions
     # exact under secure aggregation's quantization noise (which is far below 0.5).
     nonempty = counts >= 0.5
-    centroids = np.divide(
-        sums, counts[:, None], out=state.centroids.copy(), where=nonempty[:, None]
-    )
+    centroids = np.divide(sums, counts[:, None], out=state.centroids.copy(), where=nonempty[:, None])
     return KMeansState(centroids=centroids, inertia=float(inertia), converged=bool(changed < 0.5))
 
 
@@ -106,9 +105,7 @@ def secure_kmeans(
     """
     centroids = np.array(init_centroids, dtype=np.float64)
     if centroids.ndim != 2 or len(centroids) == 0:
-        raise ValueError(
-            f"init_centroids must be a non-empty K x h array, got shape {centroids.shape}"
-        )
+        raise ValueError(f"init_centroids must be a non-empty K x h array, got shape {centroids.shape}")
     start_run(clients, dim=centroids.shape[1])
     run = run_iterations(
         clients,

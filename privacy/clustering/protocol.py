@@ -13,6 +13,7 @@ Three roles, exactly as in a deployment:
 what the statistics mean; ``kmeans`` and ``gmm`` supply the client uploads and the server
 steps.
 """
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod

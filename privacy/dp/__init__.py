@@ -9,6 +9,7 @@
 - ``noise``: the ChaCha20 CSPRNG behind Poisson sampling and Gaussian noise.
 - ``record``: the ``dp_round`` ledger entry.
 """
+
 from privacy.dp.accountant import PrivacyAccountant, epsilon_of
 from privacy.dp.calibration import BudgetGuard, TrainingPlan, calibrate_noise_multiplier, default_delta
 from privacy.dp.engine import PrivacyEngine

@@ -17,6 +17,7 @@ Steps of the same mechanism are merged into one triple whatever the order, becau
 composition is commutative: the history of a finished run is then exactly the one its
 noise multiplier was calibrated on, and both give the same epsilon, bit for bit.
 """
+
 from __future__ import annotations
 
 import warnings

@@ -6,6 +6,7 @@ epoch), so that the target is reached at the end of the plan and not before. Bef
 round the client asks the guard whether that round's planned steps would take it past
 the target; if so it does not train and sends nothing.
 """
+
 from __future__ import annotations
 
 import math

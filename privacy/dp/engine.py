@@ -16,6 +16,7 @@ Like Opacus's ``PrivacyEngine.make_private_with_epsilon`` it calibrates the nois
 target; unlike it, the plan covers all rounds of a federation, the batches are built by
 the caller from sampled unit indices, and the state (``state_dict``) is plain JSON.
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable
@@ -69,9 +70,7 @@ class PrivacyEngine:
 
     def check_round(self) -> GuardDecision:
         """May the client take one more round's planned steps without passing the target?"""
-        return self.guard.check(
-            self.accountant, self.noise_multiplier, self.sample_rate, self.plan.steps_per_round
-        )
+        return self.guard.check(self.accountant, self.noise_multiplier, self.sample_rate, self.plan.steps_per_round)
 
     def sample_units(self, n_units: int) -> np.ndarray:
         """One Poisson sample of the ``n_units`` units the client actually holds: each is in

@@ -33,6 +33,7 @@ Why not ``torch.func.vmap(grad(...))`` over units, which is exact for any module
 construction: it costs a fixed ~5 ms per call on this model, which made a DP step 2.1x a
 non-private one (docs/dp.md).
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -66,7 +67,9 @@ def register_grad_sampler(layer_type: type[nn.Module]) -> Callable[[GradSampler]
 
 
 @register_grad_sampler(nn.Linear)
-def linear_grad_sample(layer: nn.Linear, activation: torch.Tensor, outputs: list, grads: list) -> dict[str, torch.Tensor]:
+def linear_grad_sample(
+    layer: nn.Linear, activation: torch.Tensor, outputs: list, grads: list
+) -> dict[str, torch.Tensor]:
     """Opacus's Linear grad sampler, summed within each row: the weight's gradient is the
     sum of outer products of output gradient and input; the bias's, the sum of output
     gradients."""
@@ -95,7 +98,9 @@ def per_unit_gradients(
     covered = {f"{name}.{kind}" for name, layer in layers.items() for kind, _ in layer.named_parameters(recurse=False)}
     uncovered = sorted(set(params) - covered)
     if uncovered:
-        raise ValueError(f"no per-unit gradient rule for {uncovered}: their layer's type has no registered grad sampler")
+        raise ValueError(
+            f"no per-unit gradient rule for {uncovered}: their layer's type has no registered grad sampler"
+        )
     if continues is None:
         continues = torch.zeros(0, dtype=torch.long)
     n_units = inputs.shape[0] - len(continues)

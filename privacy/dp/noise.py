@@ -23,6 +23,7 @@ floating-point attacks but is not a proof of security; and the result is added t
 float32 gradients, so it is rounded once more. Box-Muller's tails are cut at
 sqrt(-2 ln 2^-54) ~ 8.6 standard deviations, a probability below 1e-17 per draw.
 """
+
 from __future__ import annotations
 
 import math

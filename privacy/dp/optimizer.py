@@ -13,6 +13,7 @@ gradients only, so a term added to the loss outside the per-sample computation i
 silently dropped. Adding it to the noised gradient is the correct place, and the update
 then sees exactly the same objective as the non-private one.
 """
+
 from __future__ import annotations
 
 from typing import Callable

@@ -6,6 +6,7 @@ of ``steps`` over the client's entries) of sampling each unit with ``sample_rate
 adding Gaussian noise of standard deviation ``noise_multiplier * max_grad_norm`` to the
 sum of per-unit gradients clipped to ``max_grad_norm``; epsilon is at ``delta``.
 """
+
 from __future__ import annotations
 
 import dataclasses

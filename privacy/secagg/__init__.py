@@ -11,6 +11,7 @@ Entry points:
 - :class:`ParticipationLog`: a client's record of the survivor sets it unmasked, so that a
   re-run round is never unmasked for a second one.
 """
+
 from .aggregator import SecureAggregator
 from .encoding import FixedPoint
 from .errors import (

@@ -7,6 +7,7 @@ and each id keeps one long-term Ed25519 identity across instances. The instance 
 in-process through :mod:`privacy.secagg.simulation`; a network runtime would carry the
 same messages.
 """
+
 from __future__ import annotations
 
 from typing import Callable, Iterable, Mapping, Sequence
@@ -118,9 +119,9 @@ class SecureAggregator:
             frac_bits=self.frac_bits,
             seed=self._instance_seed(),
             identities=[self._identities[client] for client in ids],
-            guards=None if self._participation is None else [
-                UnmaskGuard(self._participation[client], purpose, ids) for client in ids
-            ],
+            guards=None
+            if self._participation is None
+            else [UnmaskGuard(self._participation[client], purpose, ids) for client in ids],
         )
         result = Router(deployment, self._drop_schedule(purpose, ids)).run()
         self.instances += 1
@@ -130,9 +131,7 @@ class SecureAggregator:
 
     def quantization_bound(self, num_clients: int) -> float:
         """Max per-coordinate error of a sum over ``num_clients`` clients (of clipped inputs)."""
-        encoding = FixedPoint.for_clients(
-            num_clients, clip=self.clip, bits=self.bits, frac_bits=self.frac_bits
-        )
+        encoding = FixedPoint.for_clients(num_clients, clip=self.clip, bits=self.bits, frac_bits=self.frac_bits)
         return encoding.quantization_bound(num_clients)
 
     def _drop_schedule(self, purpose: str, ids: tuple[int, ...]) -> dict[str, list[int]]:

@@ -17,6 +17,7 @@ key set) at least t neighbours signed, and it never reveals both shares of a pee
 Secrets are erased from the state as soon as they are no longer needed: b_u and the mask
 seeds after MaskedInput; after that the client keeps only the shares it holds.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -185,9 +186,7 @@ class Client:
         if message.session_id != self.config.session_id:
             raise WrongSession("message belongs to another instance")
         if message.sender != SERVER or message.recipient != self.index:
-            raise Misaddressed(
-                f"message from {message.sender} to {message.recipient}; this is client {self.index}"
-            )
+            raise Misaddressed(f"message from {message.sender} to {message.recipient}; this is client {self.index}")
         expected = _TRANSITIONS.get(type(self.state))
         if expected is None or not isinstance(message, expected[0]):
             raise WrongStage(f"{type(message).__name__} is not expected in state {type(self.state).__name__}")
@@ -212,7 +211,9 @@ class Client:
         topology = config.topology(message.entries)
         holders = sorted(topology.graph.holders(me) & entries.keys())
         if len(holders) < config.threshold:
-            raise ThresholdError(f"{len(holders)} of this client's holders advertised keys, threshold {config.threshold}")
+            raise ThresholdError(
+                f"{len(holders)} of this client's holders advertised keys, threshold {config.threshold}"
+            )
         for peer in holders:
             entry = entries[peer]
             payload = advertise_payload(

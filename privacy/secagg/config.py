@@ -4,6 +4,7 @@ A :class:`SessionConfig` is fixed at set-up. It does not contain the sparse grap
 derived after AdvertiseKeys from the keys the clients advertised (:meth:`SessionConfig.topology`),
 by the server and by every client on its own, and checked (:func:`graph.check_graph`) before use.
 """
+
 from __future__ import annotations
 
 import math

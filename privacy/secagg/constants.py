@@ -3,6 +3,7 @@
 Changing any value here changes the wire format or the key derivation, so it must come
 with a new ``VERSION``.
 """
+
 from __future__ import annotations
 
 from enum import IntEnum

@@ -15,6 +15,7 @@ Every secret comes from ``os.urandom`` (via :func:`random_bytes`); private keys 
 from those bytes rather than from the library's own generator, so the claim "every secret
 comes from the OS CSPRNG" can be checked by reading this one file.
 """
+
 from __future__ import annotations
 
 import os

@@ -22,6 +22,7 @@ Stochastic rounding needs randomness that is not secret (it hides nothing; the m
 so it is drawn from a ``numpy.random.Generator`` the caller passes in. Production callers
 pass an OS-seeded generator; tests pass a seeded one to recompute encodings exactly.
 """
+
 from __future__ import annotations
 
 import math

@@ -5,6 +5,7 @@ family, and a test can assert the exact reason a message or a configuration was 
 A party that raises one of these has not changed its state: it can still process the
 genuine message, or the caller can abort the instance.
 """
+
 from __future__ import annotations
 
 

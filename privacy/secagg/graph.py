@@ -13,6 +13,7 @@ that is a digest of the session id and every client's freshly advertised keys
 (:func:`messages.key_set_digest`), expanded with AES-256-CTR. Every client recomputes it
 from the key directory it receives; the server's own randomness plays no part.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -82,8 +83,7 @@ def random_regular_graph(num_clients: int, degree: int, seed: bytes) -> Graph:
         return complete_graph(num_clients)
     if degree < 1 or (degree * num_clients) % 2:
         raise ConfigurationError(
-            f"no {degree}-regular graph on {num_clients} clients (need degree >= 1 and "
-            f"degree * clients even)"
+            f"no {degree}-regular graph on {num_clients} clients (need degree >= 1 and degree * clients even)"
         )
     num_edges = degree * num_clients // 2
     switches = _SWITCHES_PER_EDGE * num_edges
@@ -152,7 +152,9 @@ def check_graph(graph: Graph) -> None:
         if u not in holders or not holders <= everyone:
             raise ConfigurationError(f"client {u}'s holders must include itself and only clients 0..{n - 1}")
         if len(holders) != size:
-            raise ConfigurationError(f"the graph is not regular: client {u} has {len(holders)} holders, client 0 {size}")
+            raise ConfigurationError(
+                f"the graph is not regular: client {u} has {len(holders)} holders, client 0 {size}"
+            )
         for v in holders:
             if u not in graph.holder_sets[v]:
                 raise ConfigurationError(f"the graph is not symmetric: {v} holds for {u}, not {u} for {v}")

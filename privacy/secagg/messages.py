@@ -13,6 +13,7 @@ any byte string either decodes to exactly one message or raises
 
 Masked vectors are sent as little-endian uint32/uint64 words and decoded without a copy.
 """
+
 from __future__ import annotations
 
 import hashlib

@@ -12,6 +12,7 @@ The log is one small JSON file per client, in the client's own directory of the 
 it is written atomically (temporary file, then ``os.replace``) before the client
 answers, so a crash can never leave it behind the client's actual answers.
 """
+
 from __future__ import annotations
 
 import json
@@ -68,7 +69,7 @@ class ParticipationLog:
         ):
             raise ParticipationLogError(
                 f'{self.path}: not a participation log (expected {{"format": {_FORMAT}, "purposes": '
-                f'{{purpose: [client ids]}}}})'
+                f"{{purpose: [client ids]}}}})"
             )
         return {purpose: tuple(ids) for purpose, ids in purposes.items()}
 

@@ -22,6 +22,7 @@ wrong share is traced to its holder.
 Everything the server received, accepted or not, is kept as raw bytes in
 :attr:`Server.view` (see :class:`ServerView`), so an audit can later replay it.
 """
+
 from __future__ import annotations
 
 import struct
@@ -121,9 +122,7 @@ class Done:
     output: AggregationOutput
 
 
-ServerState = (
-    CollectingKeys | CollectingShares | CollectingInputs | CollectingSignatures | CollectingUnmasking | Done
-)
+ServerState = CollectingKeys | CollectingShares | CollectingInputs | CollectingSignatures | CollectingUnmasking | Done
 
 
 class Server:
@@ -153,9 +152,7 @@ class Server:
         if message.session_id != self.config.session_id:
             raise WrongSession("message belongs to another instance")
         if message.recipient != SERVER or message.sender != sender:
-            raise Misaddressed(
-                f"message claims {message.sender} -> {message.recipient} on client {sender}'s channel"
-            )
+            raise Misaddressed(f"message claims {message.sender} -> {message.recipient} on client {sender}'s channel")
         if self.stage is None or message.STAGE != self.stage:
             raise WrongStage(f"{type(message).__name__} arrived while collecting stage {self.stage}")
         if sender not in self._expected_senders():
@@ -206,8 +203,7 @@ class Server:
         vector, encoding = message.vector, self.config.encoding
         if vector.dtype != encoding.dtype or vector.shape[0] != self.config.length:
             raise MalformedMessage(
-                f"masked vector is {vector.shape[0]} x {vector.dtype}, "
-                f"expected {self.config.length} x {encoding.dtype}"
+                f"masked vector is {vector.shape[0]} x {vector.dtype}, expected {self.config.length} x {encoding.dtype}"
             )
 
     def _check_signature(self, message: ListSignature) -> None:
@@ -216,9 +212,10 @@ class Server:
 
     def _check_response(self, message: UnmaskResponse) -> None:
         request = self.state.requests[message.sender]
-        if tuple(s.peer for s in message.self_mask_shares) != request.self_mask_peers or tuple(
-            s.peer for s in message.mask_key_shares
-        ) != request.mask_key_peers:
+        if (
+            tuple(s.peer for s in message.self_mask_shares) != request.self_mask_peers
+            or tuple(s.peer for s in message.mask_key_shares) != request.mask_key_peers
+        ):
             raise MalformedMessage("unmask response does not answer the request")
 
     # -- closing stages -----------------------------------------------------------------

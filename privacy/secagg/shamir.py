@@ -14,6 +14,7 @@ Speed, with plain Python integers:
 
 Polynomial coefficients come from ``secrets.randbelow`` (the OS CSPRNG).
 """
+
 from __future__ import annotations
 
 import math

@@ -13,6 +13,7 @@ rounding of each client's input (:func:`rounding_generator`), which hides nothin
 masks do), so that experiments are reproducible and a test can recompute the exact
 encodings. With ``seed=None`` (what production code passes) it is seeded from the OS.
 """
+
 from __future__ import annotations
 
 import time
@@ -183,8 +184,7 @@ def setup(
         length=vectors[0].shape[0],
     )
     clients = [
-        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i), guards[i])
-        for i in range(num_clients)
+        Client(config, i, identities[i], vectors[i], rounding_generator(seed, i), guards[i]) for i in range(num_clients)
     ]
     return Deployment(config, clients, Server(config), time.perf_counter() - start)
 

@@ -9,6 +9,7 @@ copy in one way.
 Fixtures: ``private_run`` and ``plaintext_run`` (fresh copies of session-wide templates)
 and ``files`` (:class:`RunFiles`, helpers to read and rewrite a run's files).
 """
+
 from __future__ import annotations
 
 import base64
@@ -44,7 +45,9 @@ def cumulative_pld_epsilons(sample_rate: float, rounds: int = ROUNDS) -> tuple[f
     import dp_accounting
     from dp_accounting import pld
 
-    accountant = pld.PLDAccountant(dp_accounting.NeighboringRelation.ADD_OR_REMOVE_ONE, value_discretization_interval=1e-3)
+    accountant = pld.PLDAccountant(
+        dp_accounting.NeighboringRelation.ADD_OR_REMOVE_ONE, value_discretization_interval=1e-3
+    )
     epsilons = []
     for _ in range(rounds):
         event = dp_accounting.PoissonSampledDpEvent(sample_rate, dp_accounting.GaussianDpEvent(NOISE_MULTIPLIER))
@@ -83,8 +86,12 @@ class _Writer:
         self.ledger.append("run_start", config=config, secagg=self.secagg, privacy=_privacy(self.private))
         if self.private:
             self.ledger.append(
-                "decomposability_selftest", passed=True, relative_change=1e-8, tolerance=1e-5,
-                companion_sizes=[2, 5], controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
+                "decomposability_selftest",
+                passed=True,
+                relative_change=1e-8,
+                tolerance=1e-5,
+                companion_sizes=[2, 5],
+                controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
             )
         for round_index in range(ROUNDS):
             if self.private:
@@ -135,7 +142,11 @@ class _Writer:
             }
             (self.path / "server_view" / name).write_text(json.dumps(view))
             self.ledger.append(
-                "plaintext_instance", round=round_index, purpose=purpose, included=list(range(CLIENTS)), server_view=name
+                "plaintext_instance",
+                round=round_index,
+                purpose=purpose,
+                included=list(range(CLIENTS)),
+                server_view=name,
             )
         self.instances += 1
 

@@ -1,4 +1,5 @@
 """Checks 2 to 5 on synthetic runs: each damage is caught, and named by file and line or item."""
+
 import base64
 import functools
 import shutil
@@ -69,6 +70,7 @@ def test_an_under_reported_epsilon_fails_with_both_numbers(private_run, files):
 @pytest.mark.slow
 def test_an_accountant_reset_shows_as_a_mismatch(private_run, files):
     """A trainer that restarts its accountant reports round 2 as if it were round 0."""
+
     def reset(entries):
         first = {e["client"]: e["epsilon"] for e in entries if e["kind"] == "dp_round" and e["round"] == 0}
         for entry in entries:
@@ -83,7 +85,10 @@ def test_an_accountant_reset_shows_as_a_mismatch(private_run, files):
 
 @pytest.mark.slow
 def test_an_upload_without_accounted_training_fails(private_run, files):
-    files.rechain(private_run, lambda entries: [e for e in entries if not (e["kind"] == "dp_round" and e["client"] == 0 and e["round"] == 1)])
+    files.rechain(
+        private_run,
+        lambda entries: [e for e in entries if not (e["kind"] == "dp_round" and e["client"] == 0 and e["round"] == 1)],
+    )
     findings = _findings(check_epsilon(open_run(private_run)))
     assert any("round 1: client 0 is in the aggregate without a dp_round entry that trained" in f for f in findings)
     assert any("total_steps 60, but the steps so far sum to 40" in f for f in findings)
@@ -105,7 +110,9 @@ def test_epsilons_reported_by_opacus_match_the_recomputation(private_run, files,
     def opacus_epsilons(entries):
         for entry in entries:
             if entry["kind"] == "dp_round":
-                entry["epsilon"] = opacus_epsilon(entry["noise_multiplier"], entry["sample_rate"], entry["total_steps"], entry["delta"])
+                entry["epsilon"] = opacus_epsilon(
+                    entry["noise_multiplier"], entry["sample_rate"], entry["total_steps"], entry["delta"]
+                )
                 entry["accountant"] = f"opacus.{accountant}"
         return entries
 
@@ -158,7 +165,8 @@ def test_a_representation_in_a_plaintext_upload_fails(plaintext_run, files):
     files.write_view(plaintext_run, 3, view)
     findings = _findings(check_projection(open_run(plaintext_run)))
     assert findings == [
-        f"server_view/000003.json: uploads[1].vector[0:{representation.size}]: equals client 2's representation 0 (clients/2/projection.npz)"
+        f"server_view/000003.json: uploads[1].vector[0:{representation.size}]: "
+        "equals client 2's representation 0 (clients/2/projection.npz)"
     ]
 
 
@@ -170,7 +178,10 @@ def test_a_round_after_projection_fails(private_run, files):
     files.rechain(private_run, late_round)
     findings = _findings(check_projection(open_run(private_run)))
     line = len(files.ledger_lines(private_run)) - 1
-    assert f"ledger.jsonl:{line}: round entry after the projection at ledger.jsonl:{line - 3}: no round may follow projection" in findings
+    assert (
+        f"ledger.jsonl:{line}: round entry after the projection at ledger.jsonl:{line - 3}: "
+        "no round may follow projection" in findings
+    )
     assert any("after_round is 2, but the last round is 3" in f for f in findings)
 
 
@@ -219,15 +230,22 @@ def test_an_unmasked_upload_fails(private_run, files, instance):
 def test_a_plaintext_run_fails_naming_the_ledger_and_the_files(plaintext_run):
     findings = _findings(check_masking(open_run(plaintext_run)))
     assert findings[0] == "ledger.jsonl:1: secure aggregation was off (run_start.secagg is false)"
-    assert "ledger.jsonl:2: plaintext aggregation: the server held every upload of this instance in the clear" in findings
-    assert "server_view/000000.json: plaintext instance: the server held 3 unmasked uploads (clients [0, 1, 2])" in findings
+    assert (
+        "ledger.jsonl:2: plaintext aggregation: the server held every upload of this instance in the clear" in findings
+    )
+    assert (
+        "server_view/000000.json: plaintext instance: the server held 3 unmasked uploads (clients [0, 1, 2])"
+        in findings
+    )
 
 
 def test_a_message_that_is_not_a_protocol_message_fails(private_run, files):
     view = files.view(private_run, 2)
     upload = np.random.default_rng(0).normal(size=50)
     # As the recorder writes bytes the server refused: no stage, no sender.
-    view["messages"].append({"stage": None, "sender": None, "type": "refused", "bytes": base64.b64encode(upload.tobytes()).decode()})
+    view["messages"].append(
+        {"stage": None, "sender": None, "type": "refused", "bytes": base64.b64encode(upload.tobytes()).decode()}
+    )
     files.write_view(private_run, 2, view)
     findings = _findings(check_masking(open_run(private_run)))
     index = len(view["messages"]) - 1
@@ -242,7 +260,9 @@ def test_revealing_both_shares_of_a_client_fails(private_run, files):
     session = bytes.fromhex(view["session"])
     # Client 1 reveals the mask-key share of client 2, whose self-mask shares were revealed too.
     forged = UnmaskResponse(session, 1, 0xFFFFFFFF, self_mask_shares=(), mask_key_shares=(RevealedShare(2, 12345),))
-    view["messages"].append({"stage": "unmask", "sender": 1, "type": "UnmaskResponse", "bytes": base64.b64encode(forged.encode()).decode()})
+    view["messages"].append(
+        {"stage": "unmask", "sender": 1, "type": "UnmaskResponse", "bytes": base64.b64encode(forged.encode()).decode()}
+    )
     files.write_view(private_run, 0, view)
     findings = _findings(check_masking(open_run(private_run)))
     assert findings == [
@@ -256,14 +276,18 @@ def test_a_sum_of_one_client_fails(private_run, files):
     view["included"] = [0]
     files.write_view(private_run, 4, view)
     findings = _findings(check_masking(open_run(private_run)))
-    assert findings == ["server_view/000004.json: decoded_sum: decoded over clients [0]: a sum of one is an individual upload"]
+    assert findings == [
+        "server_view/000004.json: decoded_sum: decoded over clients [0]: a sum of one is an individual upload"
+    ]
 
 
 def test_a_missing_server_view_file_fails(private_run):
     (private_run / "server_view" / "000003.json").unlink()
     findings = _findings(check_masking(open_run(private_run)))
     assert len(findings) == 1
-    assert findings[0].endswith("names server_view/000003.json, which is missing or unreadable: that view cannot be checked")
+    assert findings[0].endswith(
+        "names server_view/000003.json, which is missing or unreadable: that view cannot be checked"
+    )
 
 
 def test_mislabelled_senders_fail(private_run, files):
@@ -321,4 +345,6 @@ def test_a_run_that_does_not_declare_its_privacy_is_not_taken_as_non_private(pla
     for check in (check_epsilon, check_selftest):
         verdict = check(run)
         assert not verdict.passed
-        assert verdict.reason == "ledger.jsonl:1: run_start has no privacy block: cannot tell whether the run was private"
+        assert (
+            verdict.reason == "ledger.jsonl:1: run_start has no privacy block: cannot tell whether the run was private"
+        )

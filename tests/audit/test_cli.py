@@ -1,4 +1,5 @@
 """`fedskill-secure audit` and `report`: one line per check, and the exit codes."""
+
 from fedskill.cli import main
 
 
@@ -7,8 +8,11 @@ def test_audit_of_an_honest_run_prints_one_passing_line_per_check(private_run, c
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == f"audit of {private_run}"
     assert [line.split()[:3] for line in lines[1:]] == [
-        ["PASS", "1", "chain"], ["PASS", "2", "epsilon"], ["PASS", "3", "projection"],
-        ["PASS", "4", "masking"], ["PASS", "5", "selftest"],
+        ["PASS", "1", "chain"],
+        ["PASS", "2", "epsilon"],
+        ["PASS", "3", "projection"],
+        ["PASS", "4", "masking"],
+        ["PASS", "5", "selftest"],
     ]
 
 

@@ -1,5 +1,5 @@
 """Check 1: the hash chain catches every edit of the ledger, and survives a crash."""
-import pytest
+
 import json
 import os
 import signal
@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from audit.checks import check_chain
 from audit.ledger import LEDGER_FILE, PrivacyLedger, entry_hash, read_entries, scan_ledger, verify_chain
@@ -69,7 +71,14 @@ def test_appending_a_forged_line_fails_on_it(private_run, files):
     lines = files.ledger_lines(private_run)
     last = json.loads(lines[-1])
     # Right seq and link, but the forger did not (or could not) produce the right hash.
-    forged = {"seq": last["seq"] + 1, "kind": "run_end", "time": 0.0, "rounds_done": 99, "prev": last["hash"], "hash": "f" * 64}
+    forged = {
+        "seq": last["seq"] + 1,
+        "kind": "run_end",
+        "time": 0.0,
+        "rounds_done": 99,
+        "prev": last["hash"],
+        "hash": "f" * 64,
+    }
     files.write_ledger_lines(private_run, lines + [json.dumps(forged).encode() + b"\n"])
     verdict = _chain(private_run)
     assert not verdict.passed
@@ -109,7 +118,9 @@ def test_a_torn_last_line_is_reported_as_a_crash_and_the_rest_verifies(private_r
     verdict = _chain(private_run)
     assert status.intact and status.verified == 10 and status.torn_line == 11
     assert not verdict.passed  # the run did not finish ...
-    assert "ledger.jsonl:11: crash: last entry incomplete; the 10 entries before it verify" in map(str, verdict.findings)
+    assert "ledger.jsonl:11: crash: last entry incomplete; the 10 entries before it verify" in map(
+        str, verdict.findings
+    )
 
 
 CHILD = """
@@ -165,14 +176,29 @@ def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resum
         "federation: {clients: 3, rounds: 4, local_epochs: 1, batch_size: 64, clusters: 6}\n"
     )
     run = tmp_path / "run"
-    command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--out", str(run), "--no-progress"]
+    command = [
+        sys.executable,
+        "-m",
+        "fedskill.cli",
+        "train",
+        "--config",
+        str(config),
+        "--out",
+        str(run),
+        "--no-progress",
+    ]
     ledger = run / LEDGER_FILE
     child = _child(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _sigkill_once_written(child, ledger, lines=6, timeout=120)
     status = verify_chain(scan_ledger(ledger))
     assert status.intact and status.verified >= 6
-    resume = subprocess.run([sys.executable, "-m", "fedskill.cli", "train", "--resume", str(run), "--no-progress"],
-                            cwd=REPO, env=CHILD_ENV, capture_output=True, text=True)
+    resume = subprocess.run(
+        [sys.executable, "-m", "fedskill.cli", "train", "--resume", str(run), "--no-progress"],
+        cwd=REPO,
+        env=CHILD_ENV,
+        capture_output=True,
+        text=True,
+    )
     assert resume.returncode == 0, resume.stderr
     chain = next(r for r in run_checks(open_run(run)) if r.name == "chain")
     assert chain.passed, chain

@@ -1,4 +1,5 @@
 """The privacy-budget report: valid HTML with the plot embedded, JSON with the numbers, Markdown."""
+
 import base64
 import json
 import re
@@ -115,6 +116,9 @@ def test_chromium_renders_the_html_report(private_run, tmp_path):
     write_report(open_run(private_run), "html", out)
     dom = subprocess.run(
         [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", out.as_uri()],
-        capture_output=True, text=True, timeout=60, check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
     ).stdout
     assert "<table>" in dom and "data:image/png;base64," in dom

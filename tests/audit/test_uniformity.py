@@ -1,4 +1,5 @@
 """The masking tests: uniform words pass, unmasked fixed-point encodings and raw floats fail."""
+
 import secrets
 
 import numpy as np

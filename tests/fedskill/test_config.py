@@ -1,8 +1,8 @@
 """Config validation and the CLI's handling of user mistakes: one line, exit code 2."""
+
 from pathlib import Path
 
 import pytest
-import yaml
 
 from fedskill.cli import main
 from fedskill.config import Config, ConfigError, config_from_dict, config_to_dict, load_config

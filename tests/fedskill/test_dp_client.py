@@ -1,12 +1,13 @@
 """PrivateTrainer: the DP LocalUpdate over a run, its budget, its record, its resume."""
+
 import json
 
 import dp_accounting
 import numpy as np
 import pytest
 import torch
-from torch import nn
 from dp_accounting import pld, rdp
+from torch import nn
 
 from fedskill.config import config_from_dict
 from fedskill.dp_client import PrivateTrainer

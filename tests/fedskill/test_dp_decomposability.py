@@ -1,5 +1,6 @@
 """DP mode's losses are sums of per-unit terms: a unit's per-sample gradient does not
 depend on which other units share its batch (design section 6)."""
+
 from functools import partial
 
 import numpy as np
@@ -11,7 +12,14 @@ from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
 from fedskill.data.segments import UnitBatch, segment_batch, segment_trajectories, trajectory_batch
 from fedskill.dp_client import PRIVACY_UNITS, data_independent_loss, unit_losses
-from fedskill.losses import clustering_loss, evidence_loss, fedskill_loss, imitation_loss, last_step, nearest_segment_distance
+from fedskill.losses import (
+    clustering_loss,
+    evidence_loss,
+    fedskill_loss,
+    imitation_loss,
+    last_step,
+    nearest_segment_distance,
+)
 from fedskill.model import FedSkillModel
 from privacy.dp.grad_sample import per_unit_gradients
 

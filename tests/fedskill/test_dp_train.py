@@ -1,5 +1,6 @@
 """DP through the real training entry point: the accountant continues across a resume,
 the ledger adds up, and the independent audit agrees."""
+
 import json
 
 import pytest

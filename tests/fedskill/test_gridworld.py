@@ -1,4 +1,5 @@
 """The four-rooms world, the multi-modal expert, the generator and the trajectory splits."""
+
 from __future__ import annotations
 
 import time
@@ -41,11 +42,17 @@ def test_layout_rooms_and_hallways(expert: Expert) -> None:
     w = expert.world
     assert w.n_cells == 104
     assert {name: len(cells) for name, cells in w.room_cells.items()} == {
-        "NW": 25, "NE": 30, "SW": 25, "SE": 20,
+        "NW": 25,
+        "NE": 30,
+        "SW": 25,
+        "SE": 20,
     }
     hallways = {tuple(sorted(rooms)): tuple(w.cells[c]) for rooms, c in w.hallways.items()}
     assert hallways == {
-        ("NE", "NW"): (3, 6), ("NW", "SW"): (6, 2), ("NE", "SE"): (7, 9), ("SE", "SW"): (10, 6),
+        ("NE", "NW"): (3, 6),
+        ("NW", "SW"): (6, 2),
+        ("NE", "SE"): (7, 9),
+        ("SE", "SW"): (10, 6),
     }
     assert all(w.room_of[c] is None for c in w.hallway_cells)
 
@@ -100,7 +107,10 @@ def test_expert_is_multimodal() -> None:
     actions = [int(expert.action[style, slot, cell(w, 1, 4)]) for style in range(N_STYLES)]
     # To (3,6) for NE: down or right; to (6,2) for SW: down or left; the preference picks.
     assert [style_name(s) for s in range(N_STYLES)] == [
-        "NE-vertical", "NE-horizontal", "SW-vertical", "SW-horizontal",
+        "NE-vertical",
+        "NE-horizontal",
+        "SW-vertical",
+        "SW-horizontal",
     ]
     assert actions == [DOWN, RIGHT, DOWN, LEFT]
 
@@ -114,7 +124,8 @@ def test_noiseless_expert_walks_its_route_by_shortest_legs() -> None:
         for style in range(N_STYLES):
             via = ("NE", "SW")[style // 2]
             legs = [
-                w.hallways[frozenset((start_room, via))], w.hallways[frozenset((via, target_room))],
+                w.hallways[frozenset((start_room, via))],
+                w.hallways[frozenset((via, target_room))],
             ]
             for start in w.room_cells[start_room]:
                 path = [start]
@@ -123,10 +134,7 @@ def test_noiseless_expert_walks_its_route_by_shortest_legs() -> None:
                 rooms = [w.room_of[c] for c in path if w.room_of[c] is not None]
                 visited = [r for i, r in enumerate(rooms) if i == 0 or rooms[i - 1] != r]
                 assert visited == [start_room, via, target_room]
-                shortest = (
-                    w.distance[start, legs[0]] + w.distance[legs[0], legs[1]]
-                    + w.distance[legs[1], target]
-                )
+                shortest = w.distance[start, legs[0]] + w.distance[legs[0], legs[1]] + w.distance[legs[1], target]
                 assert len(path) - 1 == shortest
 
 
@@ -136,8 +144,7 @@ def test_generation_is_fast_deterministic_and_mixes_styles(default_data) -> None
     assert [t.id for t in trajectories] == list(range(14195))
     first, again, other = (generate_gridworld(500, seed=s) for s in (0, 0, 1))
     assert all(
-        np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions)
-        and a.style == b.style
+        np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions) and a.style == b.style
         for a, b in zip(first, again)
     )
     assert not all(np.array_equal(a.states, b.states) for a, b in zip(first, other))

@@ -1,7 +1,7 @@
 """Each loss term against a value computed by hand on a tiny batch."""
+
 import math
 
-import numpy as np
 import pytest
 import torch
 

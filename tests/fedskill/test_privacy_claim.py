@@ -1,6 +1,7 @@
 """The DP claim of a run holds as written: nothing computed from a client's data leaves it
 unless it is a DP output, the accountant never restarts, delta is small against the
 public size, the start-up self-test can see coupling, and unsound settings are refused."""
+
 import json
 import re
 from dataclasses import fields
@@ -71,8 +72,7 @@ def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path
     declared public size: the weight sums and every dp_round field but the noise are equal."""
     released = []
     for n_trajectories in (610, 640):
-        raw = {**LEAK_RUN, "data": {"n_trajectories": n_trajectories},
-               "dp": {**LEAK_RUN["dp"], "public_units": 150}}
+        raw = {**LEAK_RUN, "data": {"n_trajectories": n_trajectories}, "dp": {**LEAK_RUN["dp"], "public_units": 150}}
         raw["federation"] = {**LEAK_RUN["federation"], "rounds": 1}
         config = config_from_dict(raw)
         run = prepare_run_dir(config, tmp_path / str(n_trajectories))
@@ -81,7 +81,8 @@ def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path
         weight_sums = [v["decoded_sum"][-1] for v in weights if v["purpose"].endswith("/weights")]
         dp_rounds = [
             {k: v for k, v in e.items() if k not in ("hash", "prev", "time")}
-            for e in read_entries(run / "ledger.jsonl") if e["kind"] == "dp_round"
+            for e in read_entries(run / "ledger.jsonl")
+            if e["kind"] == "dp_round"
         ]
         released.append((weight_sums, dp_rounds))
     assert released[0] == released[1]
@@ -110,9 +111,11 @@ def test_the_default_delta_is_at_most_one_over_ten_n(n):
 def _batch_normalised(unit_losses):
     """A loss divided by the realised batch size: every unit's gradient depends on how
     many companions it has."""
+
     def losses(output, batch, config):
         values = unit_losses(output, batch, config)
         return values * 4.0 / len(values)
+
     return losses
 
 
@@ -134,7 +137,14 @@ def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic():
     assert not isinstance(result, tuple), "the self-test returns a typed result, not free text"
     assert result.passed and result.controls_detected and all(result.controls_detected.values())
     entry = result.ledger_fields()
-    assert set(entry) == {"passed", "relative_change", "tolerance", "companion_sizes", "units_compared", "controls_detected"}
+    assert set(entry) == {
+        "passed",
+        "relative_change",
+        "tolerance",
+        "companion_sizes",
+        "units_compared",
+        "controls_detected",
+    }
     assert len(set(entry["companion_sizes"])) == 2  # companion sets of different sizes
     assert not re.search(r"trajectory \d|segment \d|entry", json.dumps(entry))
 

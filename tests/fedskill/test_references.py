@@ -1,4 +1,5 @@
 """The model's windows and the two reference predictors: the oracle and window-Bayes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -42,7 +43,7 @@ def state(expert: Expert, row: int, col: int, target: tuple[int, int] = (11, 11)
 def padded(m: int, *states: np.ndarray) -> np.ndarray:
     """One window (1, m, 4): zero rows, then the given states."""
     window = np.zeros((1, m, 4), dtype=np.float32)
-    window[0, m - len(states):] = states
+    window[0, m - len(states) :] = states
     return window
 
 
@@ -57,9 +58,7 @@ def codes(features: np.ndarray) -> np.ndarray:
     return np.rint(features.reshape(len(features), -1) * FEATURE_SCALE).astype(np.uint8)
 
 
-def count_distinct(
-    rows: np.ndarray, labels: np.ndarray, n_labels: int
-) -> tuple[np.ndarray, np.ndarray]:
+def count_distinct(rows: np.ndarray, labels: np.ndarray, n_labels: int) -> tuple[np.ndarray, np.ndarray]:
     """Distinct rows of small integers (K, D) and each one's count per label (K, n_labels)."""
     rows = np.ascontiguousarray(rows, dtype=np.uint8)
     # One opaque bytes value per row: much faster to sort than np.unique(..., axis=0).
@@ -138,9 +137,7 @@ def test_oracle_matches_sampled_action_frequencies(many_trajectories, expert: Ex
     keys, counts = count_distinct(with_style, actions, 4)
     frequent = counts.sum(axis=1) >= 200
     key_states = (keys[frequent, :4] / FEATURE_SCALE).astype(np.float32)
-    assert_frequencies_match(
-        counts[frequent], oracle_action_probs(key_states, keys[frequent, 4].astype(int), expert)
-    )
+    assert_frequencies_match(counts[frequent], oracle_action_probs(key_states, keys[frequent, 4].astype(int), expert))
 
 
 # --- window-Bayes ----------------------------------------------------------------------------
@@ -202,9 +199,7 @@ def test_malformed_windows_are_rejected(expert: Expert) -> None:
 
 @pytest.mark.parametrize(("m", "min_count"), [(2, 100), (8, 50)])
 @pytest.mark.slow
-def test_posterior_matches_monte_carlo_style_frequencies(
-    many_trajectories, expert, m, min_count
-) -> None:
+def test_posterior_matches_monte_carlo_style_frequencies(many_trajectories, expert, m, min_count) -> None:
     """Among all steps whose window equals w, styles occur with frequency P(style | w).
 
     This is the pooled every-step distribution the predictor must be Bayes-optimal for; leaving
@@ -258,9 +253,13 @@ def test_window_bayes_sits_between_the_baselines_and_the_oracle(expert: Expert) 
     keys, counts = count_distinct(codes(train_states), train_actions, 4)
     table = {k.tobytes(): (c + 1) / (c.sum() + 4) for k, c in zip(keys, counts)}  # add-one
     per_state = np.array([table.get(k.tobytes(), np.full(4, 0.25)) for k in codes(states)])
-    baselines = {"marginal": log_loss(np.tile(marginal, (len(actions), 1)), actions),
-                 "per-state table": log_loss(per_state, actions)}
+    baselines = {
+        "marginal": log_loss(np.tile(marginal, (len(actions), 1)), actions),
+        "per-state table": log_loss(per_state, actions),
+    }
 
     assert oracle < losses[8] < losses[4] < losses[1] < min(baselines.values()), (
-        oracle, losses, baselines,
+        oracle,
+        losses,
+        baselines,
     )

@@ -1,5 +1,6 @@
 """Secure rounds: equal to the plaintext reference, nothing individual in the server view,
 and training that survives dropouts."""
+
 import base64
 import json
 from pathlib import Path
@@ -87,17 +88,22 @@ def test_server_view_holds_no_individual_upload_prototype_or_membership(tmp_path
 
 
 def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp_path):
-    config = config_from_dict({**SMALL, "data": {"n_trajectories": 1000},
-                               "federation": {**SMALL["federation"], "clients": 10, "rounds": 4,
-                                              "dropout_rate": 0.3}})
+    config = config_from_dict(
+        {
+            **SMALL,
+            "data": {"n_trajectories": 1000},
+            "federation": {**SMALL["federation"], "clients": 10, "rounds": 4, "dropout_rate": 0.3},
+        }
+    )
     run = prepare_run_dir(config, tmp_path / "run")
     metrics = train(config, run, progress=False)
     entries = list(read_entries(run / "ledger.jsonl"))
     rounds = [e for e in entries if e["kind"] == "round"]
     assert [e["round"] for e in rounds] == [0, 1, 2, 3]
     assert any(0 < len(e["included"]) < 10 for e in rounds), "no client dropped at rate 0.3"
-    dropped_stages = {stage for e in entries if e["kind"] == "secagg_instance"
-                      for stage, ids in e["dropouts"].items() if ids}
+    dropped_stages = {
+        stage for e in entries if e["kind"] == "secagg_instance" for stage, ids in e["dropouts"].items() if ids
+    }
     assert dropped_stages, "dropouts must show in the ledger by stage"
     assert set(metrics["clients"]) == {str(i) for i in range(10)}
     # Each client's participation log (its own directory) holds the survivor set of every
@@ -109,8 +115,9 @@ def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp
 
 
 def test_rounds_below_threshold_are_skipped_from_the_last_good_state(tmp_path):
-    config = config_from_dict({**SMALL, "federation": {**SMALL["federation"], "clients": 4, "rounds": 3,
-                                                       "dropout_rate": 0.95}})
+    config = config_from_dict(
+        {**SMALL, "federation": {**SMALL["federation"], "clients": 4, "rounds": 3, "dropout_rate": 0.95}}
+    )
     run = prepare_run_dir(config, tmp_path / "run")
     train(config, run, progress=False)
     rounds = [e for e in read_entries(run / "ledger.jsonl") if e["kind"] == "round"]

@@ -1,5 +1,6 @@
 """Segmentation (paper 3.1.2): non-overlapping segments of length m, windows zero-padded at
 the start of a trajectory, and batches shaped by privacy unit."""
+
 import numpy as np
 import torch
 
@@ -52,9 +53,7 @@ def test_a_trajectory_longer_than_a_row_continues_in_extra_rows():
     # Rows 0-2 start units 0-2; unit 0 (5 segments) continues in rows 3 and 4, unit 2 in row 5.
     assert batch.n_units == 3 and batch.continues.tolist() == [0, 0, 2]
     assert tuple(batch.windows.shape) == (6, 2, 3, 3, 2)
-    np.testing.assert_array_equal(
-        batch.segment_mask.numpy(), [[1, 1], [1, 0], [1, 1], [1, 1], [1, 0], [1, 0]]
-    )
+    np.testing.assert_array_equal(batch.segment_mask.numpy(), [[1, 1], [1, 0], [1, 1], [1, 1], [1, 0], [1, 0]])
     first = segments.unit_offsets[2]
     for row, segment in [(0, first), (3, first + 2), (4, first + 4), (5, segments.unit_offsets[0] + 2)]:
         np.testing.assert_array_equal(batch.windows[row, 0].numpy(), segments.windows[segment])

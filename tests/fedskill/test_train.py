@@ -1,4 +1,5 @@
 """End-to-end plaintext federation on a small grid-world: learning, resume, run directory."""
+
 import json
 from pathlib import Path
 
@@ -45,7 +46,9 @@ def test_short_federated_run_beats_the_majority_action(tmp_path):
     assert set(saved) == {"average", "clients", "oracle", "window_bayes"}
     assert set(saved["clients"]) == {"0", "1", "2"}
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == [
-        "round_0001.pt", "round_0002.pt", "round_0003.pt"
+        "round_0001.pt",
+        "round_0002.pt",
+        "round_0003.pt",
     ]
 
 

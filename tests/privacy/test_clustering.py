@@ -1,5 +1,6 @@
 """Secure clustering on summed statistics: equivalence with scikit-learn on the union
 of all prototypes, the server's view, dropouts, and the clip bounds."""
+
 from __future__ import annotations
 
 import warnings
@@ -81,8 +82,7 @@ def blob_case(seed: int, n_clients: int = 4, k: int = 6, spread: float = 0.05):
     centres = np.array([[0.6, -0.6, 0.0], [-0.6, 0.6, 0.3], [0.0, 0.0, -0.7]])
     near_each_centre = centres[np.arange(k) % len(centres)]
     prototypes = [
-        np.clip(near_each_centre + rng.normal(0, spread, near_each_centre.shape), -1, 1)
-        for _ in range(n_clients)
+        np.clip(near_each_centre + rng.normal(0, spread, near_each_centre.shape), -1, 1) for _ in range(n_clients)
     ]
     init = centres + rng.normal(0, 0.2, centres.shape)
     return prototypes, init

@@ -1,4 +1,5 @@
 """Accountant, calibration and budget guard; epsilon recomputed by independent accountants."""
+
 import json
 
 import dp_accounting

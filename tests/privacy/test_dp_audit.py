@@ -3,6 +3,7 @@
 Every audit here draws from a SecureRandom with a fixed key, so the numbers are the same
 on every run (a fixed key is for tests only: it makes the stream predictable).
 """
+
 import importlib.util
 import json
 import math
@@ -82,8 +83,9 @@ def test_the_canary_is_sampled_and_noised_by_the_trainers_own_code(monkeypatch):
     monkeypatch.setattr("privacy.dp.engine.calibrate_noise_multiplier", lambda *args: 1.5)
     mechanism = dp_audit.Mechanism(sample_rate=0.1, noise_multiplier=1.5, max_grad_norm=0.7, steps=1)
     plan = TrainingPlan(public_units=500, expected_batch_units=50, rounds=1, local_epochs=1)
-    engine = PrivacyEngine(target_epsilon=5.0, delta=1e-5, max_grad_norm=0.7, plan=plan,
-                           privacy_unit="trajectory", random=key(1))
+    engine = PrivacyEngine(
+        target_epsilon=5.0, delta=1e-5, max_grad_norm=0.7, plan=plan, privacy_unit="trajectory", random=key(1)
+    )
     assert engine.sample_rate == mechanism.sample_rate
     included = dp_audit.CanarySteps(mechanism, key(1)).included(500)
     np.testing.assert_array_equal(np.flatnonzero(included), engine.sample_units(500))
@@ -158,14 +160,32 @@ def _dp_run(path: Path) -> Path:
     (path / "config.yaml").write_text("seed: 0\n")
     ledger = PrivacyLedger(path / "ledger.jsonl")
     epsilon = accountant_epsilon(Q, SIGMA, STEPS, DELTA)
-    privacy = {"unit": "trajectory", "adjacency": "add/remove one trajectory", "target_epsilon": 3.0,
-               "delta": DELTA, "accountant": "opacus.prv"}
+    privacy = {
+        "unit": "trajectory",
+        "adjacency": "add/remove one trajectory",
+        "target_epsilon": 3.0,
+        "delta": DELTA,
+        "accountant": "opacus.prv",
+    }
     ledger.append("run_start", config={}, secagg=True, privacy=privacy)
     for client in (0, 1):
         ledger.append(
-            "dp_round", client=client, round=0, privacy_unit="trajectory", adjacency="add/remove one trajectory",
-            sample_rate=Q, noise_multiplier=SIGMA, max_grad_norm=1.0, steps=STEPS, total_steps=STEPS, delta=DELTA,
-            epsilon=epsilon, target_epsilon=3.0, accountant="opacus.prv", skipped=False, reason="trained",
+            "dp_round",
+            client=client,
+            round=0,
+            privacy_unit="trajectory",
+            adjacency="add/remove one trajectory",
+            sample_rate=Q,
+            noise_multiplier=SIGMA,
+            max_grad_norm=1.0,
+            steps=STEPS,
+            total_steps=STEPS,
+            delta=DELTA,
+            epsilon=epsilon,
+            target_epsilon=3.0,
+            accountant="opacus.prv",
+            skipped=False,
+            reason="trained",
         )
     ledger.append("round", round=0, included=[0, 1], skipped=False, reason=None)
     return path
@@ -188,8 +208,13 @@ def test_a_run_directory_is_audited_and_the_report_shows_the_bound(tmp_path, cap
         assert (client["sample_rate"], client["noise_multiplier"], client["steps"]) == (Q, SIGMA, STEPS)
         assert client["trials_per_world"] == TRIALS and client["confidence"] == 0.95
         assert client["epsilon_lower_bound"] <= client["claimed_epsilon"]
-        assert set(client) >= {"delta", "power_check_noise_multiplier", "power_check_lower_bound",
-                               "power_check_exceeds_claim", "passed"}
+        assert set(client) >= {
+            "delta",
+            "power_check_noise_multiplier",
+            "power_check_lower_bound",
+            "power_check_exceeds_claim",
+            "passed",
+        }
     bound = f"measured lower bound {clients[1]['epsilon_lower_bound']:.2f} (95% confidence, {TRIALS} trials per world)"
     for fmt in ("md", "html", "json"):
         text = write_report(open_run(run), fmt, None)
@@ -203,8 +228,20 @@ def test_a_run_directory_is_audited_and_the_report_shows_the_bound(tmp_path, cap
 
 
 def test_explicit_settings_default_the_claim_to_the_accountant(capsys):
-    argv = ["--sample-rate", str(Q), "--noise-multiplier", str(SIGMA), "--steps", str(STEPS),
-            "--delta", str(DELTA), "--trials", "400", "--jobs", "1"]
+    argv = [
+        "--sample-rate",
+        str(Q),
+        "--noise-multiplier",
+        str(SIGMA),
+        "--steps",
+        str(STEPS),
+        "--delta",
+        str(DELTA),
+        "--trials",
+        "400",
+        "--jobs",
+        "1",
+    ]
     assert dp_audit.main(argv) == 0
     (client,) = json.loads(capsys.readouterr().out)["clients"]
     assert client["claimed_epsilon"] == pytest.approx(accountant_epsilon(Q, SIGMA, STEPS, DELTA))

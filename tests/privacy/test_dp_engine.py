@@ -1,4 +1,5 @@
 """The per-client PrivacyEngine: calibrated once, never reset, JSON state, ledger record."""
+
 import json
 
 import numpy as np

@@ -1,4 +1,5 @@
 """The CSPRNG behind DP-SGD's sampling and noise: range, distribution, keying."""
+
 import numpy as np
 import pytest
 from scipy import stats

@@ -1,4 +1,5 @@
 """Per-unit gradients, clipping, CSPRNG noise, and data-independent terms after noising."""
+
 import numpy as np
 import pytest
 import torch
@@ -128,7 +129,9 @@ def test_clipping_equals_opacus_clip_and_accumulate(n_units):
     grads, _ = _per_unit(model, x, y)
     summed = []
     for optimizer_type in (SecureDPOptimizer, DPOptimizer):
-        optimizer = _ours_or_opacus(optimizer_type, model, noise_multiplier=0.0, max_grad_norm=0.3, expected_batch_size=4.0)
+        optimizer = _ours_or_opacus(
+            optimizer_type, model, noise_multiplier=0.0, max_grad_norm=0.3, expected_batch_size=4.0
+        )
         set_grad_samples(model, {name: g.clone() for name, g in grads.items()})
         optimizer.clip_and_accumulate()
         summed.append([p.summed_grad.clone() for p in model.parameters()])

@@ -4,6 +4,7 @@ The reproductions of the review's findings were run first on the code before the
 and failed there (the attack succeeded, or a bare OverflowError escaped); they now show
 the attack refused with a typed error. The other tests cover the rest of each fix.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -327,21 +328,27 @@ def test_a_corrupted_self_mask_share_is_detected_and_its_holder_named():
     """It used to reconstruct a wrong b_3 and silently corrupt the sum."""
     deployment, router, uploads = _unmask_uploads()
     uploads[0] = _corrupt(uploads[0], "self_mask_shares", peer=3)
-    with pytest.raises(ReconstructionError, match="self-mask seed of client 3 fails its check: corrupted share from holder 0$"):
+    with pytest.raises(
+        ReconstructionError, match="self-mask seed of client 3 fails its check: corrupted share from holder 0$"
+    ):
         router.server_round(Stage.UNMASK, uploads)
 
 
 def test_a_corrupted_mask_key_share_is_traced_to_its_holder_too():
     deployment, router, uploads = _unmask_uploads({"masked_input": [4]})
     uploads[1] = _corrupt(uploads[1], "mask_key_shares", peer=4)
-    with pytest.raises(ReconstructionError, match="mask key of client 4 fails its check: corrupted share from holder 1$"):
+    with pytest.raises(
+        ReconstructionError, match="mask key of client 4 fails its check: corrupted share from holder 1$"
+    ):
         router.server_round(Stage.UNMASK, uploads)
 
 
 def test_with_only_t_shares_the_failing_secret_is_still_named():
     deployment, router, uploads = _unmask_uploads({"unmask": [3, 4]})
     uploads[2] = _corrupt(uploads[2], "self_mask_shares", peer=0)
-    with pytest.raises(ReconstructionError, match=r"self-mask seed of client 0 fails its check: .* holders \[0, 1, 2\]"):
+    with pytest.raises(
+        ReconstructionError, match=r"self-mask seed of client 0 fails its check: .* holders \[0, 1, 2\]"
+    ):
         router.server_round(Stage.UNMASK, uploads)
 
 

@@ -1,4 +1,5 @@
 """Building blocks of secure aggregation: Shamir, fixed point, graph, PRG, wire format."""
+
 from __future__ import annotations
 
 import math
@@ -12,7 +13,7 @@ from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from privacy.secagg import shamir
+from privacy.secagg import shamir, simulate
 from privacy.secagg.constants import SERVER, SESSION_ID_BYTES, VERSION
 from privacy.secagg.crypto import MaskExpander, random_bytes
 from privacy.secagg.encoding import FixedPoint
@@ -24,7 +25,6 @@ from privacy.secagg.errors import (
     UnsupportedVersion,
     WrapAroundError,
 )
-from privacy.secagg import simulate
 from privacy.secagg.graph import (
     check_graph,
     complete_graph,
@@ -278,9 +278,15 @@ def _examples() -> list:
         MaskedInput(_SESSION, 3, SERVER, vector=np.arange(5, dtype="<u8")),
         SurvivorList(_SESSION, SERVER, 3, survivors=(0, 3, 9)),
         ListSignature(_SESSION, 3, SERVER, signature=sig),
-        UnmaskRequest(_SESSION, SERVER, 3, signatures=(SignatureEntry(0, sig),), self_mask_peers=(0, 3), mask_key_peers=(1,)),
+        UnmaskRequest(
+            _SESSION, SERVER, 3, signatures=(SignatureEntry(0, sig),), self_mask_peers=(0, 3), mask_key_peers=(1,)
+        ),
         UnmaskResponse(
-            _SESSION, 3, SERVER, self_mask_shares=(RevealedShare(0, 5), RevealedShare(3, shamir.PRIME - 1)), mask_key_shares=()
+            _SESSION,
+            3,
+            SERVER,
+            self_mask_shares=(RevealedShare(0, 5), RevealedShare(3, shamir.PRIME - 1)),
+            mask_key_shares=(),
         ),
     ]
 

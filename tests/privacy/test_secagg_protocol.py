@@ -1,4 +1,5 @@
 """End-to-end behaviour of secure aggregation: exact sums under dropouts, what the server sees."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -106,7 +107,9 @@ def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
         result = None
     event(f"{options['graph']} {'aborted' if result is None else 'completed'}")
     # Anyone can rebuild the graph from the advertised keys in the server's view.
-    advertised = [m.entry() for m in ServerView(tuple(deployment.server.view)).decoded() if isinstance(m, AdvertiseKeys)]
+    advertised = [
+        m.entry() for m in ServerView(tuple(deployment.server.view)).decoded() if isinstance(m, AdvertiseKeys)
+    ]
     graph = config.topology(advertised).graph
     assert result is None or graph == result.graph
     expected = _expected_outcome(graph, config.threshold, config.min_survivors, fate)
@@ -118,7 +121,9 @@ def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
     reference = np.sum([np.clip(inputs[i], -options["clip"], options["clip"]) for i in result.included], axis=0)
     float_slack = 4 * len(inputs) * np.finfo(float).eps * options["clip"] * len(inputs)
     assert np.all(np.abs(result.sum - reference) <= result.quantization_bound + float_slack)
-    clipped = [int(np.sum(np.abs(inputs[i]) > options["clip"])) if i in result.included else None for i in range(len(inputs))]
+    clipped = [
+        int(np.sum(np.abs(inputs[i]) > options["clip"])) if i in result.included else None for i in range(len(inputs))
+    ]
     assert all(c is None or c == e for c, e in zip(clipped, result.clip_events))
 
 
@@ -127,7 +132,11 @@ def test_every_stage_tolerates_dropouts_and_the_sum_covers_masked_inputs(stage):
     rng = np.random.default_rng(0)
     inputs = [rng.uniform(-1, 1, 16) for _ in range(10)]
     result = simulate(inputs, threshold=6, drop={stage: [2, 7]}, seed=5)
-    expected = [i for i in range(10) if i not in (2, 7)] if stage in ("advertise", "share", "masked_input") else list(range(10))
+    expected = (
+        [i for i in range(10) if i not in (2, 7)]
+        if stage in ("advertise", "share", "masked_input")
+        else list(range(10))
+    )
     assert result.included == tuple(expected)
     assert np.array_equal(result.integer_sum, _encoded(result, inputs, 5, expected))
 
@@ -185,7 +194,10 @@ def test_masks_do_not_derive_from_the_seed():
     assert np.array_equal(first.integer_sum, second.integer_sum)  # same public rounding
     for client, vector in _masked_vectors(first).items():
         assert not np.array_equal(vector, _masked_vectors(second)[client])
-    keys = lambda r: {m.cipher_key for m in r.server_view.decoded() if isinstance(m, AdvertiseKeys)}
+
+    def keys(result):
+        return {m.cipher_key for m in result.server_view.decoded() if isinstance(m, AdvertiseKeys)}
+
     assert not keys(first) & keys(second)
 
 
@@ -237,7 +249,7 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
     plain = PlaintextAggregator().aggregate(inputs, purpose="weights")
     assert secure.included == plain.included == (3, 7, 19, 42, 1000)
     assert np.all(np.abs(secure.sum - plain.sum) <= aggregator.quantization_bound(5) + 1e-12)
-    (purpose, ids, result), = instances
+    ((purpose, ids, result),) = instances
     assert purpose == "weights" and ids == (3, 7, 19, 42, 1000) and len(result.server_view) > 0
 
     aggregator.schedule_dropouts({"masked_input": [42]})

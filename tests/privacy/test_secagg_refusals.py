@@ -5,6 +5,7 @@ forges, replays or misroutes what the server sends. The client must refuse with 
 specific error, keep its state, and still accept the genuine message afterwards, after
 which the instance completes with the exact sum.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,8 +28,8 @@ from privacy.secagg import (
     ThresholdError,
     WrongSession,
     WrongStage,
+    crypto,
 )
-from privacy.secagg import crypto
 from privacy.secagg.constants import SERVER, Stage
 from privacy.secagg.messages import (
     ListSignature,
@@ -109,7 +110,9 @@ def test_substituted_key_is_refused():
     swapped = []
     for entry in directory.entries:
         if entry.client == 2:
-            payload = advertise_payload(deployment.config.session_id, 2, entry.cipher_key, mask_key, entry.seed_commitment)
+            payload = advertise_payload(
+                deployment.config.session_id, 2, entry.cipher_key, mask_key, entry.seed_commitment
+            )
             entry = entry._replace(mask_key=mask_key, signature=crypto.sign(attacker, payload))
         swapped.append(entry)
     _refused(deployment.clients[VICTIM], _edit(downloads[VICTIM], entries=tuple(swapped)), BadSignature)
@@ -246,8 +249,12 @@ def test_inconsistent_survivor_lists_are_detected():
     others = {i: deployment.clients[i].handle(downloads[i]) for i in range(1, N)}
     true_signatures = tuple(SignatureEntry(i, decode(raw).signature) for i, raw in others.items())
     request = UnmaskRequest(
-        deployment.config.session_id, SERVER, VICTIM, signatures=true_signatures[:T],
-        self_mask_peers=(0, 1, 2, 3), mask_key_peers=(4,),
+        deployment.config.session_id,
+        SERVER,
+        VICTIM,
+        signatures=true_signatures[:T],
+        self_mask_peers=(0, 1, 2, 3),
+        mask_key_peers=(4,),
     )
     _refused(victim, request.encode(), BadSignature, "survivor list")
     only_own = dataclasses.replace(request, signatures=(SignatureEntry(VICTIM, victim_signature),))
