@@ -37,6 +37,7 @@ import math
 import statistics
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -83,7 +84,7 @@ def step_time(config: Config, repeats: int) -> dict:
             client, non_private.model, non_private.server.shared, one_epoch, r, on_step
         ),
         **{
-            kind: (lambda r, on_step, t=trainer: t.local_update(federation.model, federation.server.shared, r, on_step))
+            kind: partial(trainer.local_update, federation.model, federation.server.shared)
             for kind, trainer in trainers.items()
         },
     }

@@ -38,7 +38,7 @@ def gradient_signal(model: FedSkillModel, trainer: PrivateTrainer, config: Confi
         groups.setdefault(name.rsplit(".", 1)[0], []).append(name)
 
     def unit_norms(names: list[str]) -> torch.Tensor:
-        return torch.sqrt(sum(grads[n].flatten(1).pow(2).sum(1) for n in names))
+        return torch.stack([grads[n].flatten(1).pow(2).sum(1) for n in names]).sum(0).sqrt()
 
     clip = config.dp.max_grad_norm
     scale = torch.clamp(clip / unit_norms(groups["all"]), max=1.0)
@@ -66,6 +66,8 @@ def measure(activation: str, rounds: int) -> dict:
     shared = federation.server.shared
     for round_index in range(rounds):
         update = trainer.local_update(federation.model, shared, round_index)
+        if update is None:
+            raise RuntimeError(f"the budget guard refused planned round {round_index}")
         shared, client.prototypes = update.shared, update.prototypes
     result[f"after_{rounds}_rounds"] = gradient_signal(federation.model, trainer, config, units)
     return result

@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from typing import Literal
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from fedskill.model import FedSkillModel
 from fedskill.projection import project_prototypes
 
 
-def measure(reduction: str, epochs: int) -> dict:
+def measure(reduction: Literal["sum", "mean"], epochs: int) -> dict:
     config = Config()
     loss_config = dataclasses.replace(config.loss, reduction=reduction)
     train, _, test = split_trajectories(generate_gridworld(config.data.n_trajectories))

@@ -158,8 +158,11 @@ def dp_model_settings(config: Config) -> ModelConfig:
     dp = config.dp
     if dp.epsilon is None:
         return config.model
-    changes = {"hidden": dp.hidden, "activation": dp.activation}
-    return dataclasses.replace(config.model, **{k: v for k, v in changes.items() if v is not None})
+    return dataclasses.replace(
+        config.model,
+        hidden=config.model.hidden if dp.hidden is None else dp.hidden,
+        activation=config.model.activation if dp.activation is None else dp.activation,
+    )
 
 
 def dp_loss_settings(config: Config) -> LossConfig:
@@ -197,7 +200,7 @@ def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
         if key not in fields:
             raise ConfigError(f"{source}: unknown key '{path}'")
         expected = hints[key]
-        if dataclasses.is_dataclass(expected):
+        if isinstance(expected, type) and dataclasses.is_dataclass(expected):
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: '{path}' must be a mapping, got {value!r}")
             values[key] = _build(expected, value, f"{path}.", source)

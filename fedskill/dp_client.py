@@ -125,7 +125,7 @@ def unit_gradients(
     clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
     only for the self-test's negative controls; None is the trainer's own ``unit_losses``."""
     loss = unit_losses if losses is None else losses
-    return per_unit_gradients(model, batch.windows, partial(loss, batch=batch, config=config), batch.continues)
+    return per_unit_gradients(model, batch.windows, lambda output: loss(output, batch, config), batch.continues)
 
 
 @register_grad_sampler(PrototypeLayer)

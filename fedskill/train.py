@@ -132,7 +132,9 @@ def load_latest_checkpoint(run_dir: Path, federation: Federation) -> None:
 def _test_steps(trajectories: list[Trajectory], m: int, expert: Expert) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     windows = np.concatenate([step_windows(t.states, m) for t in trajectories])
     actions = np.concatenate([t.actions for t in trajectories])
-    oracle = np.concatenate([oracle_action_probs(t.states, t.style, expert) for t in trajectories])
+    if any(t.style is None for t in trajectories):
+        raise ValueError("the oracle reference needs every test trajectory's latent style")
+    oracle = np.concatenate([oracle_action_probs(t.states, t.style or 0, expert) for t in trajectories])
     return windows, actions, oracle
 
 
@@ -157,7 +159,8 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     m = config.data.segment_length
     expert = Expert(config.data.exploration)
     bayes = WindowBayesPredictor(expert, m)
-    clients, references = {}, {"oracle": [], "window_bayes": []}
+    clients: dict[str, dict[str, dict[str, float]]] = {}
+    references: dict[str, list[dict[str, float]]] = {"oracle": [], "window_bayes": []}
     for client in federation.clients:
         windows, actions, oracle = _test_steps(client.test_trajectories, m, expert)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)

@@ -216,6 +216,7 @@ class Expert:
         """The cell the expert is currently heading for (see the class docstring)."""
         w = self.world
         start_room, target_room = self._start_room(target), w.room_of[target]
+        assert target_room is not None, "targets lie inside rooms, never in a hallway"
         via = ROUTES[style // 2]
         into_via = w.hallways[frozenset((start_room, via))]
         into_target = w.hallways[frozenset((via, target_room))]

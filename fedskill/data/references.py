@@ -84,7 +84,7 @@ class WindowBayesPredictor:
         windows = np.asarray(windows)
         if windows.ndim != 3 or windows.shape[1:] != (self.m, STATE_DIM):
             raise ValueError(f"windows must be (N, {self.m}, {STATE_DIM}), got {windows.shape}")
-        real = windows.any(axis=-1)  # an all-zero row is padding: (0, 0) is a wall
+        real = np.asarray(windows.any(axis=-1))  # an all-zero row is padding: (0, 0) is a wall
         if not real[:, -1].all() or (real[:, :-1] & ~real[:, 1:]).any():
             raise ValueError("padding must be a prefix and the last row of a window real")
         positions = np.zeros(real.shape, dtype=int)

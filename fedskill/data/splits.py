@@ -33,11 +33,11 @@ def split_trajectories(
 
     Part sizes are rounded cumulatively, so they always add up to the number of trajectories.
     """
-    fractions = np.asarray(fractions, dtype=float)
-    if (fractions <= 0).any() or not np.isclose(fractions.sum(), 1.0):
-        raise ValueError(f"fractions must be positive and sum to 1, got {fractions.tolist()}")
+    shares = np.asarray(fractions, dtype=float)
+    if (shares <= 0).any() or not np.isclose(shares.sum(), 1.0):
+        raise ValueError(f"fractions must be positive and sum to 1, got {shares.tolist()}")
     shuffled = _shuffled(trajectories, seed)
-    bounds = np.rint(np.cumsum(fractions) * len(shuffled)).astype(int)
+    bounds = np.rint(np.cumsum(shares) * len(shuffled)).astype(int)
     starts = np.concatenate([[0], bounds[:-1]])
     return tuple(sorted(shuffled[lo:hi], key=lambda t: t.id) for lo, hi in zip(starts, bounds))
 

@@ -51,7 +51,8 @@ UnitLosses = Callable[[Any], torch.Tensor]
 # ``input`` is the layer's first positional input; ``outputs`` are the tensors it returned
 # (flattened as a pytree) and ``output_gradients`` their gradients, zero where the loss
 # does not read them. Names are the layer's own (``weight``, not ``policy.0.weight``).
-GradSampler = Callable[[nn.Module, torch.Tensor, list, list], dict[str, torch.Tensor]]
+# The first argument is the layer, of the type the sampler is registered for.
+GradSampler = Callable[[Any, torch.Tensor, list, list], dict[str, torch.Tensor]]
 
 GRAD_SAMPLERS: dict[type[nn.Module], GradSampler] = {}
 
@@ -180,4 +181,5 @@ def set_grad_samples(module: nn.Module, grads: dict[str, torch.Tensor]) -> None:
     """Hand per-unit gradients to Opacus's ``DPOptimizer`` (it reads ``p.grad_sample``)."""
     for name, p in module.named_parameters():
         if p.requires_grad:
-            p.grad_sample = grads[name]
+            # An attribute Opacus adds to parameters at run time; torch's type has no such field.
+            setattr(p, "grad_sample", grads[name])
