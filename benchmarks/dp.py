@@ -3,6 +3,7 @@
     python benchmarks/dp.py                   # everything, in one process
     python benchmarks/dp.py --no-ablation     # without the L_e ablation (three runs fewer)
     python benchmarks/dp.py --step-time-only  # the step_time section alone
+    python benchmarks/dp.py --out benchmarks/results/dp-DATE-run1.json  # also keep the JSON
 
 Sections of the output:
 - ``step_time``: milliseconds per local step of client 0 (the interval between consecutive
@@ -231,6 +232,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15, help="timed epochs per kind of step")
     parser.add_argument("--no-ablation", action="store_true", help="skip the three L_e ablation runs")
     parser.add_argument("--step-time-only", action="store_true", help="only the step_time section (about a minute)")
+    parser.add_argument("--out", type=Path, help="also write the JSON here (e.g. benchmarks/results/dp-DATE-run1.json)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -241,7 +243,7 @@ def main() -> None:
         "step_time": step_time(dp_base, args.repeats),
     }
     if args.step_time_only:
-        print(json.dumps(result["step_time"], indent=2))
+        _emit(result["step_time"], args.out)
         return
     runs = {"non_private": run_train(base)}
     for epsilon in args.epsilons:
@@ -257,7 +259,14 @@ def main() -> None:
             "batch_units": batch_units,
             "variants": {evidence: run_ablation(base, evidence, batch_units) for evidence in EVIDENCE},
         }
-    print(json.dumps(result, indent=2))
+    _emit(result, args.out)
+
+
+def _emit(result: dict, out: Path | None) -> None:
+    text = json.dumps(result, indent=2)
+    print(text)
+    if out is not None:
+        out.write_text(text + "\n")
 
 
 if __name__ == "__main__":
