@@ -53,8 +53,16 @@ def adjacency_statement(privacy_unit: str) -> str:
     )
 
 
+def count_of(n: int, privacy_unit: str) -> str:
+    """``2900 trajectories``, ``1 segment``."""
+    plural = {"trajectory": "trajectories"}.get(privacy_unit, f"{privacy_unit}s")
+    return f"{n} {privacy_unit if n == 1 else plural}"
+
+
 def public_statement(privacy_unit: str, public_units: int | None) -> str:
-    size = f"declared as {public_units} {privacy_unit}s" if public_units is not None else "declared in the config"
+    size = (
+        f"declared as {count_of(public_units, privacy_unit)}" if public_units is not None else "declared in the config"
+    )
     return (
         f"each site's size, {size}, not its true count (it sets the FedAvg weights, the Poisson sampling "
         "rate, the number of DP-SGD steps and the default delta); the run's configuration; the number of "
