@@ -1,26 +1,20 @@
-"""Typed protocol messages and their explicit, versioned byte encoding (no pickle).
+"""The protocol's messages as typed values, what each party signs, and which fields go on the wire.
 
-Every message is a 31-byte big-endian header followed by a type-specific body:
-
-    magic "FSSA" (4) | version u8 | type u8 | stage u8 | session id (16) | sender u32 | recipient u32
-
-The server's address is ``SERVER`` (0xFFFFFFFF); clients are 0..n-1. Bodies are built
-from u8/u32 integers, fixed-size byte strings and u32-counted lists of fixed-size records.
-Lists keyed by client id must be strictly increasing (one canonical encoding, no
-duplicates). Decoding checks every length before reading and refuses trailing bytes, so
-any byte string either decodes to exactly one message or raises
-:class:`MalformedMessage` (or :class:`UnsupportedVersion`).
-
-Masked vectors are sent as little-endian uint32/uint64 words and decoded without a copy.
+Each message is a frozen dataclass: the header fields (session id, sender, recipient) and
+its body. :meth:`Message.encode` and :func:`decode` turn it into bytes and back through
+:mod:`privacy.secagg.wire` (the header, the bounds-checked reader and writer); the
+fixed-size records of the bodies are :class:`wire.Layout` definitions below, one per
+record, which fix every field's size. The server's address is ``SERVER`` (0xFFFFFFFF);
+clients are 0..n-1. Masked vectors are sent as little-endian uint32/uint64 words and
+decoded without a copy.
 """
 
 from __future__ import annotations
 
 import hashlib
-import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Callable, ClassVar, NamedTuple, Sequence, TypeVar
+from typing import Any, ClassVar, NamedTuple, Self, Sequence
 
 import numpy as np
 
@@ -31,25 +25,25 @@ from .constants import (
     LABEL_KEY_SET,
     LABEL_SHARE_AD,
     LABEL_SURVIVORS,
-    MAGIC,
     NONCE_BYTES,
     SIGNATURE_BYTES,
     TAG_BYTES,
-    VERSION,
     Stage,
 )
-from .errors import MalformedMessage, UnsupportedVersion
+from .errors import MalformedMessage
 from .shamir import ELEMENT_BYTES, element_from_bytes, element_to_bytes
+from .wire import U32, Header, Layout, Reader, Writer, fixed, pack_ids, read_header
 
-HEADER = struct.Struct(">4sBBB16sII")
-_U32 = struct.Struct(">I")
 SHARE_PLAINTEXT_BYTES = 2 * ELEMENT_BYTES  # self-mask share || mask-key share
 SHARE_CIPHERTEXT_BYTES = NONCE_BYTES + SHARE_PLAINTEXT_BYTES + TAG_BYTES
-# Fixed-size records of the u32-counted lists, each led by its u32 client id.
-_KEY_ENTRY = struct.Struct(f">I{KEY_BYTES}s{KEY_BYTES}s{DIGEST_BYTES}s{SIGNATURE_BYTES}s")
-_SEALED = struct.Struct(f">I{SHARE_CIPHERTEXT_BYTES}s")
-_SIGNATURE_ENTRY = struct.Struct(f">I{SIGNATURE_BYTES}s")
-_REVEALED = struct.Struct(f">I{ELEMENT_BYTES}s")
+
+# The fixed-size parts of the bodies. A record of a u32-counted list leads with its u32 client id.
+_ADVERTISED = Layout((fixed(KEY_BYTES), fixed(KEY_BYTES), fixed(DIGEST_BYTES), fixed(SIGNATURE_BYTES)))
+_KEY_ENTRY = Layout((U32, *_ADVERTISED.codes))
+_SEALED = Layout((U32, fixed(SHARE_CIPHERTEXT_BYTES)))
+_SIGNATURE = Layout((fixed(SIGNATURE_BYTES),))
+_SIGNATURE_ENTRY = Layout((U32, *_SIGNATURE.codes))
+_REVEALED = Layout((U32, fixed(ELEMENT_BYTES)))
 
 
 class MessageType(IntEnum):
@@ -97,7 +91,7 @@ class SignatureEntry(NamedTuple):
 def advertise_payload(
     session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes, seed_commitment: bytes
 ) -> bytes:
-    return LABEL_ADVERTISE + session_id + _U32.pack(client) + cipher_key + mask_key + seed_commitment
+    return LABEL_ADVERTISE + session_id + pack_ids([client]) + cipher_key + mask_key + seed_commitment
 
 
 def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
@@ -106,23 +100,24 @@ def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
     The keys are fresh for the instance and drawn by the clients after the session id
     was fixed, so nobody can choose the digest.
     """
-    keys = b"".join(_U32.pack(e.client) + e.cipher_key + e.mask_key + e.seed_commitment for e in sorted(entries))
+    keys = b"".join(pack_ids([e.client]) + e.cipher_key + e.mask_key + e.seed_commitment for e in sorted(entries))
     return hashlib.sha256(LABEL_KEY_SET + session_id + keys).digest()
 
 
 def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int]) -> bytes:
     """What a client signs at ConsistencyCheck: the survivor list and the key set it saw."""
-    digest = hashlib.sha256(_pack_ids(survivors)).digest()
+    digest = hashlib.sha256(pack_ids(survivors)).digest()
     return LABEL_SURVIVORS + session_id + key_digest + digest
 
 
 def share_associated_data(session_id: bytes, sender: int, recipient: int) -> bytes:
-    return LABEL_SHARE_AD + session_id + _U32.pack(sender) + _U32.pack(recipient) + bytes([Stage.SHARE])
+    return LABEL_SHARE_AD + session_id + pack_ids([sender, recipient]) + bytes([Stage.SHARE])
 
 
 # -- messages ---------------------------------------------------------------------------
 
-M = TypeVar("M", bound="Message")
+Envelope = dict[str, Any]
+"""The header fields every message constructor takes: session_id, sender, recipient."""
 
 
 @dataclass(frozen=True)
@@ -137,17 +132,15 @@ class Message:
     STAGE: ClassVar[Stage]
 
     def encode(self) -> bytes:
-        writer = _Writer()
-        header = (MAGIC, VERSION, self.TYPE, self.STAGE, self.session_id, self.sender, self.recipient)
-        writer.raw(HEADER.pack(*header))
+        writer = Writer(Header(self.TYPE, self.STAGE, self.session_id, self.sender, self.recipient))
         self._write_body(writer)
         return writer.getvalue()
 
-    def _write_body(self, writer: "_Writer") -> None:
+    def _write_body(self, writer: Writer) -> None:
         raise NotImplementedError
 
     @classmethod
-    def _read_body(cls: type[M], reader: "_Reader", header: dict) -> M:
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
         raise NotImplementedError
 
 
@@ -166,20 +159,14 @@ class AdvertiseKeys(Message):
     def entry(self) -> KeyEntry:
         return KeyEntry(self.sender, self.cipher_key, self.mask_key, self.seed_commitment, self.signature)
 
-    def _write_body(self, writer):
-        writer.raw(self.cipher_key, KEY_BYTES)
-        writer.raw(self.mask_key, KEY_BYTES)
-        writer.raw(self.seed_commitment, DIGEST_BYTES)
-        writer.raw(self.signature, SIGNATURE_BYTES)
+    def _write_body(self, writer: Writer) -> None:
+        writer.fields(_ADVERTISED, self.cipher_key, self.mask_key, self.seed_commitment, self.signature)
 
     @classmethod
-    def _read_body(cls, reader, header):
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        cipher_key, mask_key, seed_commitment, signature = reader.fields(_ADVERTISED)
         return cls(
-            **header,
-            cipher_key=reader.raw(KEY_BYTES),
-            mask_key=reader.raw(KEY_BYTES),
-            seed_commitment=reader.raw(DIGEST_BYTES),
-            signature=reader.raw(SIGNATURE_BYTES),
+            **envelope, cipher_key=cipher_key, mask_key=mask_key, seed_commitment=seed_commitment, signature=signature
         )
 
 
@@ -195,25 +182,24 @@ class KeyDirectory(Message):
     STAGE = Stage.SHARE
     entries: tuple[KeyEntry, ...]
 
-    def _write_body(self, writer):
-        writer.records(self.entries, writer.key_entry)
+    def _write_body(self, writer: Writer) -> None:
+        writer.records(_KEY_ENTRY, self.entries)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        entries = reader.records(_KEY_ENTRY, KeyEntry._make)
-        return cls(**header, entries=tuple(entries))
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        return cls(**envelope, entries=tuple(KeyEntry._make(row) for row in reader.records(_KEY_ENTRY)))
 
 
 @dataclass(frozen=True)
 class _SealedSharesMessage(Message):
     shares: tuple[SealedShares, ...]
 
-    def _write_body(self, writer):
-        writer.records(self.shares, writer.sealed)
+    def _write_body(self, writer: Writer) -> None:
+        writer.records(_SEALED, self.shares)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        return cls(**header, shares=tuple(reader.records(_SEALED, SealedShares._make)))
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        return cls(**envelope, shares=tuple(SealedShares._make(row) for row in reader.records(_SEALED)))
 
 
 @dataclass(frozen=True)
@@ -234,24 +220,23 @@ class ShareBundle(_SealedSharesMessage):
 
 @dataclass(frozen=True, eq=False)
 class MaskedInput(Message):
-    """Client -> server, MaskedInput: y_u, the masked encoded vector."""
+    """Client -> server, MaskedInput: y_u, the masked encoded vector (word size u8, word count u32, words)."""
 
     TYPE = MessageType.MASKED_INPUT
     STAGE = Stage.MASKED_INPUT
     vector: np.ndarray  # little-endian uint32 or uint64
 
-    def _write_body(self, writer):
-        itemsize = self.vector.dtype.itemsize
-        writer.u8(itemsize)
+    def _write_body(self, writer: Writer) -> None:
+        writer.u8(self.vector.dtype.itemsize)
         writer.u32(self.vector.shape[0])
-        writer.raw(memoryview(np.ascontiguousarray(self.vector, dtype=f"<u{itemsize}")).cast("B"))
+        writer.words(self.vector)
 
     @classmethod
-    def _read_body(cls, reader, header):
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
         itemsize = reader.u8()
         if itemsize not in (4, 8):
             raise MalformedMessage(f"masked vector words must be 4 or 8 bytes, not {itemsize}")
-        return cls(**header, vector=reader.array(np.dtype(f"<u{itemsize}"), reader.u32()))
+        return cls(**envelope, vector=reader.words(np.dtype(f"<u{itemsize}"), reader.u32()))
 
 
 @dataclass(frozen=True)
@@ -262,12 +247,12 @@ class SurvivorList(Message):
     STAGE = Stage.CONSISTENCY
     survivors: tuple[int, ...]
 
-    def _write_body(self, writer):
+    def _write_body(self, writer: Writer) -> None:
         writer.ids(self.survivors)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        return cls(**header, survivors=reader.ids())
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        return cls(**envelope, survivors=reader.ids())
 
 
 @dataclass(frozen=True)
@@ -278,12 +263,13 @@ class ListSignature(Message):
     STAGE = Stage.CONSISTENCY
     signature: bytes
 
-    def _write_body(self, writer):
-        writer.raw(self.signature, SIGNATURE_BYTES)
+    def _write_body(self, writer: Writer) -> None:
+        writer.fields(_SIGNATURE, self.signature)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        return cls(**header, signature=reader.raw(SIGNATURE_BYTES))
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        (signature,) = reader.fields(_SIGNATURE)
+        return cls(**envelope, signature=signature)
 
 
 @dataclass(frozen=True)
@@ -300,20 +286,15 @@ class UnmaskRequest(Message):
     self_mask_peers: tuple[int, ...]
     mask_key_peers: tuple[int, ...]
 
-    def _write_body(self, writer):
-        writer.records(self.signatures, writer.list_signature)
+    def _write_body(self, writer: Writer) -> None:
+        writer.records(_SIGNATURE_ENTRY, self.signatures)
         writer.ids(self.self_mask_peers)
         writer.ids(self.mask_key_peers)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        signatures = tuple(reader.records(_SIGNATURE_ENTRY, SignatureEntry._make))
-        return cls(
-            **header,
-            signatures=signatures,
-            self_mask_peers=reader.ids(),
-            mask_key_peers=reader.ids(),
-        )
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        signatures = tuple(SignatureEntry._make(row) for row in reader.records(_SIGNATURE_ENTRY))
+        return cls(**envelope, signatures=signatures, self_mask_peers=reader.ids(), mask_key_peers=reader.ids())
 
 
 @dataclass(frozen=True)
@@ -325,17 +306,22 @@ class UnmaskResponse(Message):
     self_mask_shares: tuple[RevealedShare, ...]
     mask_key_shares: tuple[RevealedShare, ...]
 
-    def _write_body(self, writer):
-        writer.records(self.self_mask_shares, writer.revealed)
-        writer.records(self.mask_key_shares, writer.revealed)
+    def _write_body(self, writer: Writer) -> None:
+        _write_revealed(writer, self.self_mask_shares)
+        _write_revealed(writer, self.mask_key_shares)
 
     @classmethod
-    def _read_body(cls, reader, header):
-        return cls(
-            **header,
-            self_mask_shares=tuple(reader.records(_REVEALED, _revealed)),
-            mask_key_shares=tuple(reader.records(_REVEALED, _revealed)),
-        )
+    def _read_body(cls, reader: Reader, envelope: Envelope) -> Self:
+        self_mask_shares = _read_revealed(reader)
+        return cls(**envelope, self_mask_shares=self_mask_shares, mask_key_shares=_read_revealed(reader))
+
+
+def _write_revealed(writer: Writer, shares: Sequence[RevealedShare]) -> None:
+    writer.records(_REVEALED, [(item.peer, element_to_bytes(item.share)) for item in shares])
+
+
+def _read_revealed(reader: Reader) -> tuple[RevealedShare, ...]:
+    return tuple(RevealedShare(peer, element_from_bytes(share)) for peer, share in reader.records(_REVEALED))
 
 
 _BY_TYPE: dict[int, type[Message]] = {
@@ -356,138 +342,13 @@ _BY_TYPE: dict[int, type[Message]] = {
 
 def decode(raw: bytes) -> Message:
     """Parse one message; raises :class:`MalformedMessage` unless ``raw`` is exactly one."""
-    if len(raw) < HEADER.size:
-        raise MalformedMessage(f"{len(raw)} bytes is shorter than the header")
-    magic, version, type_, stage, session_id, sender, recipient = HEADER.unpack_from(raw)
-    if magic != MAGIC:
-        raise MalformedMessage("not a secure aggregation message (bad magic)")
-    if version != VERSION:
-        raise UnsupportedVersion(f"protocol version {version}, expected {VERSION}")
-    cls = _BY_TYPE.get(type_)
+    header, reader = read_header(raw)
+    cls = _BY_TYPE.get(header.type)
     if cls is None:
-        raise MalformedMessage(f"unknown message type {type_}")
-    if stage != cls.STAGE:
-        raise MalformedMessage(f"{cls.__name__} belongs to stage {cls.STAGE.label}, header says {stage}")
-    reader = _Reader(bytes(raw), HEADER.size)
-    header = {"session_id": session_id, "sender": sender, "recipient": recipient}
-    message = cls._read_body(reader, header)
+        raise MalformedMessage(f"unknown message type {header.type}")
+    if header.stage != cls.STAGE:
+        raise MalformedMessage(f"{cls.__name__} belongs to stage {cls.STAGE.label}, header says {header.stage}")
+    envelope = {"session_id": header.session_id, "sender": header.sender, "recipient": header.recipient}
+    message = cls._read_body(reader, envelope)
     reader.finish()
     return message
-
-
-# -- byte-level helpers ---------------------------------------------------------------
-
-R = TypeVar("R")
-
-
-def _pack_ids(ids: Sequence[int]) -> bytes:
-    return struct.pack(f">{len(ids)}I", *ids)
-
-
-class _Writer:
-    def __init__(self) -> None:
-        self._parts: list[bytes] = []
-
-    def getvalue(self) -> bytes:
-        return b"".join(self._parts)
-
-    def u8(self, value: int) -> None:
-        self._parts.append(bytes([value]))
-
-    def u32(self, value: int) -> None:
-        self._parts.append(_U32.pack(value))
-
-    def raw(self, data: bytes | memoryview, size: int | None = None) -> None:
-        if size is not None and len(data) != size:
-            raise ValueError(f"field must be {size} bytes, got {len(data)}")
-        self._parts.append(data)
-
-    def records(self, items: Sequence[R], write: Callable[[R], None]) -> None:
-        self.u32(len(items))
-        for item in items:
-            write(item)
-
-    def ids(self, ids: Sequence[int]) -> None:
-        self.u32(len(ids))
-        self._parts.append(_pack_ids(ids))
-
-    def key_entry(self, entry: KeyEntry) -> None:
-        self.u32(entry.client)
-        self.raw(entry.cipher_key, KEY_BYTES)
-        self.raw(entry.mask_key, KEY_BYTES)
-        self.raw(entry.seed_commitment, DIGEST_BYTES)
-        self.raw(entry.signature, SIGNATURE_BYTES)
-
-    def sealed(self, item: SealedShares) -> None:
-        self.u32(item.peer)
-        self.raw(item.ciphertext, SHARE_CIPHERTEXT_BYTES)
-
-    def revealed(self, item: RevealedShare) -> None:
-        self.u32(item.peer)
-        self.raw(element_to_bytes(item.share), ELEMENT_BYTES)
-
-    def list_signature(self, item: SignatureEntry) -> None:
-        self.u32(item.signer)
-        self.raw(item.signature, SIGNATURE_BYTES)
-
-
-class _Reader:
-    """Bounds-checked cursor over a message; every failure is a :class:`MalformedMessage`."""
-
-    def __init__(self, data: bytes, offset: int) -> None:
-        self._data = data
-        self._offset = offset
-
-    def _remaining(self) -> int:
-        return len(self._data) - self._offset
-
-    def raw(self, size: int) -> bytes:
-        if size > self._remaining():
-            raise MalformedMessage("message is truncated")
-        chunk = self._data[self._offset : self._offset + size]
-        self._offset += size
-        return chunk
-
-    def u8(self) -> int:
-        return self.raw(1)[0]
-
-    def u32(self) -> int:
-        return _U32.unpack(self.raw(4))[0]
-
-    def array(self, dtype: np.dtype, count: int) -> np.ndarray:
-        """A read-only view of ``count`` words; no copy of the (large) payload."""
-        if count * dtype.itemsize > self._remaining():
-            raise MalformedMessage("message is truncated")
-        words = np.frombuffer(self._data, dtype=dtype, count=count, offset=self._offset)
-        self._offset += count * dtype.itemsize
-        return words
-
-    def records(self, layout: struct.Struct, make: Callable[[tuple], R]) -> list[R]:
-        """A u32-counted list of fixed-size records, keyed by a strictly increasing id."""
-        count = self.u32()
-        if count * layout.size > self._remaining():
-            raise MalformedMessage("record count exceeds message length")
-        items = [make(fields) for fields in layout.iter_unpack(self.raw(count * layout.size))]
-        _require_increasing([item[0] for item in items])
-        return items
-
-    def ids(self) -> tuple[int, ...]:
-        count = self.u32()
-        if 4 * count > self._remaining():
-            raise MalformedMessage("id count exceeds message length")
-        ids = struct.unpack(f">{count}I", self.raw(4 * count))
-        _require_increasing(ids)
-        return ids
-
-    def finish(self) -> None:
-        if self._remaining():
-            raise MalformedMessage(f"{self._remaining()} trailing bytes")
-
-
-def _revealed(fields: tuple[int, bytes]) -> RevealedShare:
-    return RevealedShare(fields[0], element_from_bytes(fields[1]))
-
-
-def _require_increasing(ids: Sequence[int]) -> None:
-    if any(a >= b for a, b in zip(ids, ids[1:])):
-        raise MalformedMessage("ids must be strictly increasing")

@@ -34,7 +34,6 @@ from privacy.secagg.graph import (
     random_regular_graph,
 )
 from privacy.secagg.messages import (
-    HEADER,
     SHARE_CIPHERTEXT_BYTES,
     AdvertiseKeys,
     KeyDirectory,
@@ -50,6 +49,7 @@ from privacy.secagg.messages import (
     UnmaskResponse,
     decode,
 )
+from privacy.secagg.wire import HEADER
 
 # -- Shamir ---------------------------------------------------------------------------
 
