@@ -28,7 +28,7 @@ from __future__ import annotations
 import struct
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import AbstractSet, Callable, Iterator, Mapping
+from typing import AbstractSet, Callable, Container, Iterator, Mapping, TypeVar
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
@@ -124,6 +124,8 @@ class Done:
 
 ServerState = CollectingKeys | CollectingShares | CollectingInputs | CollectingSignatures | CollectingUnmasking | Done
 
+M = TypeVar("M", bound=Message)
+
 
 class Server:
     """The aggregation server of one instance."""
@@ -159,14 +161,26 @@ class Server:
             raise Misaddressed(f"client {sender} is not a participant of stage {self.stage.label}")
         if sender in self.inbox:
             raise ReplayedMessage(f"client {sender} already sent its {self.stage.label} message")
-        _VALIDATORS[type(message)](self, message)
+        self._validate(message)
         self.inbox[sender] = message
 
     def close_stage(self) -> dict[int, bytes]:
         """End the current stage; return the encoded messages that open the next one, by recipient."""
-        if isinstance(self.state, Done):
-            raise WrongStage("the instance is over")
-        state, outgoing = _CLOSERS[type(self.state)](self, self.state, self.inbox)
+        state: ServerState
+        outgoing: Mapping[int, Message]
+        match self.state:
+            case CollectingKeys():
+                state, outgoing = self._close_keys(_inbox_of(self.inbox, AdvertiseKeys))
+            case CollectingShares():
+                state, outgoing = self._close_shares(self.state, _inbox_of(self.inbox, EncryptedShares))
+            case CollectingInputs():
+                state, outgoing = self._close_inputs(self.state, _inbox_of(self.inbox, MaskedInput))
+            case CollectingSignatures():
+                state, outgoing = self._close_signatures(self.state, _inbox_of(self.inbox, ListSignature))
+            case CollectingUnmasking():
+                state, outgoing = self._close_unmasking(self.state, _inbox_of(self.inbox, UnmaskResponse))
+            case Done():
+                raise WrongStage("the instance is over")
         self.state, self.inbox = state, {}
         return {recipient: message.encode() for recipient, message in outgoing.items()}
 
@@ -177,25 +191,44 @@ class Server:
 
     # -- validation of incoming messages ------------------------------------------------
 
-    def _expected_senders(self) -> AbstractSet[int]:
-        state = self.state
-        if isinstance(state, CollectingKeys):
-            return range(self.config.num_clients)
-        if isinstance(state, CollectingShares):
-            return state.alive
-        if isinstance(state, CollectingInputs):
-            return state.shared
-        if isinstance(state, CollectingSignatures):
-            return set(state.survivors)
-        return state.requests.keys()
+    def _expected_senders(self) -> Container[int]:
+        match self.state:
+            case CollectingKeys():
+                return range(self.config.num_clients)
+            case CollectingShares(alive=alive):
+                return alive
+            case CollectingInputs(shared=shared):
+                return shared
+            case CollectingSignatures(survivors=survivors):
+                return survivors
+            case CollectingUnmasking(requests=requests):
+                return requests.keys()
+            case Done():
+                return ()
+
+    def _validate(self, message: Message) -> None:
+        """The checks specific to the message's type; a type the server never receives is refused."""
+        match self.state, message:
+            case CollectingKeys(), AdvertiseKeys():
+                self._check_keys(message)
+            case CollectingShares(), EncryptedShares():
+                self._check_shares(self.state, message)
+            case CollectingInputs(), MaskedInput():
+                self._check_masked_input(message)
+            case CollectingSignatures(), ListSignature():
+                self._check_signature(self.state, message)
+            case CollectingUnmasking(), UnmaskResponse():
+                self._check_response(self.state, message)
+            case _:
+                raise WrongStage(f"{type(message).__name__} is not a message the server collects in this stage")
 
     def _check_keys(self, message: AdvertiseKeys) -> None:
         session, sender = self.config.session_id, message.sender
         payload = advertise_payload(session, sender, message.cipher_key, message.mask_key, message.seed_commitment)
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
-    def _check_shares(self, message: EncryptedShares) -> None:
-        advertised = self.state.topology.graph.neighbours(message.sender) & self.state.keys.keys()
+    def _check_shares(self, state: CollectingShares, message: EncryptedShares) -> None:
+        advertised = state.topology.graph.neighbours(message.sender) & state.keys.keys()
         if [item.peer for item in message.shares] != sorted(advertised):
             raise MalformedMessage("shares must go to exactly the sender's neighbours that advertised keys")
 
@@ -206,12 +239,12 @@ class Server:
                 f"masked vector is {vector.shape[0]} x {vector.dtype}, expected {self.config.length} x {encoding.dtype}"
             )
 
-    def _check_signature(self, message: ListSignature) -> None:
+    def _check_signature(self, state: CollectingSignatures, message: ListSignature) -> None:
         roster_key = self.config.roster[message.sender]
-        crypto.verify(roster_key, message.signature, self.state.signed_payload, what="survivor list")
+        crypto.verify(roster_key, message.signature, state.signed_payload, what="survivor list")
 
-    def _check_response(self, message: UnmaskResponse) -> None:
-        request = self.state.requests[message.sender]
+    def _check_response(self, state: CollectingUnmasking, message: UnmaskResponse) -> None:
+        request = state.requests[message.sender]
         if (
             tuple(s.peer for s in message.self_mask_shares) != request.self_mask_peers
             or tuple(s.peer for s in message.mask_key_shares) != request.mask_key_peers
@@ -220,7 +253,7 @@ class Server:
 
     # -- closing stages -----------------------------------------------------------------
 
-    def _close_keys(self, state: CollectingKeys, inbox: Mapping[int, AdvertiseKeys]):
+    def _close_keys(self, inbox: Mapping[int, AdvertiseKeys]) -> tuple[CollectingShares, dict[int, KeyDirectory]]:
         """AdvertiseKeys -> ShareKeys: derive the graph; send every advertised key to each client that can go on."""
         entries = tuple(inbox[u].entry() for u in sorted(inbox))
         topology = self.config.topology(entries)
@@ -228,7 +261,9 @@ class Server:
         outgoing = {u: KeyDirectory(self.config.session_id, SERVER, u, entries=entries) for u in sorted(alive)}
         return CollectingShares(topology, {entry.client: entry for entry in entries}, alive), outgoing
 
-    def _close_shares(self, state: CollectingShares, inbox: Mapping[int, EncryptedShares]):
+    def _close_shares(
+        self, state: CollectingShares, inbox: Mapping[int, EncryptedShares]
+    ) -> tuple[CollectingInputs, dict[int, ShareBundle]]:
         """ShareKeys -> MaskedInput: forward to each client the shares addressed to it."""
         shared = self._prune_or_abort(state.topology.graph, inbox.keys(), "shared keys")
         bundles: dict[int, list[SealedShares]] = {v: [] for v in shared}
@@ -240,7 +275,9 @@ class Server:
         outgoing = {v: ShareBundle(session, SERVER, v, shares=tuple(items)) for v, items in bundles.items()}
         return CollectingInputs(state.topology, state.keys, shared), outgoing
 
-    def _close_inputs(self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]):
+    def _close_inputs(
+        self, state: CollectingInputs, inbox: Mapping[int, MaskedInput]
+    ) -> tuple[CollectingSignatures, dict[int, SurvivorList]]:
         """MaskedInput -> ConsistencyCheck: sum the masked vectors, ask survivors to sign the list."""
         survivors = tuple(sorted(inbox))
         self.config.require_unmaskable(state.topology.graph, set(survivors), "sent masked inputs")
@@ -256,14 +293,16 @@ class Server:
             outgoing,
         )
 
-    def _close_signatures(self, state: CollectingSignatures, inbox: Mapping[int, ListSignature]):
+    def _close_signatures(
+        self, state: CollectingSignatures, inbox: Mapping[int, ListSignature]
+    ) -> tuple[CollectingUnmasking, dict[int, UnmaskRequest]]:
         """ConsistencyCheck -> Unmask: send t signatures and the share request to each signer."""
         t, signed, survivors = self.config.threshold, set(inbox), set(state.survivors)
         graph = state.topology.graph
         # A signer can be convinced only by t signatures from its own neighbourhood.
         askable = {u for u in signed if len(graph.holders(u) & signed) >= t}
         self._require_recoverable(graph, state.shared, askable, "signed the survivor list")
-        requests = {}
+        requests: dict[int, UnmaskRequest] = {}
         for u in sorted(askable):
             holders = graph.holders(u)
             signers = sorted(holders & signed)[:t]
@@ -280,9 +319,12 @@ class Server:
         )
         return unmasking, requests
 
-    def _close_unmasking(self, state: CollectingUnmasking, inbox: Mapping[int, UnmaskResponse]):
+    def _close_unmasking(
+        self, state: CollectingUnmasking, inbox: Mapping[int, UnmaskResponse]
+    ) -> tuple[Done, dict[int, Message]]:
         """Unmask -> done: reconstruct b_v of survivors and mask keys of the dropped; remove masks."""
-        self_mask_shares, mask_key_shares = defaultdict(list), defaultdict(list)
+        self_mask_shares: defaultdict[int, list[shamir.Share]] = defaultdict(list)
+        mask_key_shares: defaultdict[int, list[shamir.Share]] = defaultdict(list)
         for holder in sorted(inbox):
             for item in inbox[holder].self_mask_shares:
                 self_mask_shares[item.peer].append((holder + 1, item.share))
@@ -293,18 +335,12 @@ class Server:
         session, keys = self.config.session_id, state.keys
         seeds = {
             v: self._reconstruct(
-                self_mask_shares[v],
-                f"self-mask seed of client {v}",
-                lambda seed, v=v: crypto.seed_commitment(session, v, seed) == keys[v].seed_commitment,
+                self_mask_shares[v], f"self-mask seed of client {v}", _opens(session, v, keys[v].seed_commitment)
             )
             for v in survivors
         }
         mask_keys = {
-            v: self._reconstruct(
-                mask_key_shares[v],
-                f"mask key of client {v}",
-                lambda key, v=v: crypto.public_bytes(X25519PrivateKey.from_private_bytes(key)) == keys[v].mask_key,
-            )
+            v: self._reconstruct(mask_key_shares[v], f"mask key of client {v}", _is_private_key_of(keys[v].mask_key))
             for v in dropped
         }
 
@@ -361,21 +397,19 @@ class Server:
         raise ReconstructionError(f"reconstructed {what} fails its check: {blame}")
 
 
-_VALIDATORS: dict[type, Callable[[Server, Message], None]] = {
-    AdvertiseKeys: Server._check_keys,
-    EncryptedShares: Server._check_shares,
-    MaskedInput: Server._check_masked_input,
-    ListSignature: Server._check_signature,
-    UnmaskResponse: Server._check_response,
-}
+def _inbox_of(inbox: Mapping[int, Message], kind: type[M]) -> dict[int, M]:
+    """The inbox as the messages of ``kind`` it holds: :meth:`Server.receive` admits no other in this stage."""
+    return {sender: message for sender, message in inbox.items() if isinstance(message, kind)}
 
-_CLOSERS: dict[type, Callable] = {
-    CollectingKeys: Server._close_keys,
-    CollectingShares: Server._close_shares,
-    CollectingInputs: Server._close_inputs,
-    CollectingSignatures: Server._close_signatures,
-    CollectingUnmasking: Server._close_unmasking,
-}
+
+def _opens(session_id: bytes, client: int, commitment: bytes) -> Callable[[bytes], bool]:
+    """Whether a reconstructed self-mask seed is the one ``client`` committed to."""
+    return lambda seed: crypto.seed_commitment(session_id, client, seed) == commitment
+
+
+def _is_private_key_of(public_key: bytes) -> Callable[[bytes], bool]:
+    """Whether a reconstructed X25519 private key belongs to the advertised ``public_key``."""
+    return lambda key: crypto.public_bytes(X25519PrivateKey.from_private_bytes(key)) == public_key
 
 
 class ServerView:

@@ -35,6 +35,7 @@ from privacy.secagg.messages import (
     ListSignature,
     MaskedInput,
     SealedShares,
+    ShareBundle,
     SignatureEntry,
     SurvivorList,
     UnmaskRequest,
@@ -344,6 +345,8 @@ def test_server_refuses_replays_impersonation_bad_vectors_and_forged_keys():
         server.receive(short.encode(), 0)
     with pytest.raises(WrongStage):
         server.receive(ListSignature(deployment.config.session_id, 0, SERVER, signature=bytes(64)).encode(), 0)
+    with pytest.raises(WrongStage, match="not a message the server collects"):  # was a bare KeyError
+        server.receive(ShareBundle(deployment.config.session_id, 0, SERVER, shares=()).encode(), 0)
     _finish_from_uploads(router, Stage.MASKED_INPUT, uploads, inputs)
 
 
