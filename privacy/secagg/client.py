@@ -187,10 +187,7 @@ class Client:
             raise WrongSession("message belongs to another instance")
         if message.sender != SERVER or message.recipient != self.index:
             raise Misaddressed(f"message from {message.sender} to {message.recipient}; this is client {self.index}")
-        expected = _TRANSITIONS.get(type(self.state))
-        if expected is None or not isinstance(message, expected[0]):
-            raise WrongStage(f"{type(message).__name__} is not expected in state {type(self.state).__name__}")
-        step = expected[1](self, self.state, message)
+        step = self._step(message)
         self.state = step.state
         self._accepted |= {digest}
         if step.report is not None:
@@ -198,6 +195,20 @@ class Client:
         return step.reply.encode()
 
     # -- stages -------------------------------------------------------------------------
+
+    def _step(self, message: Message) -> _Step:
+        """The transition for the current state and the message, which must be the one it expects."""
+        match self.state, message:
+            case Advertised(), KeyDirectory():
+                return self._share_keys(self.state, message)
+            case SharesSent(), ShareBundle():
+                return self._masked_input(self.state, message)
+            case InputSent(), SurvivorList():
+                return self._consistency_check(self.state, message)
+            case ListSigned(), UnmaskRequest():
+                return self._unmask(self.state, message)
+            case _:
+                raise WrongStage(f"{type(message).__name__} is not expected in state {type(self.state).__name__}")
 
     def _share_keys(self, state: Advertised, message: KeyDirectory) -> _Step:
         """Stage ShareKeys: derive the graph, verify its holders' keys, share b_u and the mask key."""
@@ -322,11 +333,3 @@ class Client:
             mask_key_shares=tuple(RevealedShare(v, state.held[v][1]) for v in message.mask_key_peers),
         )
         return _Step(Finished(), reply)
-
-
-_TRANSITIONS: dict[type, tuple[type[Message], Callable[..., _Step]]] = {
-    Advertised: (KeyDirectory, Client._share_keys),
-    SharesSent: (ShareBundle, Client._masked_input),
-    InputSent: (SurvivorList, Client._consistency_check),
-    ListSigned: (UnmaskRequest, Client._unmask),
-}
