@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+from typing import Mapping
 
 import numpy as np
 
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> dict:
     masked_stage_seconds = sum(result.timings.client["masked_input"])
     masked_stage_cpu = sum(result.timings.client_cpu["masked_input"])
 
-    participants = [i for i in range(args.clients) if result.bytes.client_sent[i] > 0]
+    participants = [i for i in range(args.clients) if result.traffic.client_sent[i] > 0]
     timings = result.timings
     reference = np.sum([inputs[i] for i in result.included], axis=0)
     return {
@@ -111,12 +112,12 @@ def run(args: argparse.Namespace) -> dict:
         "server_seconds": _per_stage_totals(timings.server),
         "server_cpu_seconds": _per_stage_totals(timings.server_cpu),
         "bytes": {
-            "client_sent_mean": round(np.mean([result.bytes.client_sent[i] for i in participants])),
-            "client_received_mean": round(np.mean([result.bytes.client_received[i] for i in participants])),
-            "client_sent_max": max(result.bytes.client_sent),
-            "client_received_max": max(result.bytes.client_received),
-            "server_sent": result.bytes.server_sent,
-            "server_received": result.bytes.server_received,
+            "client_sent_mean": round(np.mean([result.traffic.client_sent[i] for i in participants])),
+            "client_received_mean": round(np.mean([result.traffic.client_received[i] for i in participants])),
+            "client_sent_max": max(result.traffic.client_sent),
+            "client_received_max": max(result.traffic.client_received),
+            "server_sent": result.traffic.server_sent,
+            "server_received": result.traffic.server_received,
         },
         "masking": {
             "client_keystreams": client_keystreams,
@@ -140,7 +141,7 @@ def run(args: argparse.Namespace) -> dict:
     }
 
 
-def _per_stage_totals(seconds: dict) -> dict:
+def _per_stage_totals(seconds: Mapping[str, float | tuple[float, ...]]) -> dict[str, float]:
     return {stage: round(float(np.sum(s)), 3) for stage, s in seconds.items()}
 
 

@@ -113,6 +113,7 @@ class CollectingUnmasking:
 class AggregationOutput:
     integer_sum: np.ndarray  # exact sum of the survivors' encoded inputs in Z_(2^bits)
     included: tuple[int, ...]  # U3, sorted
+    graph: Graph  # the instance's graph, derived from the advertised keys
 
 
 @dataclass(frozen=True)
@@ -356,7 +357,7 @@ class Server:
                 # u added PRG(s_uv) if u < v and subtracted it otherwise; undo that.
                 (expander.subtract if u < v else expander.add)(total, seed)
         self.keystream_bytes += expander.bytes_generated
-        return Done(state.topology, AggregationOutput(total, state.survivors)), {}
+        return Done(state.topology, AggregationOutput(total, state.survivors, state.topology.graph)), {}
 
     # -- helpers ------------------------------------------------------------------------
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Iterable, Mapping, Sequence
+from typing import Generic, Hashable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -83,17 +83,20 @@ class Timings:
         return tuple(map(sum, zip(*(self.client_cpu if cpu else self.client).values())))
 
 
-class _Stopwatch:
+K = TypeVar("K", bound=Hashable)
+
+
+class _Stopwatch(Generic[K]):
     """Accumulates wall and CPU seconds under a key."""
 
-    def __init__(self, keys: Iterable) -> None:
+    def __init__(self, keys: Iterable[K]) -> None:
         self.wall = dict.fromkeys(keys, 0.0)
         self.cpu = dict.fromkeys(self.wall, 0.0)
 
     def start(self) -> tuple[float, float]:
         return time.perf_counter(), time.thread_time()
 
-    def stop(self, key, started: tuple[float, float]) -> None:
+    def stop(self, key: K, started: tuple[float, float]) -> None:
         self.wall[key] += time.perf_counter() - started[0]
         self.cpu[key] += time.thread_time() - started[1]
 
@@ -104,7 +107,7 @@ class SimulationResult:
     integer_sum: np.ndarray  # the exact ring sum, uint32 or uint64
     included: tuple[int, ...]  # sorted indices of the clients whose inputs are in the sum
     clip_events: tuple[int, ...]  # per client: coordinates clipped (0 if it never encoded)
-    bytes: Traffic
+    traffic: Traffic
     timings: Timings
     server_view: ServerView
     session_id: bytes
@@ -210,17 +213,23 @@ class Router:
         """Deliver the server's messages opening ``stage`` (none for AdvertiseKeys); collect replies."""
         self._vanished |= self._dropping.get(stage, frozenset())
         clients = self.deployment.clients
-        recipients = range(len(clients)) if stage is Stage.ADVERTISE else sorted(downloads)
+        opening: Mapping[int, bytes | None]  # None: the client opens the stage itself
+        if stage is Stage.ADVERTISE:
+            opening = dict.fromkeys(range(len(clients)))
+        elif downloads is None:
+            raise ValueError(f"stage {stage.label} is opened by the server's messages; pass them")
+        else:
+            opening = downloads
         uploads = {}
-        for i in recipients:
+        for i, raw in sorted(opening.items()):
             if i in self._vanished:
                 continue
             started = self._client_clock.start()
-            if stage is Stage.ADVERTISE:
+            if raw is None:
                 uploads[i] = clients[i].advertise_keys()
             else:
-                self._received[i] += len(downloads[i])
-                uploads[i] = clients[i].handle(downloads[i])
+                self._received[i] += len(raw)
+                uploads[i] = clients[i].handle(raw)
             self._client_clock.stop((stage.label, i), started)
             self._sent[i] += len(uploads[i])
         return uploads
@@ -239,7 +248,7 @@ class Router:
 
     def run(self) -> SimulationResult:
         start = time.perf_counter()
-        downloads = None
+        downloads: dict[int, bytes] | None = None
         for stage in Stage:
             downloads = self.server_round(stage, self.client_round(stage, downloads))
         return self.result(time.perf_counter() - start + self.deployment.setup_seconds)
@@ -254,7 +263,7 @@ class Router:
             integer_sum=output.integer_sum,
             included=output.included,
             clip_events=tuple(c.report.clip_events if c.report else 0 for c in clients),
-            bytes=Traffic(
+            traffic=Traffic(
                 client_sent=tuple(self._sent),
                 client_received=tuple(self._received),
                 server_sent=self._server_sent,
@@ -274,7 +283,7 @@ class Router:
             encoding=config.encoding,
             threshold=config.threshold,
             min_survivors=config.min_survivors,
-            graph=server.topology.graph,
+            graph=output.graph,
             responded=dict(self._responded),
             masking=tuple(c.report for c in clients),
             server_keystream_bytes=server.keystream_bytes,

@@ -214,9 +214,9 @@ def test_server_view_round_trips_and_never_holds_an_unmasked_input():
 
 def test_traffic_and_timings_are_reported():
     result = simulate([np.ones(100)] * 4, threshold=3, drop={"share": [3]})
-    assert result.bytes.client_sent[3] > 0 and result.bytes.client_received[3] == 0  # gone before its directory
-    assert result.bytes.client_sent[0] > 100 * 8 and result.bytes.server_received == sum(result.bytes.client_sent)
-    assert result.bytes.server_sent > sum(result.bytes.client_received)
+    assert result.traffic.client_sent[3] > 0 and result.traffic.client_received[3] == 0  # gone before its directory
+    assert result.traffic.client_sent[0] > 100 * 8 and result.traffic.server_received == sum(result.traffic.client_sent)
+    assert result.traffic.server_sent > sum(result.traffic.client_received)
     assert set(result.timings.client) == set(STAGE_LABELS) == set(result.timings.server)
     assert result.timings.total >= sum(result.timings.server.values())
     assert result.masking[3] is None and result.masking[0].keystreams == 3
