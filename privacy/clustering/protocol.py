@@ -25,14 +25,15 @@ import numpy as np
 from privacy.aggregation import AggregateResult, SumAggregator
 
 ModelT = TypeVar("ModelT")  # what the server broadcasts (centroids, a mixture)
+ModelT_co = TypeVar("ModelT_co", covariant=True)  # the same, in the read-only ServerState
 ClientT = TypeVar("ClientT", bound="ClusteringClient")
 
 
-class ServerState(Protocol[ModelT]):
+class ServerState(Protocol[ModelT_co]):
     """Server-side state between iterations, built only from aggregates."""
 
     @property
-    def broadcast(self) -> ModelT:
+    def broadcast(self) -> ModelT_co:
         """What the server sends to every client for the next iteration."""
         ...
 
