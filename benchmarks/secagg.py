@@ -25,7 +25,7 @@ from typing import Mapping
 
 import numpy as np
 
-from privacy.secagg import DEFAULT_CLIP, simulate
+from privacy.secagg import DEFAULT_CLIP, SecAggParams, simulate
 from privacy.secagg.constants import STAGE_LABELS
 from privacy.secagg.crypto import keystream_floor_seconds
 
@@ -58,16 +58,10 @@ def run(args: argparse.Namespace) -> dict:
     dropped = sorted(rng.choice(args.clients, size=how_many, replace=False).tolist())
     load_before = os.getloadavg()[0]
     cpu_start = time.process_time()
-    result = simulate(
-        inputs,
-        threshold=args.threshold,
-        drop={args.drop_stage: dropped},
-        graph=args.graph,
-        degree=args.degree,
-        clip=args.clip,
-        bits=args.bits,
-        seed=args.seed,
+    params = SecAggParams(
+        threshold=args.threshold, graph=args.graph, degree=args.degree, clip=args.clip, bits=args.bits
     )
+    result = simulate(inputs, params, drop={args.drop_stage: dropped}, seed=args.seed)
     cpu_seconds = time.process_time() - cpu_start
 
     dtype = result.encoding.dtype

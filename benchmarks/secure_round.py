@@ -19,13 +19,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 from fedskill.config import Config, override
 from fedskill.federation import federated_round
 from fedskill.metrics import METRIC_NAMES
 from fedskill.recording import RunRecorder
 from fedskill.train import build_federation, build_local_training, prepare_run_dir, train
-from privacy.aggregation import PlaintextAggregator
+from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.secagg import SecureAggregator
 
 
@@ -33,14 +34,9 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     federation = build_federation(config)
     recorder = RunRecorder(Path(tempfile.mkdtemp(prefix="bench-round-")))
     trainers = build_local_training(federation, config, recorder).trainers
-    aggregators = {
+    aggregators: dict[str, Callable[[], SumAggregator]] = {
         "plaintext": PlaintextAggregator,
-        "secure": lambda: SecureAggregator(
-            roster=range(config.federation.clients),
-            threshold=config.secagg.threshold,
-            clip=config.secagg.clip,
-            bits=config.secagg.bits,
-        ),
+        "secure": lambda: SecureAggregator(roster=range(config.federation.clients), params=config.secagg.params()),
     }
     best: dict[str, float] = {}
     for _ in range(repeats):  # interleaved, so machine load affects both alike

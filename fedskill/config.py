@@ -16,6 +16,8 @@ from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type
 
 import yaml
 
+from privacy.secagg import SecAggParams
+
 
 class ConfigError(ValueError):
     """A configuration problem the user can fix; the CLI prints it and exits with code 2."""
@@ -111,6 +113,12 @@ class SecAggConfig:
     degree: int | None = checked(None, at_least(2))  # sparse graph degree; None = about 3 log2 n
     clip: float = checked(1.0e6, POSITIVE)  # fixed-point range [-clip, clip] of every uploaded coordinate
     bits: Literal[32, 64] = 64  # ring modulus 2^bits
+
+    def params(self) -> SecAggParams:
+        """The protocol parameters these settings stand for (whether to use them is ``enabled``)."""
+        return SecAggParams(
+            threshold=self.threshold, graph=self.graph, degree=self.degree, clip=self.clip, bits=self.bits
+        )
 
 
 @dataclass(frozen=True)

@@ -200,11 +200,7 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
     roster = range(config.federation.clients)
     return SecureAggregator(
         roster=roster,
-        threshold=config.secagg.threshold,
-        graph=config.secagg.graph,
-        degree=config.secagg.degree,
-        clip=config.secagg.clip,
-        bits=config.secagg.bits,
+        params=config.secagg.params(),
         dropouts=dropouts,
         on_instance=recorder.secure_instance,
         participation={c: ParticipationLog(recorder.client_dir(c) / "secagg_participation.json") for c in roster},

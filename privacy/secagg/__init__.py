@@ -6,6 +6,7 @@ about dropouts, with an optional SecAgg+ sparse graph (Bell et al., CCS 2020). S
 quantization bound.
 
 Entry points:
+- :class:`SecAggParams`: the threshold, graph and encoding a caller chooses.
 - :func:`simulate`: run one instance in-process over a list of float vectors.
 - :class:`SecureAggregator`: the ``privacy.aggregation.SumAggregator`` the system uses.
 - :class:`ParticipationLog`: a client's record of the survivor sets it unmasked, so that a
@@ -35,9 +36,10 @@ from .errors import (
     WrongSession,
     WrongStage,
 )
+from .params import DEFAULT_CLIP, SecAggParams
 from .participation import ParticipationLog
 from .server import ServerView
-from .simulation import DEFAULT_CLIP, SimulationResult, rounding_generator, simulate
+from .simulation import SimulationResult, rounding_generator, simulate
 
 __all__ = [
     "DEFAULT_CLIP",
@@ -57,6 +59,7 @@ __all__ = [
     "ReconstructionError",
     "ReplayedMessage",
     "SecAggError",
+    "SecAggParams",
     "SecureAggregator",
     "ServerView",
     "SimulationResult",

@@ -17,11 +17,11 @@ import numpy as np
 from privacy.aggregation import AggregateResult
 
 from . import crypto
-from .config import ThresholdSpec, check_threshold, resolve_threshold
-from .encoding import FixedPoint
+from .config import check_threshold, resolve_threshold
 from .errors import ConfigurationError, InputError
+from .params import SecAggParams
 from .participation import ParticipationLog, UnmaskGuard
-from .simulation import DEFAULT_CLIP, Router, SimulationResult, setup
+from .simulation import Router, SimulationResult, setup
 
 DropoutHook = Callable[[str, tuple[int, ...]], Mapping[str, Iterable[int]]]
 """(purpose, client ids) -> stage label -> client ids that vanish at that stage."""
@@ -37,12 +37,11 @@ class SecureAggregator:
       instance is over a subset of it, and its thresholds are resolved against it once,
       so a round with few participants, or a clustering run that loses clients, can never
       lower them.
-    - ``threshold``: shares needed per secret, of the roster (complete graph) or of each
-      client's ``degree + 1`` holders (sparse): an int, or a fraction (default 2/3), never
-      below a strict majority. No sum covers fewer than max(2, the threshold of the
-      roster) inputs.
-    - ``graph`` / ``degree``: ``"complete"`` (default) or ``"sparse"`` (SecAgg+).
-    - ``clip`` / ``bits`` / ``frac_bits``: fixed-point encoding, see :class:`FixedPoint`.
+    - ``params``: threshold, graph and encoding of every instance (:class:`SecAggParams`;
+      default: a threshold of 2/3, the complete graph). The threshold is resolved against
+      the roster: shares needed per secret, of the roster (complete graph) or of each
+      client's ``degree + 1`` holders (sparse). No sum covers fewer than max(2, the
+      threshold of the roster) inputs.
     - ``dropouts``: called before every instance to inject dropouts (tests, experiments);
       :meth:`schedule_dropouts` does the same for the next instance only.
     - ``on_instance``: called after every completed instance with its full result.
@@ -61,12 +60,7 @@ class SecureAggregator:
         self,
         *,
         roster: Sequence[int],
-        threshold: ThresholdSpec = 2 / 3,
-        graph: str = "complete",
-        degree: int | None = None,
-        clip: float = DEFAULT_CLIP,
-        bits: int = 64,
-        frac_bits: int | None = None,
+        params: SecAggParams = SecAggParams(),
         dropouts: DropoutHook | None = None,
         on_instance: InstanceHook | None = None,
         participation: Mapping[int, ParticipationLog] | None = None,
@@ -77,14 +71,9 @@ class SecureAggregator:
             raise ConfigurationError(f"roster client ids must be unique, got {list(roster)}")
         if not self.roster:
             raise ConfigurationError("the roster is empty")
-        self.threshold = threshold
-        if graph == "complete":  # every instance's neighbourhood is at most the roster
-            check_threshold(resolve_threshold(threshold, len(self.roster)), len(self.roster))
-        self.graph = graph
-        self.degree = degree
-        self.clip = clip
-        self.bits = bits
-        self.frac_bits = frac_bits
+        if params.graph == "complete":  # every instance's neighbourhood is at most the roster
+            check_threshold(resolve_threshold(params.threshold, len(self.roster)), len(self.roster))
+        self.params = params
         self._dropouts = dropouts
         self._on_instance = on_instance
         if participation is not None and not set(self.roster) <= participation.keys():
@@ -110,13 +99,8 @@ class SecureAggregator:
             raise ConfigurationError(f"{purpose}: client ids {strangers} are not in the roster")
         deployment = setup(
             [inputs[client] for client in ids],
-            threshold=self.threshold,
+            self.params,
             federation_size=len(self.roster),
-            graph=self.graph,
-            degree=self.degree,
-            clip=self.clip,
-            bits=self.bits,
-            frac_bits=self.frac_bits,
             seed=self._instance_seed(),
             identities=[self._identities[client] for client in ids],
             guards=None
@@ -131,8 +115,7 @@ class SecureAggregator:
 
     def quantization_bound(self, num_clients: int) -> float:
         """Max per-coordinate error of a sum over ``num_clients`` clients (of clipped inputs)."""
-        encoding = FixedPoint.for_clients(num_clients, clip=self.clip, bits=self.bits, frac_bits=self.frac_bits)
-        return encoding.quantization_bound(num_clients)
+        return self.params.encoding(num_clients).quantization_bound(num_clients)
 
     def _drop_schedule(self, purpose: str, ids: tuple[int, ...]) -> dict[str, list[int]]:
         """Merge the hook's and the scheduled dropouts, translated from ids to indices."""

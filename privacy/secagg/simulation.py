@@ -25,18 +25,14 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from . import crypto
 from .client import Client, MaskingReport
-from .config import SessionConfig, ThresholdSpec
+from .config import SessionConfig
 from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
 from .errors import ConfigurationError, InputError
-from .graph import Graph, default_degree
+from .graph import Graph
+from .params import SecAggParams
 from .participation import UnmaskGuard
 from .server import Server, ServerView
-
-DEFAULT_CLIP = 2.0**16
-"""Default clipping bound: a guard against overflow, not a privacy clip. Large enough for
-model weights multiplied by per-client sample counts; callers who know their range should
-pass it, since a smaller clip buys fractional bits (precision)."""
 
 DropSchedule = Mapping[str, Iterable[int]]
 
@@ -138,14 +134,9 @@ class Deployment:
 
 def setup(
     inputs: Sequence[np.ndarray],
+    params: SecAggParams,
     *,
-    threshold: ThresholdSpec,
     federation_size: int | None = None,
-    graph: str = "complete",
-    degree: int | None = None,
-    clip: float = DEFAULT_CLIP,
-    bits: int = 64,
-    frac_bits: int | None = None,
     seed: int | None = None,
     identities: Sequence[Ed25519PrivateKey] | None = None,
     guards: Sequence[UnmaskGuard | None] | None = None,
@@ -167,9 +158,7 @@ def setup(
     first = check_vector(inputs[0])
     vectors = [first] + [check_vector(x, first.shape[0]) for x in inputs[1:]]
     num_clients = len(vectors)
-    if graph == "complete" and degree is not None:
-        raise ConfigurationError("degree applies only to graph='sparse'")
-    chosen = default_degree(num_clients) if degree is None else degree
+    degree = params.degree_for(num_clients)
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
     if guards is None:
@@ -180,10 +169,10 @@ def setup(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
         roster=tuple(crypto.public_bytes(key) for key in identities),
         federation_size=num_clients if federation_size is None else federation_size,
-        threshold_spec=threshold,
-        graph=graph,
-        degree=num_clients - 1 if graph == "complete" else min(chosen, num_clients - 1),
-        encoding=FixedPoint.for_clients(num_clients, clip=clip, bits=bits, frac_bits=frac_bits),
+        threshold_spec=params.threshold,
+        graph=params.graph,
+        degree=degree,
+        encoding=params.encoding(num_clients),
         length=vectors[0].shape[0],
     )
     clients = [
@@ -296,47 +285,27 @@ class Router:
 
 def simulate(
     inputs: Sequence[np.ndarray],
+    params: SecAggParams,
     *,
-    threshold: ThresholdSpec,
     federation_size: int | None = None,
     drop: DropSchedule | None = None,
-    graph: str = "complete",
-    degree: int | None = None,
-    clip: float = DEFAULT_CLIP,
-    bits: int = 64,
-    frac_bits: int | None = None,
     seed: int | None = None,
 ) -> SimulationResult:
     """Run one secure aggregation instance over ``inputs``, all parties in this process.
 
     - ``inputs``: equal-length 1-D float vectors, one per client (client i = ``inputs[i]``).
-    - ``threshold``: shares needed to reconstruct a secret, out of the federation's clients
-      (complete graph) or out of a client's ``degree + 1`` holders (sparse graph); an int,
-      or a fraction in (0, 1]. Must be a strict majority of every neighbourhood. No sum
-      covers fewer than max(2, the threshold resolved against the federation) inputs.
-    - ``federation_size``: clients in the whole federation (default: ``len(inputs)``).
+    - ``params``: threshold, graph and encoding (:class:`SecAggParams`). The threshold
+      must be a strict majority of every neighbourhood.
+    - ``federation_size``: clients in the whole federation (default: ``len(inputs)``);
+      thresholds are resolved against it.
     - ``drop``: stage label (``"advertise"``, ``"share"``, ``"masked_input"``,
       ``"consistency"``, ``"unmask"``) -> clients that vanish at that stage.
-    - ``graph``: ``"complete"`` or ``"sparse"`` (SecAgg+, ``degree`` defaults to about
-      3 log2 n).
-    - ``clip``, ``bits``, ``frac_bits``: fixed-point encoding (see ``encoding``);
-      ``frac_bits=None`` is the finest scale that cannot wrap for n clients.
     - ``seed``: fixes only the stochastic rounding, never a secret (nor the graph, which
       is derived from the advertised keys).
 
     Raises :class:`ThresholdError` if too few clients remain, before anything is unmasked.
     """
-    deployment = setup(
-        inputs,
-        threshold=threshold,
-        federation_size=federation_size,
-        graph=graph,
-        degree=degree,
-        clip=clip,
-        bits=bits,
-        frac_bits=frac_bits,
-        seed=seed,
-    )
+    deployment = setup(inputs, params, federation_size=federation_size, seed=seed)
     return Router(deployment, drop).run()
 
 

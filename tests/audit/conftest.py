@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from audit.ledger import LEDGER_FILE, PrivacyLedger, read_entries
-from privacy.secagg import simulate
+from privacy.secagg import SecAggParams, simulate
 from privacy.secagg.messages import decode
 
 CLIENTS = 3
@@ -151,7 +151,7 @@ class _Writer:
         self.instances += 1
 
     def _secure_instance(self, round_index: int, purpose: str, name: str, inputs: list, drop: dict | None) -> None:
-        result = simulate(inputs, threshold=2 / 3, drop=drop, clip=1e6, seed=self.instances)
+        result = simulate(inputs, SecAggParams(threshold=2 / 3, clip=1e6), drop=drop, seed=self.instances)
         messages = []
         for raw in result.server_view:
             message = decode(raw)

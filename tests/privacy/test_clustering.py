@@ -28,7 +28,7 @@ from privacy.clustering import (
 from privacy.clustering import gmm as gmm_module
 from privacy.clustering import kmeans as kmeans_module
 from privacy.clustering.kmeans import nearest_centroid
-from privacy.secagg import SecureAggregator
+from privacy.secagg import SecAggParams, SecureAggregator
 
 
 @dataclass(frozen=True)
@@ -464,7 +464,7 @@ def _secure_case(seed: int, max_abs_statistic):
     prototypes, init = uniform_case(seed)
     k, dim = prototypes[0].shape
     aggregator = SecureAggregator(
-        roster=range(len(prototypes)), threshold=1.0, clip=max_abs_statistic(k, dim, 1.0), bits=64
+        roster=range(len(prototypes)), params=SecAggParams(threshold=1.0, clip=max_abs_statistic(k, dim, 1.0), bits=64)
     )
     return prototypes, init, np.concatenate(prototypes), aggregator
 

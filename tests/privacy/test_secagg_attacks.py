@@ -21,6 +21,7 @@ from privacy.secagg import (
     ParticipationLog,
     ParticipationLogError,
     ReconstructionError,
+    SecAggParams,
     SecureAggregator,
     ServerView,
     ThresholdError,
@@ -52,15 +53,15 @@ _UNTIL_CONSISTENCY = (Stage.ADVERTISE, Stage.SHARE, Stage.MASKED_INPUT)
 
 def test_a_single_input_is_never_unmasked():
     with pytest.raises(ThresholdError, match="fewer than 2"):
-        simulate([np.ones(3)], threshold=2 / 3)
+        simulate([np.ones(3)], SecAggParams(threshold=2 / 3))
     with pytest.raises(ThresholdError, match="fewer than 2"):
         SecureAggregator(roster=[7]).aggregate({7: np.ones(3)}, purpose="round0/weights")
-    assert simulate([np.ones(3), np.ones(3)], threshold=2 / 3).included == (0, 1)
+    assert simulate([np.ones(3), np.ones(3)], SecAggParams(threshold=2 / 3)).included == (0, 1)
 
 
 def test_an_instance_with_fewer_participants_than_the_roster_threshold_is_refused():
     """The budget guard skipped clients: the threshold stays that of the roster (4 of 6)."""
-    aggregator = SecureAggregator(roster=range(6), threshold=2 / 3, clip=4.0)
+    aggregator = SecureAggregator(roster=range(6), params=SecAggParams(threshold=2 / 3, clip=4.0))
     inputs = {c: np.full(3, float(c)) for c in range(6)}
     for few in ({0: inputs[0]}, {c: inputs[c] for c in (1, 3, 5)}):
         with pytest.raises(ThresholdError, match="no sum may cover fewer than 4"):
@@ -75,7 +76,9 @@ def test_kmeans_iterations_never_sum_fewer_clients_than_the_federation_threshold
     clients = [KMeansClient(c, rng.normal(size=(3, 2))) for c in range(6)]
     drops = {"kmeans/iter1": {"masked_input": [0, 1]}, "kmeans/iter2": {"masked_input": [2]}}
     aggregator = SecureAggregator(
-        roster=range(6), threshold=2 / 3, clip=100.0, dropouts=lambda purpose, ids: drops.get(purpose, {})
+        roster=range(6),
+        params=SecAggParams(threshold=2 / 3, clip=100.0),
+        dropouts=lambda purpose, ids: drops.get(purpose, {}),
     )
     with pytest.raises(ThresholdError, match="3 clients sent masked inputs; no sum may cover fewer than 4"):
         secure_kmeans(clients, aggregator, rng.normal(size=(2, 2)), max_iter=5)
@@ -85,7 +88,7 @@ def test_kmeans_iterations_never_sum_fewer_clients_than_the_federation_threshold
 def test_clients_and_server_refuse_to_unmask_below_the_floor():
     """An instance of 4 of a federation of 6 (t = 4): a survivor list of 3 is refused."""
     inputs = [np.full(3, float(i)) for i in range(4)]
-    deployment = setup(inputs, threshold=2 / 3, federation_size=6, clip=4.0)
+    deployment = setup(inputs, SecAggParams(threshold=2 / 3, clip=4.0), federation_size=6)
     assert (deployment.config.threshold, deployment.config.min_survivors) == (4, 4)
     downloads = _rounds(Router(deployment), _UNTIL_CONSISTENCY)
     for u in (0, 1, 2):  # the server claims client 3 dropped after ShareKeys
@@ -94,7 +97,7 @@ def test_clients_and_server_refuse_to_unmask_below_the_floor():
             deployment.clients[u].handle(lie)
         assert not isinstance(deployment.clients[u].state, ListSigned)
 
-    honest = setup(inputs, threshold=2 / 3, federation_size=6, clip=4.0)
+    honest = setup(inputs, SecAggParams(threshold=2 / 3, clip=4.0), federation_size=6)
     with pytest.raises(ThresholdError, match="3 clients sent masked inputs"):
         Router(honest, {"masked_input": [3]}).run()
     assert honest.server.stage is Stage.MASKED_INPUT  # aborted before sending any survivor list
@@ -144,11 +147,11 @@ def _closure(graph: Graph, clients: set[int]) -> set[int]:
     return set().union(*(graph.holders(u) for u in clients))
 
 
-_N, _SPARSE = 30, {"threshold": 0.6, "graph": "sparse", "degree": 4, "clip": 100.0}
+_N, _SPARSE = 30, SecAggParams(threshold=0.6, graph="sparse", degree=4, clip=100.0)
 
 
 def _sparse_after_advertise():
-    deployment = setup([np.full(4, float(i)) for i in range(_N)], **_SPARSE)
+    deployment = setup([np.full(4, float(i)) for i in range(_N)], _SPARSE)
     assert (deployment.config.threshold, deployment.config.min_survivors) == (3, 18)
     downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
     return deployment, deployment.server.topology.graph, downloads
@@ -223,7 +226,7 @@ def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
     two_k5 = _graph([range(5)] * 5 + [range(5, 10)] * 5)
     with pytest.raises(ConfigurationError, match="not connected"):
         check_graph(two_k5)
-    deployment = setup([np.ones(2)] * 10, threshold=3, graph="sparse", degree=4)
+    deployment = setup([np.ones(2)] * 10, SecAggParams(threshold=3, graph="sparse", degree=4))
     downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
     derive_graph.cache_clear()
     monkeypatch.setattr("privacy.secagg.graph.random_regular_graph", lambda n, degree, seed: two_k5)
@@ -234,16 +237,16 @@ def test_a_disconnected_graph_is_refused_even_if_derived(monkeypatch):
 
 
 def test_an_encoding_that_wraps_for_n_clients_is_refused():
-    config = setup([np.ones(2)] * 3, threshold=2).config
+    config = setup([np.ones(2)] * 3, SecAggParams(threshold=2)).config
     with pytest.raises(WrapAroundError):  # 3 * 8 * 2^30 > 2^31 - 1
         dataclasses.replace(config, encoding=FixedPoint(32, 8.0, 30))
 
 
 def test_the_sparse_graph_comes_from_the_advertised_keys_not_the_server_seed():
     inputs = [np.ones(2)] * 12
-    first, second = (simulate(inputs, threshold=0.6, graph="sparse", degree=4, seed=7) for _ in range(2))
+    first, second = (simulate(inputs, SecAggParams(threshold=0.6, graph="sparse", degree=4), seed=7) for _ in range(2))
     assert first.graph != second.graph  # same seed, different graphs
-    deployment = setup(inputs, threshold=0.6, graph="sparse", degree=4, seed=7)
+    deployment = setup(inputs, SecAggParams(threshold=0.6, graph="sparse", degree=4), seed=7)
     router = Router(deployment)
     _rounds(router, [Stage.ADVERTISE, Stage.SHARE])
     server_view = ServerView(tuple(deployment.server.view)).decoded()
@@ -264,7 +267,7 @@ def test_a_resumed_round_is_not_unmasked_for_other_survivors(tmp_path, monkeypat
     """Without DP a re-run round uploads the same vectors: with client 4 gone the second
     time, the difference of the two sums would be client 4's upload exactly."""
     inputs = {c: np.linspace(-1, 1, 6) * (c + 1) for c in range(5)}
-    options = {"roster": range(5), "threshold": 0.6, "clip": 8.0}
+    options = {"roster": range(5), "params": SecAggParams(threshold=0.6, clip=8.0)}
     first = SecureAggregator(participation=_logs(tmp_path), **options).aggregate(inputs, purpose="round3/weights")
     assert first.included == (0, 1, 2, 3, 4)
 
@@ -312,7 +315,7 @@ def test_the_participation_log_is_atomic_json_and_refuses_a_corrupt_file(tmp_pat
 
 
 def _unmask_uploads(drop=None):
-    deployment = setup([np.full(4, float(i)) for i in range(5)], threshold=3, clip=8.0)
+    deployment = setup([np.full(4, float(i)) for i in range(5)], SecAggParams(threshold=3, clip=8.0))
     router = Router(deployment, drop)
     downloads = _rounds(router, [*_UNTIL_CONSISTENCY, Stage.CONSISTENCY])
     return deployment, router, router.client_round(Stage.UNMASK, downloads)
@@ -353,7 +356,7 @@ def test_with_only_t_shares_the_failing_secret_is_still_named():
 
 
 def test_the_commitment_is_signed_with_the_keys():
-    deployment = setup([np.ones(2)] * 5, threshold=3)
+    deployment = setup([np.ones(2)] * 5, SecAggParams(threshold=3))
     downloads = _rounds(Router(deployment), [Stage.ADVERTISE])
     directory = decode(downloads[0])
     entries = tuple(e._replace(seed_commitment=bytes(32)) if e.client == 2 else e for e in directory.entries)

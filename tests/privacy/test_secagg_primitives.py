@@ -13,7 +13,7 @@ from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from privacy.secagg import shamir, simulate
+from privacy.secagg import SecAggParams, shamir, simulate
 from privacy.secagg.constants import SERVER, SESSION_ID_BYTES, VERSION
 from privacy.secagg.crypto import MaskExpander, random_bytes
 from privacy.secagg.encoding import FixedPoint
@@ -231,10 +231,10 @@ def test_sparse_graph_is_not_the_ring_it_starts_from():
 def test_default_degree_is_logarithmic_and_graph_kinds():
     assert default_degree(100) == 20 and default_degree(1000) == 30 and default_degree(5) == 4
     assert derive_graph(5, 4, _seed(0)) == complete_graph(5)
-    assert simulate([np.ones(2)] * 5, threshold=3, graph="sparse").graph.complete
+    assert simulate([np.ones(2)] * 5, SecAggParams(threshold=3, graph="sparse")).graph.complete
     for options in ({"graph": "complete", "degree": 2}, {"graph": "star"}, {"graph": "sparse", "degree": 1}):
         with pytest.raises(ConfigurationError):
-            simulate([np.ones(2)] * 6, threshold=0.6, **options)
+            simulate([np.ones(2)] * 6, SecAggParams(threshold=0.6, **options))
     with pytest.raises(ConfigurationError):
         random_regular_graph(9, 3, _seed(0))  # 9 * 3 is odd
 

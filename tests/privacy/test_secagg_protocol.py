@@ -12,6 +12,7 @@ from privacy.aggregation import PlaintextAggregator
 from privacy.secagg import (
     ConfigurationError,
     InputError,
+    SecAggParams,
     SecureAggregator,
     ServerView,
     ThresholdError,
@@ -97,9 +98,9 @@ def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
     drop = {stage: [u for u, f in enumerate(fate) if f == stage] for stage in STAGE_LABELS}
     if len(inputs) < 2:  # a sum of one input is never unmasked
         with pytest.raises(ThresholdError):
-            setup(inputs, seed=seed, **options)
+            setup(inputs, SecAggParams(**options), seed=seed)
         return
-    deployment = setup(inputs, seed=seed, **options)
+    deployment = setup(inputs, SecAggParams(**options), seed=seed)
     config = deployment.config
     try:
         result = Router(deployment, drop).run()
@@ -131,7 +132,7 @@ def test_sum_is_exact_over_dropout_patterns_or_aborts(graph, data, seed):
 def test_every_stage_tolerates_dropouts_and_the_sum_covers_masked_inputs(stage):
     rng = np.random.default_rng(0)
     inputs = [rng.uniform(-1, 1, 16) for _ in range(10)]
-    result = simulate(inputs, threshold=6, drop={stage: [2, 7]}, seed=5)
+    result = simulate(inputs, SecAggParams(threshold=6), drop={stage: [2, 7]}, seed=5)
     expected = (
         [i for i in range(10) if i not in (2, 7)]
         if stage in ("advertise", "share", "masked_input")
@@ -144,7 +145,7 @@ def test_every_stage_tolerates_dropouts_and_the_sum_covers_masked_inputs(stage):
 @pytest.mark.parametrize("stage", STAGE_LABELS)
 def test_below_threshold_aborts_before_anyone_is_asked_to_unmask(stage):
     inputs = [np.ones(4)] * 7
-    deployment = setup(inputs, threshold=5)
+    deployment = setup(inputs, SecAggParams(threshold=5))
     with pytest.raises(ThresholdError):
         Router(deployment, {stage: [0, 1, 2]}).run()
     if stage != "unmask":  # the server could not know in advance who would vanish during unmask
@@ -156,7 +157,7 @@ def test_sparse_graph_at_scale_is_exact():
     rng = np.random.default_rng(1)
     inputs = [rng.uniform(-1, 1, 8) for _ in range(60)]
     drop = {"share": [1, 2], "masked_input": [3, 4, 5], "unmask": [6]}
-    result = simulate(inputs, threshold=0.6, graph="sparse", drop=drop, seed=2)
+    result = simulate(inputs, SecAggParams(threshold=0.6, graph="sparse"), drop=drop, seed=2)
     assert not result.graph.complete and result.graph.neighbourhood_size == 2 * 9 + 1
     assert result.included == tuple(i for i in range(60) if i not in (1, 2, 3, 4, 5))
     assert np.array_equal(result.integer_sum, _encoded(result, inputs, 2, result.included))
@@ -173,7 +174,7 @@ def test_masked_vectors_are_uniform_bytes_and_uncorrelated_with_inputs():
     d = 4096
     ramp = np.linspace(-1, 1, d)
     inputs = [np.zeros(d), ramp, np.full(d, 0.5), -ramp, np.zeros(d)]
-    result = simulate(inputs, threshold=3, clip=1.0, seed=0)
+    result = simulate(inputs, SecAggParams(threshold=3, clip=1.0), seed=0)
     masked = _masked_vectors(result)
     assert len(masked) == 5
     for client, vector in masked.items():
@@ -190,7 +191,7 @@ def test_masked_vectors_are_uniform_bytes_and_uncorrelated_with_inputs():
 
 def test_masks_do_not_derive_from_the_seed():
     inputs = [np.linspace(0, 1, 64)] * 4
-    first, second = (simulate(inputs, threshold=3, seed=11) for _ in range(2))
+    first, second = (simulate(inputs, SecAggParams(threshold=3), seed=11) for _ in range(2))
     assert np.array_equal(first.integer_sum, second.integer_sum)  # same public rounding
     for client, vector in _masked_vectors(first).items():
         assert not np.array_equal(vector, _masked_vectors(second)[client])
@@ -204,7 +205,7 @@ def test_masks_do_not_derive_from_the_seed():
 def test_server_view_round_trips_and_never_holds_an_unmasked_input():
     rng = np.random.default_rng(3)
     inputs = [rng.uniform(-1, 1, 32) for _ in range(5)]
-    result = simulate(inputs, threshold=3, drop={"masked_input": [4]}, seed=9)
+    result = simulate(inputs, SecAggParams(threshold=3), drop={"masked_input": [4]}, seed=9)
     restored = ServerView.from_bytes(result.server_view.to_bytes())
     assert restored.messages == result.server_view.messages
     assert len(restored) == 5 + 5 + 4 + 4 + 4  # one message per client per stage it took part in
@@ -213,7 +214,7 @@ def test_server_view_round_trips_and_never_holds_an_unmasked_input():
 
 
 def test_traffic_and_timings_are_reported():
-    result = simulate([np.ones(100)] * 4, threshold=3, drop={"share": [3]})
+    result = simulate([np.ones(100)] * 4, SecAggParams(threshold=3), drop={"share": [3]})
     assert result.traffic.client_sent[3] > 0 and result.traffic.client_received[3] == 0  # gone before its directory
     assert result.traffic.client_sent[0] > 100 * 8 and result.traffic.server_received == sum(result.traffic.client_sent)
     assert result.traffic.server_sent > sum(result.traffic.client_received)
@@ -224,15 +225,15 @@ def test_traffic_and_timings_are_reported():
 
 def test_configuration_errors():
     with pytest.raises(ConfigurationError, match="strict majority"):
-        simulate([np.ones(2)] * 6, threshold=3)
+        simulate([np.ones(2)] * 6, SecAggParams(threshold=3))
     with pytest.raises(ConfigurationError, match="unknown stage"):
-        simulate([np.ones(2)] * 3, threshold=2, drop={"lunch": [0]})
+        simulate([np.ones(2)] * 3, SecAggParams(threshold=2), drop={"lunch": [0]})
     with pytest.raises(InputError):
-        simulate([np.ones(2), np.ones(3)], threshold=2)
+        simulate([np.ones(2), np.ones(3)], SecAggParams(threshold=2))
     with pytest.raises(InputError):
-        simulate([np.array([np.nan, 1.0])] * 2, threshold=2)
+        simulate([np.array([np.nan, 1.0])] * 2, SecAggParams(threshold=2))
     with pytest.raises(WrapAroundError, match="wraps around"):
-        simulate([np.ones(2)] * 200, threshold=0.6, bits=32, clip=1000.0, frac_bits=24)
+        simulate([np.ones(2)] * 200, SecAggParams(threshold=0.6, bits=32, clip=1000.0, frac_bits=24))
 
 
 # -- SecureAggregator -----------------------------------------------------------------
@@ -243,7 +244,9 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
     inputs = {cid: rng.uniform(-3, 3, 20) for cid in (42, 7, 1000, 3, 19)}
     instances = []
     aggregator = SecureAggregator(
-        roster=sorted(inputs), clip=4.0, on_instance=lambda purpose, ids, r: instances.append((purpose, ids, r))
+        roster=sorted(inputs),
+        params=SecAggParams(clip=4.0),
+        on_instance=lambda purpose, ids, r: instances.append((purpose, ids, r)),
     )
     secure = aggregator.aggregate(inputs, purpose="weights")
     plain = PlaintextAggregator().aggregate(inputs, purpose="weights")
@@ -264,7 +267,9 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
 def test_secure_aggregator_sparse_graph():
     rng = np.random.default_rng(6)
     inputs = {cid: rng.uniform(-1, 1, 5) for cid in range(100, 124)}
-    aggregator = SecureAggregator(roster=sorted(inputs), graph="sparse", degree=8, clip=1.0, seed=3)
+    aggregator = SecureAggregator(
+        roster=sorted(inputs), params=SecAggParams(graph="sparse", degree=8, clip=1.0), seed=3
+    )
     aggregator.schedule_dropouts({"share": [101], "unmask": [110]})
     result = aggregator.aggregate(inputs, purpose="prototypes")
     assert result.included == tuple(cid for cid in range(100, 124) if cid != 101)
@@ -274,7 +279,9 @@ def test_secure_aggregator_sparse_graph():
 
 def test_secure_aggregator_dropout_hook_and_abort():
     inputs = {cid: np.ones(3) for cid in range(6)}
-    aggregator = SecureAggregator(roster=range(6), threshold=4, dropouts=lambda purpose, ids: {"unmask": ids[:3]})
+    aggregator = SecureAggregator(
+        roster=range(6), params=SecAggParams(threshold=4), dropouts=lambda purpose, ids: {"unmask": ids[:3]}
+    )
     with pytest.raises(ThresholdError):
         aggregator.aggregate(inputs, purpose="weights")
     with pytest.raises(ConfigurationError):
@@ -282,6 +289,6 @@ def test_secure_aggregator_dropout_hook_and_abort():
     with pytest.raises(ConfigurationError, match="not in the roster"):
         SecureAggregator(roster=range(5)).aggregate(inputs, purpose="weights")
     with pytest.raises(ConfigurationError, match="strict majority"):
-        SecureAggregator(roster=range(6), threshold=3)
+        SecureAggregator(roster=range(6), params=SecAggParams(threshold=3))
     with pytest.raises(InputError):
         SecureAggregator(roster=range(6)).aggregate({}, purpose="weights")

@@ -25,6 +25,7 @@ from privacy.secagg import (
     ProtocolError,
     ReplayedMessage,
     SecAggError,
+    SecAggParams,
     ThresholdError,
     WrongSession,
     WrongStage,
@@ -51,7 +52,7 @@ VICTIM = 0
 
 def _deployment():
     inputs = [np.linspace(-1, 1, 8) * (i + 1) / N for i in range(N)]
-    return setup(inputs, threshold=T, clip=2.0, seed=SEED), inputs
+    return setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED), inputs
 
 
 def _run_until(deployment, stage: Stage) -> tuple[Router, dict[int, bytes]]:
@@ -124,7 +125,7 @@ def test_keys_replayed_from_another_session_are_refused():
     """Same long-term identities, earlier instance: its signed keys do not carry this session id."""
     deployment, inputs = _deployment()
     identities = [c._identity for c in deployment.clients]
-    earlier = setup(inputs, threshold=T, clip=2.0, seed=SEED, identities=identities)
+    earlier = setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED, identities=identities)
     _, earlier_downloads = _run_until(earlier, Stage.SHARE)
     router, downloads = _run_until(deployment, Stage.SHARE)
     old_entry = decode(earlier_downloads[VICTIM]).entries[2]
