@@ -161,6 +161,11 @@ class Client:
         self.report: MaskingReport | None = None
         self._accepted: frozenset[bytes] = frozenset()
 
+    @property
+    def accepted(self) -> frozenset[bytes]:
+        """SHA-256 digests of the server messages this client accepted: its replay guard."""
+        return self._accepted
+
     # -- entry points -------------------------------------------------------------------
 
     def advertise_keys(self) -> bytes:

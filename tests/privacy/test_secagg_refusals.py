@@ -50,9 +50,9 @@ N, T, SEED = 5, 3, 21
 VICTIM = 0
 
 
-def _deployment():
+def _deployment(identities=None):
     inputs = [np.linspace(-1, 1, 8) * (i + 1) / N for i in range(N)]
-    return setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED), inputs
+    return setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED, identities=identities), inputs
 
 
 def _run_until(deployment, stage: Stage) -> tuple[Router, dict[int, bytes]]:
@@ -75,10 +75,10 @@ def _finish(router: Router, stage: Stage, downloads: dict[int, bytes], inputs) -
 
 
 def _refused(client, raw: bytes, error: type[SecAggError], match: str | None = None) -> None:
-    state, accepted = client.state, client._accepted
+    state, accepted = client.state, client.accepted
     with pytest.raises(error, match=match):
         client.handle(raw)
-    assert client.state is state and client._accepted == accepted
+    assert client.state is state and client.accepted == accepted
 
 
 def _edit(raw: bytes, **changes) -> bytes:
@@ -123,9 +123,9 @@ def test_substituted_key_is_refused():
 
 def test_keys_replayed_from_another_session_are_refused():
     """Same long-term identities, earlier instance: its signed keys do not carry this session id."""
-    deployment, inputs = _deployment()
-    identities = [c._identity for c in deployment.clients]
-    earlier = setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED, identities=identities)
+    identities = [crypto.new_identity_key() for _ in range(N)]
+    deployment, inputs = _deployment(identities)
+    earlier, _ = _deployment(identities)
     _, earlier_downloads = _run_until(earlier, Stage.SHARE)
     router, downloads = _run_until(deployment, Stage.SHARE)
     old_entry = decode(earlier_downloads[VICTIM]).entries[2]
