@@ -49,20 +49,24 @@ class Layout:
         return struct.Struct(">" + "".join(self.codes))
 
     @cached_property
-    def _string_sizes(self) -> tuple[int | None, ...]:
-        """Per field: the size of a byte-string field, None for an integer."""
-        return tuple(struct.calcsize(code) if code.endswith("s") else None for code in self.codes)
+    def _strings(self) -> tuple[tuple[int, int], ...]:
+        """(position, size) of each byte-string field."""
+        return tuple((i, struct.calcsize(code)) for i, code in enumerate(self.codes) if code.endswith("s"))
 
     @property
     def size(self) -> int:
         return self._struct.size
 
-    def pack(self, values: Sequence[Any]) -> bytes:
-        """The fields' bytes; a byte string of the wrong size is a ``ValueError``, never padded."""
-        for size, value in zip(self._string_sizes, values, strict=True):
-            if size is not None and len(value) != size:
-                raise ValueError(f"field must be {size} bytes, got {len(value)}")
-        return self._struct.pack(*values)
+    def pack(self, rows: Sequence[Sequence[Any]]) -> bytes:
+        """Consecutive records, one per row; a byte string of the wrong size is a ``ValueError``, never padded."""
+        if not rows:
+            return b""
+        columns = list(zip(*rows, strict=True))  # column-wise, so that the checks and packing run in C
+        for position, size in self._strings:
+            lengths = set(map(len, columns[position]))
+            if lengths != {size}:
+                raise ValueError(f"field must be {size} bytes, got {min(lengths - {size})}")
+        return b"".join(map(self._struct.pack, *columns))
 
     def unpack(self, data: bytes) -> list[tuple[Any, ...]]:
         """Consecutive records from ``data``, whose length is a multiple of :attr:`size`."""
@@ -92,7 +96,7 @@ class Writer:
     """Collects the parts of one message."""
 
     def __init__(self, header: Header) -> None:
-        self._parts: list[bytes | memoryview] = [HEADER.pack((MAGIC, VERSION, *header))]
+        self._parts: list[bytes | memoryview] = [HEADER.pack([(MAGIC, VERSION, *header)])]
 
     def getvalue(self) -> bytes:
         return b"".join(self._parts)
@@ -104,12 +108,12 @@ class Writer:
         self.fields(_COUNT, value)
 
     def fields(self, layout: Layout, *values: Any) -> None:
-        self._parts.append(layout.pack(values))
+        self._parts.append(layout.pack([values]))
 
     def records(self, layout: Layout, rows: Sequence[Sequence[Any]]) -> None:
         """A u32 count, then each row packed by ``layout`` (its first field the increasing id)."""
         self.u32(len(rows))
-        self._parts.extend(layout.pack(row) for row in rows)
+        self._parts.append(layout.pack(rows))
 
     def ids(self, ids: Sequence[int]) -> None:
         self.u32(len(ids))
