@@ -193,6 +193,7 @@ def _seed(i: int) -> bytes:
     return i.to_bytes(32, "big")
 
 
+@pytest.mark.slow  # about 10 s
 @settings(max_examples=40, deadline=None)
 @given(n=st.integers(3, 200), data=st.data(), seed=st.integers(0, 1000))
 def test_random_graph_is_regular_symmetric_and_loop_free(n, data, seed):

@@ -90,6 +90,7 @@ def _instances(draw, graph: str):
     return dict(graph=graph, degree=degree, threshold=threshold, bits=bits, clip=clip), inputs, fate
 
 
+@pytest.mark.slow  # about 5 s (complete) and 10 s (sparse)
 @pytest.mark.parametrize("graph", ["complete", "sparse"])
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), seed=st.integers(0, 2**31))
