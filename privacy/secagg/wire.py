@@ -74,7 +74,7 @@ class Layout:
 
 
 HEADER = Layout(("4s", U8, U8, U8, fixed(SESSION_ID_BYTES), U32, U32))
-_COUNT = Layout((U32,))
+_U32 = Layout((U32,))  # a count, or one client id
 
 
 class Header(NamedTuple):
@@ -89,7 +89,7 @@ class Header(NamedTuple):
 
 def pack_ids(ids: Sequence[int]) -> bytes:
     """Client ids as consecutive u32s (no count)."""
-    return struct.pack(f">{len(ids)}I", *ids)
+    return struct.pack(f">{len(ids)}{U32}", *ids)
 
 
 class Writer:
@@ -105,7 +105,7 @@ class Writer:
         self._parts.append(bytes([value]))
 
     def u32(self, value: int) -> None:
-        self.fields(_COUNT, value)
+        self.fields(_U32, value)
 
     def fields(self, layout: Layout, *values: Any) -> None:
         self._parts.append(layout.pack([values]))
@@ -128,9 +128,9 @@ class Writer:
 class Reader:
     """Bounds-checked cursor over one message; every failure is a :class:`MalformedMessage`."""
 
-    def __init__(self, data: bytes, offset: int = 0) -> None:
+    def __init__(self, data: bytes) -> None:
         self._data = data
-        self._offset = offset
+        self._offset = 0
 
     def _remaining(self) -> int:
         return len(self._data) - self._offset
@@ -146,7 +146,7 @@ class Reader:
         return self._take(1)[0]
 
     def u32(self) -> int:
-        (value,) = self.fields(_COUNT)
+        (value,) = self.fields(_U32)
         return value
 
     def fields(self, layout: Layout) -> tuple[Any, ...]:
@@ -164,9 +164,9 @@ class Reader:
 
     def ids(self) -> tuple[int, ...]:
         count = self.u32()
-        if 4 * count > self._remaining():
+        if count * _U32.size > self._remaining():
             raise MalformedMessage("id count exceeds message length")
-        ids: tuple[int, ...] = struct.unpack(f">{count}I", self._take(4 * count))
+        ids: tuple[int, ...] = struct.unpack(f">{count}{U32}", self._take(count * _U32.size))
         _require_increasing(ids)
         return ids
 
