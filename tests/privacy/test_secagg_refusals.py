@@ -25,6 +25,7 @@ from privacy.secagg import (
     ProtocolError,
     ReplayedMessage,
     SecAggError,
+    SecAggParams,
     ThresholdError,
     WrongSession,
     WrongStage,
@@ -35,6 +36,7 @@ from privacy.secagg.messages import (
     ListSignature,
     MaskedInput,
     SealedShares,
+    ShareBundle,
     SignatureEntry,
     SurvivorList,
     UnmaskRequest,
@@ -48,9 +50,9 @@ N, T, SEED = 5, 3, 21
 VICTIM = 0
 
 
-def _deployment():
+def _deployment(identities=None):
     inputs = [np.linspace(-1, 1, 8) * (i + 1) / N for i in range(N)]
-    return setup(inputs, threshold=T, clip=2.0, seed=SEED), inputs
+    return setup(inputs, SecAggParams(threshold=T, clip=2.0), seed=SEED, identities=identities), inputs
 
 
 def _run_until(deployment, stage: Stage) -> tuple[Router, dict[int, bytes]]:
@@ -73,10 +75,10 @@ def _finish(router: Router, stage: Stage, downloads: dict[int, bytes], inputs) -
 
 
 def _refused(client, raw: bytes, error: type[SecAggError], match: str | None = None) -> None:
-    state, accepted = client.state, client._accepted
+    state, accepted = client.state, client.accepted
     with pytest.raises(error, match=match):
         client.handle(raw)
-    assert client.state is state and client._accepted == accepted
+    assert client.state is state and client.accepted == accepted
 
 
 def _edit(raw: bytes, **changes) -> bytes:
@@ -121,9 +123,9 @@ def test_substituted_key_is_refused():
 
 def test_keys_replayed_from_another_session_are_refused():
     """Same long-term identities, earlier instance: its signed keys do not carry this session id."""
-    deployment, inputs = _deployment()
-    identities = [c._identity for c in deployment.clients]
-    earlier = setup(inputs, threshold=T, clip=2.0, seed=SEED, identities=identities)
+    identities = [crypto.new_identity_key() for _ in range(N)]
+    deployment, inputs = _deployment(identities)
+    earlier, _ = _deployment(identities)
     _, earlier_downloads = _run_until(earlier, Stage.SHARE)
     router, downloads = _run_until(deployment, Stage.SHARE)
     old_entry = decode(earlier_downloads[VICTIM]).entries[2]
@@ -344,6 +346,8 @@ def test_server_refuses_replays_impersonation_bad_vectors_and_forged_keys():
         server.receive(short.encode(), 0)
     with pytest.raises(WrongStage):
         server.receive(ListSignature(deployment.config.session_id, 0, SERVER, signature=bytes(64)).encode(), 0)
+    with pytest.raises(WrongStage, match="not a message the server collects"):  # was a bare KeyError
+        server.receive(ShareBundle(deployment.config.session_id, 0, SERVER, shares=()).encode(), 0)
     _finish_from_uploads(router, Stage.MASKED_INPUT, uploads, inputs)
 
 
