@@ -3,6 +3,8 @@
 Everything here reads what a run wrote into its directory; nothing imports ``fedskill``.
 See ``docs/audit.md``.
 
+- ``audit.schema``: the run directory's contract, shared with the trainer: its file names,
+  the ledger kinds (``LedgerKind``) and one record per kind.
 - :class:`PrivacyLedger` (``audit.ledger``): the hash-chained ledger a run appends to.
 - :func:`open_run` (``audit.run_dir``): read a run directory (:class:`NotARunDir` if it is not one).
 - :func:`run_checks` (``audit.checks``): the five checks, as typed results.

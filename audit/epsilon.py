@@ -26,7 +26,8 @@ import functools
 from dataclasses import dataclass
 
 from .findings import AuditDataError, Finding
-from .ledger import NUMBER, LedgerLine
+from .ledger import NUMBER, LedgerEntry
+from .schema import Adjacency, LedgerKind
 
 REL_TOL = 0.03
 ABS_TOL = 0.02
@@ -40,7 +41,6 @@ TARGET_SLACK = 0.005
 calibrated with Opacus' PRV accountant to land just under the target can come out a hair
 over it in another exact accountant. Anything more is a real overspend."""
 
-ADD_REMOVE = "add/remove one"  # the neighbouring relation both accountants are run with
 PLD_DISCRETIZATION = 1e-3  # PLD value grid; error ~1e-5 relative at epsilon 8, ~10x faster than 1e-4
 OPACUS_RDP_ORDERS = tuple([1 + x / 10.0 for x in range(1, 100)] + list(range(12, 64)))
 
@@ -75,7 +75,7 @@ class Spend:
         return self.accountant.rsplit(".", 1)[-1].lower()
 
     @classmethod
-    def from_line(cls, line: LedgerLine) -> "Spend":
+    def from_line(cls, line: LedgerEntry) -> "Spend":
         spend = cls(
             where=line.where,
             client=line.field("client", int),
@@ -109,10 +109,11 @@ class Spend:
             problems.append(f"steps {self.steps} is negative")
         if self.skipped and self.steps:
             problems.append(f"a skipped round records {self.steps} steps")
-        if not self.adjacency.startswith(ADD_REMOVE):
-            problems.append(f"adjacency {self.adjacency!r}: the recomputation covers {ADD_REMOVE} adjacency")
+        relation = Adjacency.ADD_REMOVE_ONE  # what both accountants are run with
+        if not self.adjacency.startswith(relation):
+            problems.append(f"adjacency {self.adjacency!r}: the recomputation covers {relation} adjacency")
         if problems:
-            raise AuditDataError(Finding(self.where, "dp_round entry: " + "; ".join(problems)))
+            raise AuditDataError(Finding(self.where, f"{LedgerKind.DP_ROUND} entry: " + "; ".join(problems)))
 
 
 @dataclass(frozen=True)
@@ -167,7 +168,7 @@ def recompute(spends: tuple[Spend, ...]) -> tuple[Recomputed, ...]:
     return tuple(results)
 
 
-def spends_by_client(lines: list[LedgerLine]) -> tuple[dict[int, tuple[Spend, ...]], list[Finding]]:
+def spends_by_client(lines: list[LedgerEntry]) -> tuple[dict[int, tuple[Spend, ...]], list[Finding]]:
     """``dp_round`` entries grouped per client, in ledger order, and the unreadable ones."""
     grouped: dict[int, list[Spend]] = {}
     problems = []

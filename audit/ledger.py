@@ -8,7 +8,8 @@ is 64 zeros. Entries are written with one ``write`` each, flushed and fsynced, s
 loses at most the entry being written, and a torn last line is detectable and never
 corrupts the ones before it.
 
-Writing: :class:`PrivacyLedger`. Reading: :func:`scan_ledger` (every line, with its line
+Writing: :class:`PrivacyLedger`, which refuses an entry whose fields are not those of its
+kind's record in ``audit.schema``. Reading: :func:`scan_ledger` (every line, with its line
 number, for the audit), :func:`read_entries` (the complete entries, for resuming).
 Verifying: :func:`verify_chain`.
 
@@ -29,9 +30,9 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .findings import AuditDataError, Finding
+from .schema import ENVELOPE_FIELDS, LEDGER_FILE, LedgerRecord, entry_problem, kind_of, record_fields
 
 GENESIS = "0" * 64
-LEDGER_FILE = "ledger.jsonl"
 NUMBER = (int, float)  # JSON writes the float 1.0 as 1 when the writer had an int
 
 
@@ -41,6 +42,10 @@ def canonical(entry: dict[str, Any]) -> bytes:
 
 def entry_hash(entry: dict[str, Any]) -> str:
     return hashlib.sha256(canonical({k: v for k, v in entry.items() if k != "hash"})).hexdigest()
+
+
+class LedgerSchemaError(ValueError):
+    """An entry that is not a record of its kind: a bug in the writer, never written."""
 
 
 class PrivacyLedger:
@@ -62,10 +67,16 @@ class PrivacyLedger:
             with open(self.path, "r+b") as handle:
                 handle.truncate(data.rfind(b"\n") + 1)
 
+    def append_record(self, record: LedgerRecord) -> dict[str, Any]:
+        """Write ``record`` as an entry of its kind; returns the entry as written."""
+        return self.append(kind_of(record), **record_fields(record))
+
     def append(self, kind: str, **fields: Any) -> dict[str, Any]:
-        reserved = {"seq", "kind", "time", "prev", "hash"} & fields.keys()
-        if reserved:
-            raise ValueError(f"ledger fields {sorted(reserved)} are reserved")
+        """Write one entry of ``kind`` (a ``LedgerKind``); its fields must be exactly those of
+        the kind's record (``audit.schema.RECORDS``), or :class:`LedgerSchemaError`."""
+        problem = entry_problem(kind, fields)
+        if problem is not None:
+            raise LedgerSchemaError(f"refusing to write to {self.path}: {problem}")
         entry = {"seq": self._seq, "kind": kind, "time": time.time(), **fields, "prev": self._prev}
         entry["hash"] = entry_hash(entry)
         line = canonical(entry) + b"\n"
@@ -81,12 +92,11 @@ class PrivacyLedger:
 
 
 @dataclass(frozen=True)
-class LedgerLine:
-    """One terminated line of the ledger: its entry, or why it is not one."""
+class LedgerEntry:
+    """A line of the ledger that holds a JSON object (not yet judged: see ``problem``)."""
 
     number: int  # 1-based, as an editor shows it
-    entry: dict[str, Any] | None  # None if the line is not a JSON object
-    error: str | None = None
+    entry: dict[str, Any]
 
     @property
     def where(self) -> str:
@@ -94,7 +104,13 @@ class LedgerLine:
 
     @property
     def kind(self) -> str | None:
-        return None if self.entry is None else self.entry.get("kind")
+        kind = self.entry.get("kind")
+        return kind if isinstance(kind, str) else None
+
+    @property
+    def problem(self) -> str | None:
+        """Why the entry is not a record of its kind (``audit.schema``), or None."""
+        return entry_problem(self.entry.get("kind"), (name for name in self.entry if name not in ENVELOPE_FIELDS))
 
     def field(self, name: str, kind: type | tuple[type, ...] = object) -> Any:
         """``entry[name]``, or an :class:`AuditDataError` naming this line if absent or mistyped."""
@@ -108,14 +124,25 @@ class LedgerLine:
 
 
 @dataclass(frozen=True)
+class UnreadableLine:
+    """A line of the ledger that is not a JSON object."""
+
+    number: int
+    error: str  # "not valid JSON", "empty line", "not a JSON object"
+
+
+LedgerLine = LedgerEntry | UnreadableLine
+
+
+@dataclass(frozen=True)
 class LedgerScan:
     lines: tuple[LedgerLine, ...]  # every newline-terminated line, in file order
     torn_line: int | None  # number of an unterminated last line (a crash mid-write), else None
 
     @property
-    def entries(self) -> tuple[LedgerLine, ...]:
+    def entries(self) -> tuple[LedgerEntry, ...]:
         """The lines that are JSON objects (unreadable ones are the chain check's business)."""
-        return tuple(line for line in self.lines if line.entry is not None)
+        return tuple(line for line in self.lines if isinstance(line, LedgerEntry))
 
 
 def scan_ledger(path: str | Path) -> LedgerScan:
@@ -133,10 +160,10 @@ def _parse_line(number: int, raw: bytes) -> LedgerLine:
     try:
         entry = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError):
-        return LedgerLine(number, None, "not valid JSON" if raw else "empty line")
+        return UnreadableLine(number, "not valid JSON" if raw else "empty line")
     if not isinstance(entry, dict):
-        return LedgerLine(number, None, "not a JSON object")
-    return LedgerLine(number, entry)
+        return UnreadableLine(number, "not a JSON object")
+    return LedgerEntry(number, entry)
 
 
 def read_entries(path: str | Path) -> Iterator[dict[str, Any]]:
@@ -146,7 +173,7 @@ def read_entries(path: str | Path) -> Iterator[dict[str, Any]]:
     would hide the damage.
     """
     for line in scan_ledger(path).lines:
-        if line.entry is None:
+        if isinstance(line, UnreadableLine):
             raise ValueError(f"{path}:{line.number}: {line.error}")
         yield line.entry
 
@@ -180,17 +207,16 @@ def verify_chain(scan: LedgerScan) -> ChainStatus:
     """
     head, verified = GENESIS, 0
     for line in scan.lines:
-        reason = _link_problem(line, expected_seq=verified, expected_prev=head)
+        if isinstance(line, UnreadableLine):
+            return ChainStatus(verified, head, ChainBreak(line.number, line.error), scan.torn_line)
+        reason = _link_problem(line.entry, expected_seq=verified, expected_prev=head)
         if reason is not None:
             return ChainStatus(verified, head, ChainBreak(line.number, reason), scan.torn_line)
         head, verified = line.entry["hash"], verified + 1
     return ChainStatus(verified, head, None, scan.torn_line)
 
 
-def _link_problem(line: LedgerLine, *, expected_seq: int, expected_prev: str) -> str | None:
-    entry = line.entry
-    if entry is None:
-        return line.error
+def _link_problem(entry: dict[str, Any], *, expected_seq: int, expected_prev: str) -> str | None:
     missing = [name for name in ("seq", "prev", "hash") if name not in entry]
     if missing:
         return f"entry has no {', '.join(missing)}"

@@ -1,17 +1,10 @@
 """What makes a directory a run, and the run's files as the audit reads them.
 
-A run directory is a directory holding ``config.yaml`` or ``ledger.jsonl``: training
-writes the first before anything else and the second from its first privacy-relevant
-step. Anything else is not a run (``fedskill-secure audit`` exits with code 2). A run
-whose ledger is missing is still a run: its chain check fails, which is the honest answer
-for a run whose claims cannot be read.
-
-The layout the audit reads (written by the trainer):
-
-    config.yaml                     the resolved configuration
-    ledger.jsonl                    the privacy ledger (audit.ledger)
-    server_view/NNNNNN.json         everything the server received (audit.server_view)
-    clients/<id>/projection.npz     client-private projection outputs (never sent anywhere)
+A run directory is a directory holding its configuration or its ledger (``audit.schema``
+names every file): training writes the first before anything else and the second from its
+first privacy-relevant step. Anything else is not a run (``fedskill-secure audit`` exits
+with code 2). A run whose ledger is missing is still a run: its chain check fails, which
+is the honest answer for a run whose claims cannot be read. The layout: ``docs/audit.md``.
 """
 
 from __future__ import annotations
@@ -24,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from .findings import AuditDataError, Finding
-from .ledger import LEDGER_FILE, LedgerLine, LedgerScan, scan_ledger
+from .ledger import LedgerEntry, LedgerScan, scan_ledger
+from .schema import CONFIG_FILE, LEDGER_FILE, LedgerKind
 from .server_view import ServerViewFiles, load_server_view
 
-CONFIG_FILE = "config.yaml"
 PROJECTION_ARRAYS = ("prototypes", "segment_index", "segment_windows", "representations")
 
 
@@ -47,20 +40,21 @@ class Run:
     def has_ledger(self) -> bool:
         return (self.path / LEDGER_FILE).is_file()
 
-    def entries(self, *kinds: str) -> list[LedgerLine]:
+    def entries(self, *kinds: LedgerKind) -> list[LedgerEntry]:
         """Readable ledger entries of these kinds (all kinds if none given), in file order."""
         return [line for line in self.ledger.entries if not kinds or line.kind in kinds]
 
     @property
-    def run_start(self) -> LedgerLine | None:
-        starts = self.entries("run_start")
+    def run_start(self) -> LedgerEntry | None:
+        starts = self.entries(LedgerKind.RUN_START)
         return starts[0] if starts else None
 
     @property
     def privacy(self) -> dict[str, Any]:
         """run_start's ``privacy`` block ({} if absent); its ``unit`` is null in a non-DP run."""
         start = self.run_start
-        return (start.entry.get("privacy") or {}) if start else {}
+        privacy = start.entry.get("privacy") if start else None
+        return privacy if isinstance(privacy, dict) else {}
 
     @property
     def is_private(self) -> bool:
@@ -83,8 +77,8 @@ def open_run(path: str | Path) -> Run:
     return Run(path, scan_ledger(path / LEDGER_FILE), load_server_view(path))
 
 
-def included(round_line: LedgerLine) -> list[int]:
-    """Clients whose uploads are in a ``round`` entry's released aggregate (none if skipped)."""
+def included(round_line: LedgerEntry) -> list[int]:
+    """Clients whose uploads are in a round entry's released aggregate (none if skipped)."""
     return [] if round_line.entry.get("skipped") else list(round_line.entry.get("included") or [])
 
 

@@ -33,8 +33,7 @@ from typing import Any
 import numpy as np
 
 from .findings import AuditDataError, Finding
-
-SERVER_VIEW_DIR = "server_view"
+from .schema import SERVER_VIEW_DIR, SERVER_VIEW_GLOB, server_view_file
 
 
 @dataclass(frozen=True)
@@ -83,8 +82,8 @@ class ServerViewFiles:
 
 def load_server_view(run_dir: Path) -> ServerViewFiles:
     instances, problems = [], []
-    for path in sorted((run_dir / SERVER_VIEW_DIR).glob("*.json")):
-        relative = f"{SERVER_VIEW_DIR}/{path.name}"
+    for path in sorted((run_dir / SERVER_VIEW_DIR).glob(SERVER_VIEW_GLOB)):
+        relative = server_view_file(path.name)
         try:
             instances.append(_parse_instance(relative, json.loads(path.read_bytes())))
         except json.JSONDecodeError as err:
@@ -115,7 +114,7 @@ def _parse_instance(file: str, data: Any) -> InstanceView:
             for i, item in enumerate(_require(data, "uploads", list, file) if plaintext else [])
         ),
         included=tuple(data.get("included") or ()),
-        decoded_sum=_vector(data.get("decoded_sum"), f"{file}: decoded_sum"),
+        decoded_sum=_optional_vector(data.get("decoded_sum"), f"{file}: decoded_sum"),
     )
 
 
@@ -138,12 +137,15 @@ def _parse_message(where: str, index: int, item: Any) -> ViewMessage:
 def _parse_upload(where: str, index: int, item: Any) -> PlaintextUpload:
     if not isinstance(item, dict):
         raise AuditDataError(Finding(where, "not a JSON object"))
-    return PlaintextUpload(index, _require(item, "sender", int, where), _vector(item.get("vector"), where))
+    sender = _require(item, "sender", int, where)
+    return PlaintextUpload(index, sender, _vector(_require(item, "vector", list, where), where))
 
 
-def _vector(values: Any, where: str) -> np.ndarray | None:
-    if values is None:
-        return None
+def _optional_vector(values: Any, where: str) -> np.ndarray | None:
+    return None if values is None else _vector(values, where)
+
+
+def _vector(values: Any, where: str) -> np.ndarray:
     try:
         return np.asarray(values, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):

@@ -7,7 +7,7 @@
 - ``grad_sample``: per-unit gradients in one backward (a grad sampler per layer type).
 - ``optimizer``: Opacus's DPOptimizer with CSPRNG noise and data-independent terms.
 - ``noise``: the ChaCha20 CSPRNG behind Poisson sampling and Gaussian noise.
-- ``record``: the ``dp_round`` ledger entry.
+- ``record``: the per-round ledger record, the privacy unit and adjacency, the claim in words.
 """
 
 from privacy.dp.accountant import PrivacyAccountant, epsilon_of
@@ -16,10 +16,9 @@ from privacy.dp.engine import PrivacyEngine
 from privacy.dp.grad_sample import per_unit_gradients, set_grad_samples
 from privacy.dp.noise import SecureRandom
 from privacy.dp.optimizer import SecureDPOptimizer
-from privacy.dp.record import LEDGER_KIND, DPRoundRecord
+from privacy.dp.record import DPRoundRecord
 
 __all__ = [
-    "LEDGER_KIND",
     "BudgetGuard",
     "DPRoundRecord",
     "PrivacyAccountant",

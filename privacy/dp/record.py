@@ -1,6 +1,8 @@
-"""What a client writes to the privacy ledger after each round (kind ``dp_round``).
+"""What a client writes to the privacy ledger after each round, and the claim in words.
 
-The fields are enough to recompute the client's epsilon with any accountant for the
+:class:`DPRoundRecord` is the ``dp_round`` ledger entry (``audit.schema`` names it as the
+record of that kind; it lives here because ``privacy`` never imports ``audit``). Its
+fields are enough to recompute the client's epsilon with any accountant for the
 Poisson-subsampled Gaussian mechanism: the composition is ``total_steps`` steps (the sum
 of ``steps`` over the client's entries) of sampling each unit with ``sample_rate`` and
 adding Gaussian noise of standard deviation ``noise_multiplier * max_grad_norm`` to the
@@ -11,17 +13,30 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
-LEDGER_KIND = "dp_round"
+
+class PrivacyUnit(StrEnum):
+    """What one differential-privacy guarantee protects."""
+
+    TRAJECTORY = "trajectory"
+    SEGMENT = "segment"  # weaker: a stay spans several segments
+
+
+class Adjacency(StrEnum):
+    """The neighbouring relation, applied to one privacy unit (see :func:`adjacency`).
+    Both the trainer's and the audit's accountants compose add/remove-one adjacency."""
+
+    ADD_REMOVE_ONE = "add/remove one"
 
 
 @dataclass(frozen=True)
 class DPRoundRecord:
     client: int
     round: int
-    privacy_unit: str  # "trajectory" or "segment" (the weaker guarantee)
-    adjacency: str  # e.g. "add/remove one trajectory"
+    privacy_unit: str  # a PrivacyUnit: "trajectory" or "segment" (the weaker guarantee)
+    adjacency: str  # adjacency(privacy_unit), e.g. "add/remove one trajectory"
     sample_rate: float  # Poisson rate q: each unit is in each step's batch with probability q
     noise_multiplier: float  # sigma: noise std = sigma * max_grad_norm
     max_grad_norm: float  # clipping norm C of one unit's gradient
@@ -35,12 +50,13 @@ class DPRoundRecord:
     reason: str
 
     def fields(self) -> dict[str, Any]:
-        """The entry's fields, for ``PrivacyLedger.append(LEDGER_KIND, **fields)``."""
+        """The entry's fields, as ``PrivacyLedger.append_record`` writes them."""
         return dataclasses.asdict(self)
 
 
 def adjacency(privacy_unit: str) -> str:
-    return f"add/remove one {privacy_unit}"
+    """The recorded adjacency of a unit, e.g. "add/remove one trajectory"."""
+    return f"{Adjacency.ADD_REMOVE_ONE} {privacy_unit}"
 
 
 # The claim in words, one source for the CLI's last lines and the report.

@@ -23,7 +23,24 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from audit.ledger import LEDGER_FILE, PrivacyLedger, read_entries
+from audit.ledger import GENESIS, PrivacyLedger, canonical, entry_hash, read_entries
+from audit.schema import (
+    CLIENTS_DIR,
+    CONFIG_FILE,
+    LEDGER_FILE,
+    PROJECTION_FILE,
+    SERVER_VIEW_DIR,
+    DecomposabilitySelftestRecord,
+    DPRoundRecord,
+    PlaintextInstanceRecord,
+    ProjectionRecord,
+    RoundRecord,
+    RunEndRecord,
+    RunStartRecord,
+    SecAggInstanceRecord,
+    client_file,
+    server_view_name,
+)
 from privacy.secagg import simulate
 from privacy.secagg.messages import decode
 
@@ -75,23 +92,25 @@ class _Writer:
         self.path = path
         self.private, self.secagg = private, secagg
         path.mkdir(parents=True)
-        (path / "config.yaml").write_text(f"seed: 0\nfederation:\n  clients: {CLIENTS}\n  rounds: {ROUNDS}\n")
-        (path / "server_view").mkdir()
+        (path / CONFIG_FILE).write_text(f"seed: 0\nfederation:\n  clients: {CLIENTS}\n  rounds: {ROUNDS}\n")
+        (path / SERVER_VIEW_DIR).mkdir()
         self.ledger = PrivacyLedger(path / LEDGER_FILE)
         self.instances = 0
         self.rng = np.random.default_rng(7)
 
     def write(self) -> Path:
         config = {"federation": {"clients": CLIENTS, "rounds": ROUNDS}}
-        self.ledger.append("run_start", config=config, secagg=self.secagg, privacy=_privacy(self.private))
+        self.ledger.append_record(RunStartRecord(config=config, secagg=self.secagg, privacy=_privacy(self.private)))
         if self.private:
-            self.ledger.append(
-                "decomposability_selftest",
-                passed=True,
-                relative_change=1e-8,
-                tolerance=1e-5,
-                companion_sizes=[2, 5],
-                controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
+            self.ledger.append_record(
+                DecomposabilitySelftestRecord(
+                    passed=True,
+                    relative_change=1e-8,
+                    tolerance=1e-5,
+                    companion_sizes=[2, 5],
+                    units_compared=4,
+                    controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
+                )
             )
         for round_index in range(ROUNDS):
             if self.private:
@@ -101,35 +120,38 @@ class _Writer:
             # Round 1's clustering loses client 2 after it shared its keys: a survived dropout.
             drop = {"masked_input": [2]} if round_index == 1 else None
             self._aggregate(round_index, f"round{round_index}/kmeans/iter1", KMEANS_LENGTH, drop=drop)
-            self.ledger.append("round", round=round_index, included=list(range(CLIENTS)), skipped=False, reason=None)
+            self.ledger.append_record(
+                RoundRecord(round=round_index, included=list(range(CLIENTS)), skipped=False, reason=None)
+            )
         for client in range(CLIENTS):
             self._projection(client)
-        self.ledger.append("run_end", rounds_done=ROUNDS)
+        self.ledger.append_record(RunEndRecord(rounds_done=ROUNDS))
         return self.path
 
     def _dp_round(self, client: int, round_index: int) -> None:
-        self.ledger.append(
-            "dp_round",
-            client=client,
-            round=round_index,
-            privacy_unit="trajectory",
-            adjacency="add/remove one trajectory",
-            sample_rate=SAMPLE_RATES[client],
-            noise_multiplier=NOISE_MULTIPLIER,
-            max_grad_norm=1.0,
-            steps=STEPS_PER_ROUND,
-            total_steps=STEPS_PER_ROUND * (round_index + 1),
-            delta=DELTA,
-            epsilon=cumulative_pld_epsilons(SAMPLE_RATES[client])[round_index],
-            target_epsilon=TARGET_EPSILON,
-            accountant="opacus.prv",
-            skipped=False,
-            reason="trained",
+        self.ledger.append_record(
+            DPRoundRecord(
+                client=client,
+                round=round_index,
+                privacy_unit="trajectory",
+                adjacency="add/remove one trajectory",
+                sample_rate=SAMPLE_RATES[client],
+                noise_multiplier=NOISE_MULTIPLIER,
+                max_grad_norm=1.0,
+                steps=STEPS_PER_ROUND,
+                total_steps=STEPS_PER_ROUND * (round_index + 1),
+                delta=DELTA,
+                epsilon=cumulative_pld_epsilons(SAMPLE_RATES[client])[round_index],
+                target_epsilon=TARGET_EPSILON,
+                accountant="opacus.prv",
+                skipped=False,
+                reason="trained",
+            )
         )
 
     def _aggregate(self, round_index: int, purpose: str, length: int, drop: dict | None) -> None:
         inputs = [self.rng.normal(scale=0.3, size=length) for _ in range(CLIENTS)]
-        name = f"{self.instances:06d}.json"
+        name = server_view_name(self.instances)
         if self.secagg:
             self._secure_instance(round_index, purpose, name, inputs, drop)
         else:
@@ -140,13 +162,11 @@ class _Writer:
                 "uploads": [{"sender": c, "vector": inputs[c].tolist()} for c in range(CLIENTS)],
                 "decoded_sum": np.sum(inputs, axis=0).tolist(),
             }
-            (self.path / "server_view" / name).write_text(json.dumps(view))
-            self.ledger.append(
-                "plaintext_instance",
-                round=round_index,
-                purpose=purpose,
-                included=list(range(CLIENTS)),
-                server_view=name,
+            (self.path / SERVER_VIEW_DIR / name).write_text(json.dumps(view))
+            self.ledger.append_record(
+                PlaintextInstanceRecord(
+                    round=round_index, purpose=purpose, included=list(range(CLIENTS)), server_view=name
+                )
             )
         self.instances += 1
 
@@ -171,39 +191,42 @@ class _Writer:
             "included": list(result.included),
             "decoded_sum": result.sum.tolist(),
         }
-        (self.path / "server_view" / name).write_text(json.dumps(view))
+        (self.path / SERVER_VIEW_DIR / name).write_text(json.dumps(view))
         responded = {stage: list(members) for stage, members in result.responded.items()}
-        self.ledger.append(
-            "secagg_instance",
-            round=round_index,
-            purpose=purpose,
-            session=result.session_id.hex(),
-            participants=responded,
-            dropouts={stage: sorted(set(range(CLIENTS)) - set(members)) for stage, members in responded.items()},
-            threshold=result.threshold,
-            graph="complete",
-            bits=result.encoding.bits,
-            clip=result.encoding.clip,
-            frac_bits=result.encoding.frac_bits,
-            clip_events=int(sum(result.clip_events)),
-            included=list(result.included),
-            completed=True,
-            error=None,
-            server_view=name,
+        self.ledger.append_record(
+            SecAggInstanceRecord(
+                round=round_index,
+                purpose=purpose,
+                session=result.session_id.hex(),
+                participants=responded,
+                dropouts={stage: sorted(set(range(CLIENTS)) - set(members)) for stage, members in responded.items()},
+                threshold=result.threshold,
+                graph="complete",
+                bits=result.encoding.bits,
+                clip=result.encoding.clip,
+                frac_bits=result.encoding.frac_bits,
+                clip_events=int(sum(result.clip_events)),
+                included=list(result.included),
+                completed=True,
+                error=None,
+                server_view=name,
+            )
         )
 
     def _projection(self, client: int) -> None:
-        directory = self.path / "clients" / str(client)
+        directory = self.path / CLIENTS_DIR / str(client)
         directory.mkdir(parents=True)
         np.savez(
-            directory / "projection.npz",
+            directory / PROJECTION_FILE,
             prototypes=self.rng.normal(size=(K, H)),
             segment_index=np.arange(K),
             segment_windows=self.rng.normal(size=(K, M, D)).astype(np.float32),
             representations=self.rng.normal(size=(K, H)),
         )
-        self.ledger.append(
-            "projection", client=client, n_prototypes=K, after_round=ROUNDS - 1, file=f"clients/{client}/projection.npz"
+        self.ledger.append_record(
+            ProjectionRecord(
+                client=client, n_prototypes=K, after_round=ROUNDS - 1, file=client_file(client, PROJECTION_FILE)
+            )
         )
 
 
@@ -222,25 +245,26 @@ class RunFiles:
     @staticmethod
     def rechain(run: Path, edit: Callable[[list[dict]], list[dict]]) -> None:
         """Rewrite the ledger with ``edit`` applied and a valid chain: a trainer that lies
-        consistently, which only the checks after the chain can catch."""
-        entries = edit(list(read_entries(run / LEDGER_FILE)))
-        (run / LEDGER_FILE).unlink()
-        ledger = PrivacyLedger(run / LEDGER_FILE)
-        for entry in entries:
-            fields = {k: v for k, v in entry.items() if k not in ("seq", "kind", "time", "prev", "hash")}
-            ledger.append(entry["kind"], **fields)
+        consistently, which only the checks after the chain can catch. Written here rather
+        than with ``PrivacyLedger``, whose schema check would refuse some of the lies."""
+        prev, lines = GENESIS, []
+        for seq, entry in enumerate(edit(list(read_entries(run / LEDGER_FILE)))):
+            sealed = {**{k: v for k, v in entry.items() if k not in ("seq", "prev", "hash")}, "seq": seq, "prev": prev}
+            sealed["hash"] = prev = entry_hash(sealed)
+            lines.append(canonical(sealed) + b"\n")
+        (run / LEDGER_FILE).write_bytes(b"".join(lines))
 
     @staticmethod
     def view(run: Path, instance: int) -> dict:
-        return json.loads((run / "server_view" / f"{instance:06d}.json").read_text())
+        return json.loads((run / SERVER_VIEW_DIR / server_view_name(instance)).read_text())
 
     @staticmethod
     def write_view(run: Path, instance: int, view: dict) -> None:
-        (run / "server_view" / f"{instance:06d}.json").write_text(json.dumps(view))
+        (run / SERVER_VIEW_DIR / server_view_name(instance)).write_text(json.dumps(view))
 
     @staticmethod
     def projection(run: Path, client: int) -> dict[str, np.ndarray]:
-        with np.load(run / "clients" / str(client) / "projection.npz") as archive:
+        with np.load(run / client_file(client, PROJECTION_FILE)) as archive:
             return {name: archive[name] for name in archive.files}
 
 

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from audit.checks import REGISTRY, check_epsilon, check_masking, check_projection, check_selftest, run_checks
+from audit.checks import CHECKS, check_epsilon, check_masking, check_projection, check_selftest, run_checks
 from audit.epsilon import tolerance
 from audit.run_dir import open_run
 from privacy.secagg.encoding import FixedPoint
@@ -25,7 +25,7 @@ def _masked_inputs(view: dict) -> list[int]:
 @pytest.mark.slow
 def test_an_honest_private_run_passes_every_check(private_run):
     results = run_checks(open_run(private_run))
-    assert [r.number for r in results] == [1, 2, 3, 4, 5] == [c.number for c in REGISTRY]
+    assert [r.number for r in results] == [1, 2, 3, 4, 5] == [c.number for c in CHECKS]
     assert all(r.passed for r in results), [r.verdict.reason for r in results if not r.passed]
 
 

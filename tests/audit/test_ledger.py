@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 from audit.checks import check_chain
-from audit.ledger import LEDGER_FILE, PrivacyLedger, entry_hash, read_entries, scan_ledger, verify_chain
+from audit.ledger import PrivacyLedger, entry_hash, read_entries, scan_ledger, verify_chain
 from audit.run_dir import open_run
+from audit.schema import LEDGER_FILE
 
 REPO = Path(__file__).resolve().parents[2]
 CHILD_ENV = {**os.environ, "PYTHONPATH": str(REPO)}  # child processes import this checkout
@@ -130,7 +131,7 @@ ledger = PrivacyLedger(sys.argv[1])
 ledger.append("run_start", config={}, secagg=True, privacy={})
 i = 0
 while True:  # large entries make a kill in the middle of a write likely
-    ledger.append("dp_round", client=i % 3, round=i, padding="x" * 200_000)
+    ledger.append("round", round=i, included=[], skipped=True, reason="x" * 200_000)
     i += 1
 """
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from audit.ledger import PrivacyLedger, read_entries
-from privacy.dp import LEDGER_KIND, PrivacyEngine, SecureRandom, TrainingPlan
+from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan
 
 PLAN = TrainingPlan(public_units=400, expected_batch_units=20, rounds=4, local_epochs=1)
 
@@ -36,7 +36,7 @@ def test_rounds_spend_the_plan_and_the_state_survives_a_json_restart(tmp_path):
     assert not restarted.check_round().allowed  # a fifth round would overshoot
 
     ledger = PrivacyLedger(tmp_path / "ledger.jsonl")
-    ledger.append(LEDGER_KIND, **restarted.record(3, 4, 0, True, restarted.check_round().reason).fields())
+    ledger.append_record(restarted.record(3, 4, 0, True, restarted.check_round().reason))
     (entry,) = read_entries(tmp_path / "ledger.jsonl")
     assert entry["total_steps"] == PLAN.total_steps and entry["skipped"] is True
     assert entry["adjacency"] == "add/remove one trajectory" and entry["accountant"] == "opacus.prv"

@@ -1,0 +1,55 @@
+"""Check 1: the ledger's hash chain is intact and complete, and every entry is a record of its kind.
+
+Intact: :func:`~audit.ledger.verify_chain` finds no break. Complete: the chain opens with
+run_start and closes with run_end, since a ledger cut short keeps a valid chain. Well-formed:
+every entry has exactly the fields of its kind's record in ``audit.schema``.
+"""
+
+from __future__ import annotations
+
+from ..findings import Finding, Verdict
+from ..ledger import LedgerEntry, verify_chain
+from ..run_dir import Run
+from ..schema import LEDGER_FILE, LedgerKind
+
+
+def check_chain(run: Run) -> Verdict:
+    if not run.has_ledger:
+        return Verdict.fail([Finding(LEDGER_FILE, "missing: the run's privacy claims cannot be read")])
+    status = verify_chain(run.ledger)
+    crash = None
+    if status.torn_line is not None:
+        verified = f"; the {status.verified} entries before it verify" if status.intact else ""
+        crash = Finding(f"{LEDGER_FILE}:{status.torn_line}", "crash: last entry incomplete" + verified)
+    findings = []
+    if status.broken is not None:
+        findings.append(Finding(f"{LEDGER_FILE}:{status.broken.line}", status.broken.reason))
+    else:
+        findings += _completeness(run.ledger.entries)
+    findings += [Finding(line.where, line.problem) for line in run.ledger.entries if line.problem is not None]
+    if findings:
+        return Verdict.fail(findings + ([crash] if crash else []))
+    reason = (
+        f"{status.verified} entries, seq 0..{status.verified - 1}, every link and hash verifies, "
+        f"every entry has its kind's fields, {LedgerKind.RUN_START} to {LedgerKind.RUN_END}; head {status.head}"
+    )
+    return Verdict.ok(reason + (f"; {crash}" if crash else ""))
+
+
+def _completeness(entries: tuple[LedgerEntry, ...]) -> list[Finding]:
+    """An intact chain can still be a cut-short one: it must open and close the run."""
+    if not entries:
+        return [Finding(LEDGER_FILE, "empty: no entry was ever written")]
+    first, last = entries[0], entries[-1]
+    findings = []
+    if first.kind != LedgerKind.RUN_START:
+        findings.append(Finding(first.where, f"first entry is {first.kind!r}, not {LedgerKind.RUN_START}"))
+    if last.kind != LedgerKind.RUN_END:
+        findings.append(
+            Finding(
+                last.where,
+                f"last entry is {last.kind!r}, not {LedgerKind.RUN_END}: the run did not finish, "
+                "or its ledger was cut short",
+            )
+        )
+    return findings

@@ -1,0 +1,25 @@
+"""What checks 2 and 5 need to say "not applicable": a run that declares itself non-private."""
+
+from __future__ import annotations
+
+from ..findings import Finding
+from ..ledger import LedgerEntry
+from ..run_dir import Run
+from ..schema import LEDGER_FILE, LedgerKind
+
+
+def privacy_declaration(run: Run) -> LedgerEntry | Finding:
+    """The run_start entry if it declares whether the run was private, else the finding that
+    says it does not: a missing declaration must not read as a non-private run."""
+    start = run.run_start
+    if start is None:
+        return Finding(LEDGER_FILE, f"no {LedgerKind.RUN_START} entry: cannot tell whether the run was private")
+    if not isinstance(start.entry.get("privacy"), dict):
+        return Finding(
+            start.where, f"{LedgerKind.RUN_START} has no privacy block: cannot tell whether the run was private"
+        )
+    return start
+
+
+def not_private(start: LedgerEntry) -> str:
+    return f"not applicable: non-private run ({start.where}: privacy.unit is null)"

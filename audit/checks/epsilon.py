@@ -1,0 +1,95 @@
+"""Check 2: each client's epsilon, recomputed with dp_accounting, is within the target and
+matches what the ledger reports (the recomputation itself: ``audit.epsilon``)."""
+
+from __future__ import annotations
+
+from ..epsilon import ABS_TOL, REL_TOL, TARGET_SLACK, Recomputed, Spend, recompute, spends_by_client, tolerance
+from ..findings import Finding, Verdict
+from ..run_dir import Run, included
+from ..schema import LEDGER_FILE, LedgerKind
+from .declared import not_private, privacy_declaration
+
+
+def check_epsilon(run: Run) -> Verdict:
+    declared = privacy_declaration(run)
+    if isinstance(declared, Finding):
+        return Verdict.fail([declared])
+    rounds = run.entries(LedgerKind.DP_ROUND)
+    if not run.is_private and not rounds:
+        return Verdict.ok(not_private(declared))
+    by_client, findings = spends_by_client(rounds)
+    summaries = []
+    for client, spends in by_client.items():
+        recomputed = recompute(spends)
+        findings += _spend_findings(run, recomputed)
+        final = recomputed[-1]
+        summaries.append(
+            f"client {client}: {final.spend.reported:.3f} reported ({final.spend.accountant}) vs "
+            f"{final.reference:.3f} {final.reference_name}"
+            + ("" if final.reference_name == "PLD" else f" ({final.pld:.3f} PLD)")
+            + f" at delta {final.spend.delta:g}"
+        )
+    findings += _unaccounted_uploads(run, by_client)
+    if not by_client and not findings:
+        findings.append(Finding(LEDGER_FILE, f"a private run with no {LedgerKind.DP_ROUND} entry"))
+    targets = sorted({spend.target for spends in by_client.values() for spend in spends})
+    return Verdict.from_findings(
+        findings,
+        f"{'; '.join(summaries)}; all within target {', '.join(map(str, targets))} "
+        f"(match tolerance max({REL_TOL:.0%}, {ABS_TOL}), target slack {TARGET_SLACK:.1%})",
+    )
+
+
+def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Finding]:
+    findings = []
+    steps_so_far = 0
+    for result in recomputed:
+        spend = result.spend
+        label = f"client {spend.client} round {spend.round}"
+        steps_so_far += 0 if spend.skipped else spend.steps
+        if spend.total_steps != steps_so_far:
+            findings.append(
+                Finding(
+                    spend.where, f"{label}: total_steps {spend.total_steps}, but the steps so far sum to {steps_so_far}"
+                )
+            )
+        for name, value in (("target_epsilon", spend.target), ("delta", spend.delta)):
+            declared = run.privacy.get(name)
+            if declared is not None and value != declared:
+                findings.append(
+                    Finding(spend.where, f"{label}: {name} {value} differs from {LedgerKind.RUN_START}'s {declared}")
+                )
+        # A skipped round spends nothing; the epsilon it records is not a new claim.
+        if not spend.skipped and not result.matches:
+            findings.append(
+                Finding(
+                    spend.where,
+                    f"{label}: reported epsilon {spend.reported:.3f} ({spend.accountant}) but {result.reference_name} "
+                    f"recomputes {result.reference:.3f} (tolerance {tolerance(result.reference):.3f})",
+                )
+            )
+        if not result.within_target:
+            findings.append(
+                Finding(spend.where, f"{label}: PLD epsilon {result.pld:.3f} exceeds the target {spend.target}")
+            )
+    return findings
+
+
+def _unaccounted_uploads(run: Run, by_client: dict[int, tuple[Spend, ...]]) -> list[Finding]:
+    """In a private run, every upload in a released aggregate must come from accounted training."""
+    if not run.is_private:
+        return []
+    trained = {(s.client, s.round) for spends in by_client.values() for s in spends if not s.skipped}
+    findings = []
+    for line in run.entries(LedgerKind.ROUND):
+        number = line.field("round", int)
+        for client in included(line):
+            if (client, number) not in trained:
+                findings.append(
+                    Finding(
+                        line.where,
+                        f"round {number}: client {client} is in the aggregate without a "
+                        f"{LedgerKind.DP_ROUND} entry that trained",
+                    )
+                )
+    return findings

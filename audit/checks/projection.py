@@ -1,0 +1,128 @@
+"""Check 3: projection ran once per client after the last round, and none of its outputs
+(projected prototypes, chosen segments' windows, representations) reached the server."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from ..findings import AuditDataError, Finding, Verdict
+from ..ledger import LedgerEntry
+from ..matching import find_bytes, find_run
+from ..run_dir import Run, included, load_projection
+from ..schema import LEDGER_FILE, LedgerKind
+from ..server_view import InstanceView
+
+
+@dataclass(frozen=True, eq=False)
+class Secret:
+    """One client-private vector that must never reach the server."""
+
+    label: str  # e.g. "client 1's projected prototype 3 (clients/1/projection.npz)"
+    vector: np.ndarray  # float64, 1-D
+
+
+def check_projection(run: Run) -> Verdict:
+    projections = run.entries(LedgerKind.PROJECTION)
+    rounds = [line.field("round", int) for line in run.entries(LedgerKind.ROUND)]
+    last_round = max(rounds, default=None)
+    findings = _projection_schedule(run, projections, last_round)
+    secrets = []
+    for line in projections:
+        try:
+            secrets += _projection_secrets(run, line)
+        except AuditDataError as err:
+            findings.append(err.finding)
+    findings += run.server_view.problems  # a file that cannot be read cannot be cleared
+    leaks, searched = _search_server_view(run.server_view.instances, secrets)
+    findings += leaks
+    return Verdict.from_findings(
+        findings,
+        f"{len(projections)} clients projected once each after the last round ({last_round}), "
+        f"nothing ran after; {len(secrets)} projected vectors absent from {searched}",
+    )
+
+
+def _participants(run: Run) -> set[int]:
+    """Every client that trained or contributed in some round."""
+    clients = {line.field("client", int) for line in run.entries(LedgerKind.DP_ROUND)}
+    for line in run.entries(LedgerKind.ROUND):
+        clients.update(included(line))
+    return clients
+
+
+def _projection_schedule(run: Run, projections: list[LedgerEntry], last_round: int | None) -> list[Finding]:
+    findings = []
+    by_client: dict[int, list[LedgerEntry]] = defaultdict(list)
+    for line in projections:
+        by_client[line.field("client", int)].append(line)
+    for client in sorted(_participants(run) | by_client.keys()):
+        lines = by_client.get(client, [])
+        if not lines:
+            findings.append(
+                Finding(LEDGER_FILE, f"client {client} took part in the run but has no {LedgerKind.PROJECTION} entry")
+            )
+        for repeat in lines[1:]:
+            findings.append(
+                Finding(repeat.where, f"client {client}'s projection ran again (first at {lines[0].where})")
+            )
+    training = run.entries(LedgerKind.ROUND, LedgerKind.SECAGG_INSTANCE, LedgerKind.DP_ROUND)
+    for line in projections:
+        later = next((entry for entry in training if entry.number > line.number), None)
+        if later is not None:
+            findings.append(
+                Finding(
+                    later.where,
+                    f"{later.kind} entry after the projection at {line.where}: no round may follow projection",
+                )
+            )
+        after = line.field("after_round", int)
+        if last_round is not None and after != last_round:
+            findings.append(Finding(line.where, f"after_round is {after}, but the last round is {last_round}"))
+    return findings
+
+
+def _projection_secrets(run: Run, line: LedgerEntry) -> list[Secret]:
+    """The projected prototypes, the chosen segments' windows and their representations."""
+    client, relative = line.field("client", int), line.field("file", str)
+    arrays = load_projection(run.client_file(relative, line.where), relative)
+    named = {
+        "projected prototype": "prototypes",
+        "segment window": "segment_windows",
+        "representation": "representations",
+    }
+    return [
+        Secret(f"client {client}'s {label} {i} ({relative})", np.asarray(row, dtype=np.float64).reshape(-1))
+        for label, array in named.items()
+        for i, row in enumerate(arrays[array])
+    ]
+
+
+def _search_server_view(instances: Iterable[InstanceView], secrets: list[Secret]) -> tuple[list[Finding], str]:
+    findings, files, messages, vectors = [], 0, 0, 0
+    for view in instances:
+        files += 1
+        floats = [("decoded_sum", view.decoded_sum)] if view.decoded_sum is not None else []
+        floats += [(f"uploads[{upload.index}].vector", upload.vector) for upload in view.uploads]
+        vectors += len(floats)
+        messages += len(view.messages)
+        for secret in secrets:
+            for name, values in floats:
+                start = find_run(values, secret.vector)
+                if start is not None:
+                    stop = start + secret.vector.size
+                    findings.append(Finding(f"{view.file}: {name}[{start}:{stop}]", f"equals {secret.label}"))
+            for message in view.messages:
+                hit = find_bytes(message.raw, secret.vector)
+                if hit is not None:
+                    offset, dtype = hit
+                    findings.append(
+                        Finding(
+                            view.item("messages", message.index),
+                            f"bytes from offset {offset} are {secret.label} as {dtype}",
+                        )
+                    )
+    return findings, f"{files} server-view files ({vectors} float vectors, {messages} messages as bytes)"

@@ -1,0 +1,189 @@
+"""Gathering a report's facts from a run: the ledger, the recomputation and the audit verdicts."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+from typing import Any
+
+from privacy.secagg.constants import STAGE_LABELS
+
+from ..checks import run_checks
+from ..epsilon import PLD_DISCRETIZATION, Recomputed, recompute, spends_by_client
+from ..ledger import verify_chain
+from ..run_dir import Run, included
+from ..schema import DP_AUDIT_FILE, LedgerKind
+from .model import CheckVerdict, ClientBudget, EpsilonPoint, PrivacyReport, SecAggSummary, StageDropouts
+from .statement import statement
+
+SETTINGS = ("threshold", "graph", "bits", "clip", "frac_bits")  # SecAggInstanceRecord fields shown as settings
+
+
+def build_report(run: Run) -> PrivacyReport:
+    results = run_checks(run)
+    privacy = run.privacy
+    by_client, _ = spends_by_client(run.entries(LedgerKind.DP_ROUND))  # unreadable entries: check 2's findings
+    recomputed = {client: recompute(spends) for client, spends in by_client.items()}
+    trainer_accountants = sorted({spend.accountant for spends in by_client.values() for spend in spends})
+    clients = _client_budgets(run, recomputed)
+    report = PrivacyReport(
+        run_dir=str(run.path),
+        private=run.is_private,
+        privacy_unit=privacy.get("unit"),
+        adjacency=privacy.get("adjacency"),
+        public_units=privacy.get("public_units"),
+        target_epsilon=privacy.get("target_epsilon"),
+        delta=privacy.get("delta"),
+        accountants=tuple(
+            [f"trainer: {name}" for name in trainer_accountants]
+            + ([_audit_accountant(recomputed)] if recomputed else [])
+        ),
+        sampling=privacy.get("sampling", "Poisson") if run.is_private else None,
+        ledger_head=verify_chain(run.ledger).head,
+        clients=clients,
+        secagg=_secagg_summary(run),
+        verdicts=tuple(
+            CheckVerdict(r.number, r.name, r.title, r.passed, r.verdict.reason, tuple(map(str, r.verdict.findings)))
+            for r in results
+        ),
+        statement=(),  # worded from the facts above, next
+        empirical_audit=empirical_audit(run, clients),
+    )
+    return dataclasses.replace(report, statement=statement(report))
+
+
+def _audit_accountant(recomputed: dict[int, tuple[Recomputed, ...]]) -> str:
+    version = importlib.metadata.version("dp-accounting")
+    extra = any(r.reference_name == "RDP" for results in recomputed.values() for r in results)
+    return f"audit: dp_accounting {version} PLD (pessimistic, discretization {PLD_DISCRETIZATION:g})" + (
+        "; RDP with Opacus' orders to compare RDP-reported values" if extra else ""
+    )
+
+
+def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> tuple[ClientBudget, ...]:
+    rounds: dict[int, list[int | None]] = {}
+    for line in run.entries(LedgerKind.ROUND):
+        for client in included(line):
+            rounds.setdefault(client, []).append(line.entry.get("round"))
+    budgets = []
+    for client in sorted(rounds.keys() | recomputed.keys()):
+        taken = tuple(rounds.get(client, ()))
+        results = recomputed.get(client)
+        if not results:
+            budgets.append(ClientBudget(client, taken))
+            continue
+        last = results[-1].spend
+        spent = max(last.reported, results[-1].pld)
+        budgets.append(
+            ClientBudget(
+                client=client,
+                rounds=taken,
+                accountant=last.accountant,
+                epsilon=last.reported,
+                epsilon_pld=results[-1].pld,
+                delta=last.delta,
+                noise_multiplier=last.noise_multiplier,
+                max_grad_norm=last.max_grad_norm,
+                sample_rate=last.sample_rate,
+                steps=last.total_steps,
+                budget_left=last.target - spent,
+                history=tuple(EpsilonPoint(r.spend.round, r.spend.reported, r.pld) for r in results),
+            )
+        )
+    return tuple(budgets)
+
+
+def empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, ...]:
+    """Each client's measured epsilon lower bound from the run's dp_audit.json (written by
+    benchmarks/dp_audit.py) next to its claimed epsilon, or how to produce the file."""
+    if not run.is_private:
+        return ()
+    path = run.path / DP_AUDIT_FILE
+    if not path.is_file():
+        return (
+            f"Empirical audit: not run. `python benchmarks/dp_audit.py {run.path}` (from the repository root) "
+            f"measures a lower bound on each client's epsilon with a white-box canary and writes {DP_AUDIT_FILE}.",
+        )
+    try:
+        audited = {entry["client"]: entry for entry in json.loads(path.read_text())["clients"]}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        return (f"Empirical audit: {path} cannot be read ({err!r}).",)
+    lines = ["Empirical audit (benchmarks/dp_audit.py; a lower bound for one canary and one test, not a proof):"]
+    for c in clients:
+        a = audited.get(c.client)
+        if c.epsilon is None or a is None:
+            lines.append(
+                f"client {c.client}: not audited" + ("" if c.epsilon is None else f" (not in {DP_AUDIT_FILE})")
+            )
+            continue
+        audited_as = (a["sample_rate"], a["noise_multiplier"], a["max_grad_norm"], a["steps"], a["delta"])
+        stale = audited_as != (c.sample_rate, c.noise_multiplier, c.max_grad_norm, c.steps, c.delta)
+        lines.append(
+            f"client {c.client}: claimed epsilon {c.epsilon:.3f} at delta {c.delta:g}, measured lower bound "
+            f"{a['epsilon_lower_bound']:.2f} ({a['confidence']:.0%} confidence, "
+            f"{a['trials_per_world']} trials per world); "
+            f"power check (sigma x {a['power_check_scale']:g}): lower bound {a['power_check_lower_bound']:.2f} "
+            f"{'exceeds' if a['power_check_exceeds_claim'] else 'does NOT exceed'} the claim; "
+            + (
+                "STALE: audited other settings than the ledger's, rerun the audit"
+                if stale
+                else "PASS"
+                if a["passed"]
+                else "FAIL"
+            )
+        )
+    return tuple(lines)
+
+
+def _secagg_summary(run: Run) -> SecAggSummary:
+    instances = run.entries(LedgerKind.SECAGG_INSTANCE)
+    dropouts = {stage: 0 for stage in STAGE_LABELS}
+    survived = {stage: 0 for stage in STAGE_LABELS}
+    aborted, clip_events = [], 0
+    settings: dict[str, None] = {}  # a dict keeps first-seen order
+    for line in instances:
+        entry = line.entry
+        for stage, clients in _new_dropouts(entry.get("dropouts") or {}).items():
+            dropouts[stage] = dropouts.get(stage, 0) + len(clients)
+            if clients and entry.get("completed"):
+                survived[stage] = survived.get(stage, 0) + 1
+        if not entry.get("completed"):
+            aborted.append(f"{entry.get('purpose')} ({line.where}): {entry.get('error')}")
+        setting = ", ".join(f"{name} {entry[name]}" for name in SETTINGS if entry.get(name) is not None)
+        settings[setting] = None
+        clip_events += _count(entry.get("clip_events"))
+    start = run.run_start
+    return SecAggSummary(
+        enabled=None if start is None else start.entry.get("secagg"),
+        instances=len(instances),
+        plaintext_instances=len(run.entries(LedgerKind.PLAINTEXT_INSTANCE)),
+        completed=sum(1 for line in instances if line.entry.get("completed")),
+        aborted=tuple(aborted),
+        dropouts=tuple(StageDropouts(stage, dropouts[stage], survived[stage]) for stage in dropouts),
+        aborted_rounds=tuple(
+            f"round {line.entry.get('round')} ({line.where}): {line.entry.get('reason')}"
+            for line in run.entries(LedgerKind.ROUND)
+            if line.entry.get("skipped")
+        ),
+        clip_events=clip_events,
+        settings=tuple(settings),
+    )
+
+
+def _new_dropouts(dropouts: dict[str, list[int]]) -> dict[str, set[int]]:
+    """Clients lost at each stage, counted at the first stage they are missing from, whether
+    the run records each stage's losses or everyone missing by then."""
+    seen: set[int] = set()
+    new = {}
+    for stage in sorted(dropouts, key=lambda s: STAGE_LABELS.index(s) if s in STAGE_LABELS else len(STAGE_LABELS)):
+        new[stage] = set(dropouts[stage]) - seen
+        seen |= new[stage]
+    return new
+
+
+def _count(value: Any) -> int:
+    """Clipping events are recorded as a total or as one count per client."""
+    if isinstance(value, list):
+        return sum(int(v) for v in value)
+    return int(value or 0)

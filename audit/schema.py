@@ -1,0 +1,214 @@
+"""The run directory's contract: every file a run writes and every ledger entry's fields.
+
+The trainer (``fedskill``) writes a run directory and the audit (``audit``) reads it; both
+take the names below from here, and nowhere else spells them. ``docs/audit.md`` describes
+the layout and each entry in prose.
+
+Paths, relative to the run directory:
+
+    config.yaml                         CONFIG_FILE
+    metrics.json                        METRICS_FILE
+    ledger.jsonl                        LEDGER_FILE
+    server_view/NNNNNN.json             server_view_file(server_view_name(instance))
+    checkpoints/round_NNNN.pt           CHECKPOINTS_DIR, checkpoint_name(rounds_done)
+    dp_audit.json                       DP_AUDIT_FILE (benchmarks/dp_audit.py)
+    clients/<id>/projection.npz         client_file(id, PROJECTION_FILE)
+    clients/<id>/prototypes.png         client_file(id, PROTOTYPES_PLOT_FILE)
+    clients/<id>/accountant.json        client_file(id, ACCOUNTANT_FILE)
+    clients/<id>/secagg_participation.json  client_file(id, SECAGG_PARTICIPATION_FILE)
+
+Ledger entries: every entry is ``ENVELOPE_FIELDS`` (written by ``audit.ledger``) plus
+exactly the fields of its kind's record (:data:`RECORDS`). The writer refuses an entry
+whose fields differ (:func:`entry_problem`); the audit reports one (check 1). The
+``dp_round`` record is ``privacy.dp.record.DPRoundRecord``: the DP layer builds it and
+must not import ``audit``, so this module imports it, with the privacy unit and adjacency
+enums beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from privacy.dp.record import Adjacency as Adjacency  # re-exported, as the schema's enums
+from privacy.dp.record import DPRoundRecord
+from privacy.dp.record import PrivacyUnit as PrivacyUnit
+
+# -- paths --------------------------------------------------------------------------------
+
+CONFIG_FILE = "config.yaml"  # the resolved configuration, written before anything else
+METRICS_FILE = "metrics.json"  # final metrics (shape in README.md)
+LEDGER_FILE = "ledger.jsonl"  # the hash-chained privacy ledger (audit.ledger)
+SERVER_VIEW_DIR = "server_view"  # everything the server received, one JSON file per aggregation
+SERVER_VIEW_GLOB = "*.json"
+CHECKPOINTS_DIR = "checkpoints"  # server and client state after each completed round (tensors only)
+CHECKPOINT_GLOB = "round_*.pt"
+DP_AUDIT_FILE = "dp_audit.json"  # the empirical DP audit's result (benchmarks/dp_audit.py)
+CLIENTS_DIR = "clients"  # clients/<id>/: client-private files, never sent to the server
+
+# In each client's directory:
+PROJECTION_FILE = "projection.npz"  # the projection outputs (audit.run_dir.PROJECTION_ARRAYS)
+PROTOTYPES_PLOT_FILE = "prototypes.png"  # the projected prototypes, drawn
+ACCOUNTANT_FILE = "accountant.json"  # a DP client's accountant state, for resuming
+SECAGG_PARTICIPATION_FILE = "secagg_participation.json"  # privacy.secagg.ParticipationLog
+
+
+def client_file(client: int | str, name: str) -> str:
+    """``clients/<id>/<name>``: a client's file, relative to the run directory (``client`` may
+    be a placeholder such as "<id>", for prose)."""
+    return f"{CLIENTS_DIR}/{client}/{name}"
+
+
+def server_view_name(instance: int) -> str:
+    """The file name of an aggregation instance's server view, as ``server_view`` fields hold it."""
+    return f"{instance:06d}.json"
+
+
+def server_view_file(name: str) -> str:
+    """``server_view/<name>``, relative to the run directory."""
+    return f"{SERVER_VIEW_DIR}/{name}"
+
+
+def checkpoint_name(rounds_done: int) -> str:
+    """The checkpoint after ``rounds_done`` rounds, in ``CHECKPOINTS_DIR`` (matches ``CHECKPOINT_GLOB``)."""
+    return f"round_{rounds_done:04d}.pt"
+
+
+# -- ledger entries -----------------------------------------------------------------------
+
+ENVELOPE_FIELDS = ("seq", "kind", "time", "prev", "hash")  # on every entry, written by the ledger itself
+
+
+class LedgerKind(StrEnum):
+    RUN_START = "run_start"
+    DECOMPOSABILITY_SELFTEST = "decomposability_selftest"
+    DP_ROUND = "dp_round"
+    SECAGG_INSTANCE = "secagg_instance"
+    PLAINTEXT_INSTANCE = "plaintext_instance"
+    ROUND = "round"
+    PROJECTION = "projection"
+    RUN_END = "run_end"
+
+
+@dataclass(frozen=True)
+class RunStartRecord:
+    config: dict[str, Any]  # the resolved configuration, as in config.yaml
+    secagg: bool  # False: plaintext aggregation (--no-secagg)
+    # {unit (a PrivacyUnit), adjacency, target_epsilon, delta, accountant, public_units}, every
+    # value null in a non-private run; public_units is each site's declared size
+    privacy: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class DecomposabilitySelftestRecord:
+    """DP mode, before training (fedskill/dp_selftest.py); no unit index or gradient value."""
+
+    passed: bool
+    relative_change: float
+    tolerance: float
+    companion_sizes: list[int]
+    units_compared: int
+    controls_detected: dict[str, bool]  # coupled negative control -> caught
+
+
+@dataclass(frozen=True)
+class SecAggInstanceRecord:
+    round: int
+    purpose: str  # e.g. "round3/weights"
+    session: str  # hex
+    participants: dict[str, list[int]]  # stage -> clients whose message the server accepted
+    dropouts: dict[str, list[int]]  # stage -> clients missing by then
+    threshold: int
+    graph: str  # "complete" or "sparse"
+    bits: int
+    clip: float
+    frac_bits: int
+    clip_events: int
+    included: list[int]  # clients whose inputs are in the decoded sum
+    completed: bool
+    error: str | None
+    server_view: str  # server_view_name(instance)
+
+
+@dataclass(frozen=True)
+class PlaintextInstanceRecord:
+    """An aggregation of a --no-secagg run: the server held every upload in the clear."""
+
+    round: int
+    purpose: str
+    included: list[int]
+    server_view: str  # server_view_name(instance)
+
+
+@dataclass(frozen=True)
+class RoundRecord:
+    round: int
+    included: list[int]  # clients whose uploads are in the released aggregate ([] if skipped)
+    skipped: bool  # the round aborted and released nothing
+    reason: str | None  # why it was skipped
+
+
+@dataclass(frozen=True)
+class ProjectionRecord:
+    """Only the size goes into the ledger; the outputs stay in the client's directory."""
+
+    client: int
+    n_prototypes: int
+    after_round: int
+    file: str  # client_file(client, PROJECTION_FILE)
+
+
+@dataclass(frozen=True)
+class RunEndRecord:
+    rounds_done: int
+
+
+LedgerRecord = (
+    RunStartRecord
+    | DecomposabilitySelftestRecord
+    | DPRoundRecord
+    | SecAggInstanceRecord
+    | PlaintextInstanceRecord
+    | RoundRecord
+    | ProjectionRecord
+    | RunEndRecord
+)
+
+RECORDS: dict[LedgerKind, type[LedgerRecord]] = {
+    LedgerKind.RUN_START: RunStartRecord,
+    LedgerKind.DECOMPOSABILITY_SELFTEST: DecomposabilitySelftestRecord,
+    LedgerKind.DP_ROUND: DPRoundRecord,
+    LedgerKind.SECAGG_INSTANCE: SecAggInstanceRecord,
+    LedgerKind.PLAINTEXT_INSTANCE: PlaintextInstanceRecord,
+    LedgerKind.ROUND: RoundRecord,
+    LedgerKind.PROJECTION: ProjectionRecord,
+    LedgerKind.RUN_END: RunEndRecord,
+}
+_KIND_OF: dict[type[LedgerRecord], LedgerKind] = {record: kind for kind, record in RECORDS.items()}
+
+
+def kind_of(record: LedgerRecord) -> LedgerKind:
+    return _KIND_OF[type(record)]
+
+
+def record_fields(record: LedgerRecord) -> dict[str, Any]:
+    """The entry's fields, without the envelope."""
+    return dataclasses.asdict(record)
+
+
+def entry_problem(kind: Any, fields: Iterable[str]) -> str | None:
+    """Why an entry of ``kind`` with these fields (envelope excluded) is not a record of its
+    kind, or None if it is one: the writer refuses such an entry, the audit reports it."""
+    if not isinstance(kind, str) or kind not in RECORDS:
+        return f"kind {kind!r} is not a ledger kind (one of {', '.join(LedgerKind)})"
+    record = RECORDS[LedgerKind(kind)]
+    expected = {field.name for field in dataclasses.fields(record)}
+    given = set(fields)
+    missing, unexpected = sorted(expected - given), sorted(given - expected)
+    if not missing and not unexpected:
+        return None
+    problems = [f"{label} {names}" for label, names in (("missing", missing), ("unexpected", unexpected)) if names]
+    return f"{kind} entry does not have the fields of {record.__name__}: {'; '.join(problems)}"
