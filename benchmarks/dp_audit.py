@@ -58,12 +58,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import torch
 
-from privacy.dp.engine import PrivacyEngine
+from audit.schema import DP_AUDIT_FILE, LEDGER_FILE, LedgerKind
+from privacy.dp.engine import poisson_sample
 from privacy.dp.noise import SecureRandom
 from privacy.dp.optimizer import SecureDPOptimizer
 
@@ -72,7 +72,6 @@ CONFIDENCE = 0.95
 POWER_SCALE = 0.4
 MARGIN = 0.1  # threshold choice: the most conservative tau within this of the best first-half bound
 BLOCK_VALUES = 1 << 19  # (trial, step) pairs drawn per CSPRNG call
-OUTPUT_FILE = "dp_audit.json"
 
 
 class AuditError(Exception):
@@ -97,7 +96,7 @@ class Mechanism:
 
 class CanarySteps:
     """``n`` (trial, step) observations of the canary's coordinate at once, drawn by the
-    trainer's own sampling (``PrivacyEngine.sample_units``) and noising
+    trainer's own sampling (``PrivacyEngine.sample_units``, i.e. ``poisson_sample``) and noising
     (``SecureDPOptimizer.add_noise``) code on ``random``."""
 
     def __init__(self, mechanism: Mechanism, random: SecureRandom) -> None:
@@ -106,11 +105,10 @@ class CanarySteps:
 
     def included(self, n: int) -> np.ndarray:
         """b: whether the canary is in each step's Poisson sample. ``sample_units`` draws one
-        Bernoulli(q) per unit of a step; here the n "units" are n independent (trial, step)
-        draws for the canary, from the same call on the same CSPRNG."""
-        engine = SimpleNamespace(random=self.random, sample_rate=self.mechanism.sample_rate)
+        Bernoulli(q) per unit of a step with ``poisson_sample``; here the n "units" are n
+        independent (trial, step) draws for the canary, from the same call on the same CSPRNG."""
         included = np.zeros(n, dtype=bool)
-        included[PrivacyEngine.sample_units(engine, n)] = True
+        included[poisson_sample(self.random, n, self.mechanism.sample_rate)] = True
         return included
 
     def noised(self, summed: torch.Tensor) -> torch.Tensor:
@@ -124,9 +122,11 @@ class CanarySteps:
             expected_batch_size=1.0,
             random=self.random,
         )
-        param.summed_grad = summed.to(torch.float32)
+        setattr(param, "summed_grad", summed.to(torch.float32))  # Opacus's attribute, not torch's
         optimizer.add_noise()
-        return param.grad
+        noised = param.grad
+        assert noised is not None, "add_noise sets p.grad"
+        return noised
 
     def observe(self, n: int, present: bool) -> torch.Tensor:
         """y for n (trial, step) pairs: noise alone (world 0) or C * b + noise (world 1)."""
@@ -342,19 +342,21 @@ class Claim:
 def claims_of_run(run_dir: Path) -> list[Claim]:
     """Each DP client's mechanism and claim, from the ledger's ``dp_round`` entries."""
     from audit.epsilon import spends_by_client
-    from audit.ledger import LEDGER_FILE, scan_ledger
+    from audit.ledger import scan_ledger
 
     if not run_dir.is_dir():
         raise AuditError(f"{run_dir} is not a directory")
     ledger = run_dir / LEDGER_FILE
     if not ledger.is_file():
-        raise AuditError(f"{run_dir} has no {LEDGER_FILE}, so no dp_round entries to audit")
-    lines = [line for line in scan_ledger(ledger).entries if line.kind == "dp_round"]
+        raise AuditError(f"{run_dir} has no {LEDGER_FILE}, so no {LedgerKind.DP_ROUND} entries to audit")
+    lines = [line for line in scan_ledger(ledger).entries if line.kind == LedgerKind.DP_ROUND]
     if not lines:
-        raise AuditError(f"{ledger} has no dp_round entries: a non-DP run has no epsilon to audit")
+        raise AuditError(f"{ledger} has no {LedgerKind.DP_ROUND} entries: a non-DP run has no epsilon to audit")
     by_client, problems = spends_by_client(lines)
     if problems:
-        raise AuditError(f"unreadable dp_round entry: {problems[0]} (run `fedskill-secure audit {run_dir}`)")
+        raise AuditError(
+            f"unreadable {LedgerKind.DP_ROUND} entry: {problems[0]} (run `fedskill-secure audit {run_dir}`)"
+        )
     claims = []
     for client, spends in by_client.items():
         trained = [s for s in spends if not s.skipped and s.steps > 0]
@@ -488,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     text = json.dumps(result, indent=2)
     if args.run_dir is not None:
-        (args.run_dir / OUTPUT_FILE).write_text(text + "\n")
+        (args.run_dir / DP_AUDIT_FILE).write_text(text + "\n")
     print(text)
     return 0
 

@@ -1,9 +1,9 @@
 """What a run writes for its audit: the privacy ledger and everything the server received.
 
-    ledger.jsonl          hash-chained entries (audit.ledger), one per event
-    server_view/NNNNNN.json  one file per aggregation instance: every message the server
-                          received (raw protocol bytes, base64) and the decoded sum
-    clients/<id>/         client-private outputs (the projection); never read by the server
+The ledger gets one typed record per event (``audit.schema``); ``server_view/`` gets one
+file per aggregation instance, holding every message the server received (raw protocol
+bytes, base64) and the decoded sum; each client's directory gets its private projection
+outputs, never read by the server. The layout: ``docs/audit.md``.
 
 The server view is the *entire* view: the audit checks from it alone that no individual
 upload was ever held unmasked and that no projected prototype ever reached the server.
@@ -18,28 +18,37 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from audit.ledger import LEDGER_FILE, PrivacyLedger
+from audit.ledger import PrivacyLedger
+from audit.schema import (
+    CLIENTS_DIR,
+    LEDGER_FILE,
+    PROJECTION_FILE,
+    SERVER_VIEW_DIR,
+    SERVER_VIEW_GLOB,
+    PlaintextInstanceRecord,
+    ProjectionRecord,
+    SecAggInstanceRecord,
+    client_file,
+    server_view_name,
+)
 from fedskill.projection import Projection
 from privacy.aggregation import AggregateResult
 from privacy.secagg import SecAggError
 from privacy.secagg.messages import decode
 from privacy.secagg.simulation import SimulationResult
 
-SERVER_VIEW = "server_view"
-CLIENTS = "clients"
-
 
 class RunRecorder:
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
         self.ledger = PrivacyLedger(run_dir / LEDGER_FILE)
-        self.view_dir = run_dir / SERVER_VIEW
+        self.view_dir = run_dir / SERVER_VIEW_DIR
         self.view_dir.mkdir(exist_ok=True)
         self.round = -1
-        self._instance = len(list(self.view_dir.glob("*.json")))
+        self._instance = len(list(self.view_dir.glob(SERVER_VIEW_GLOB)))
 
     def _write_view(self, view: dict[str, Any]) -> str:
-        name = f"{self._instance:06d}.json"
+        name = server_view_name(self._instance)
         (self.view_dir / name).write_text(json.dumps({"instance": self._instance, **view}))
         self._instance += 1
         return name
@@ -48,7 +57,12 @@ class RunRecorder:
         """``SecureAggregator``'s on_instance hook: protocol indices are mapped back to ids."""
         messages = []
         for raw in result.server_view:
-            entry = {"stage": None, "sender": None, "type": "refused", "bytes": base64.b64encode(raw).decode()}
+            entry: dict[str, Any] = {
+                "stage": None,
+                "sender": None,
+                "type": "refused",
+                "bytes": base64.b64encode(raw).decode(),
+            }
             try:
                 message = decode(raw)
             except SecAggError:  # the server refused it as malformed; it is still in its view
@@ -69,23 +83,24 @@ class RunRecorder:
             }
         )
         responded = {stage: [ids[i] for i in members] for stage, members in result.responded.items()}
-        self.ledger.append(
-            "secagg_instance",
-            round=self.round,
-            purpose=purpose,
-            session=result.session_id.hex(),
-            participants=responded,
-            dropouts={stage: sorted(set(ids) - set(members)) for stage, members in responded.items()},
-            threshold=result.threshold,
-            graph="complete" if result.graph.complete else "sparse",
-            bits=result.encoding.bits,
-            clip=result.encoding.clip,
-            frac_bits=result.encoding.frac_bits,
-            clip_events=int(sum(result.clip_events)),
-            included=included,
-            completed=True,
-            error=None,
-            server_view=name,
+        self.ledger.append_record(
+            SecAggInstanceRecord(
+                round=self.round,
+                purpose=purpose,
+                session=result.session_id.hex(),
+                participants=responded,
+                dropouts={stage: sorted(set(ids) - set(members)) for stage, members in responded.items()},
+                threshold=result.threshold,
+                graph="complete" if result.graph.complete else "sparse",
+                bits=result.encoding.bits,
+                clip=result.encoding.clip,
+                frac_bits=result.encoding.frac_bits,
+                clip_events=int(sum(result.clip_events)),
+                included=included,
+                completed=True,
+                error=None,
+                server_view=name,
+            )
         )
 
     def plaintext_instance(self, purpose: str, inputs: Mapping[int, np.ndarray], result: AggregateResult) -> None:
@@ -97,29 +112,29 @@ class RunRecorder:
                 "decoded_sum": result.sum.tolist(),
             }
         )
-        self.ledger.append(
-            "plaintext_instance", round=self.round, purpose=purpose, included=list(result.included), server_view=name
+        self.ledger.append_record(
+            PlaintextInstanceRecord(round=self.round, purpose=purpose, included=list(result.included), server_view=name)
         )
 
     def client_dir(self, client: int) -> Path:
-        directory = self.run_dir / CLIENTS / str(client)
+        directory = self.run_dir / CLIENTS_DIR / str(client)
         directory.mkdir(parents=True, exist_ok=True)
         return directory
 
     def projection(self, client: int, projection: Projection, windows: np.ndarray, after_round: int) -> None:
         """Written to the client's own directory; only its size goes into the ledger."""
-        directory = self.client_dir(client)
         np.savez(
-            directory / "projection.npz",
+            self.client_dir(client) / PROJECTION_FILE,
             prototypes=projection.prototypes,
             segment_index=projection.segment_index,
             segment_windows=windows,
             representations=projection.prototypes,
         )
-        self.ledger.append(
-            "projection",
-            client=client,
-            n_prototypes=len(projection.prototypes),
-            after_round=after_round,
-            file=f"{CLIENTS}/{client}/projection.npz",
+        self.ledger.append_record(
+            ProjectionRecord(
+                client=client,
+                n_prototypes=len(projection.prototypes),
+                after_round=after_round,
+                file=client_file(client, PROJECTION_FILE),
+            )
         )

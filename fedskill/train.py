@@ -1,12 +1,9 @@
 """`fedskill-secure train`: data -> clients -> rounds (checkpointed) -> projection -> metrics.
 
-A run directory holds everything a run produced:
-    config.yaml              the resolved configuration
-    checkpoints/round_NNNN.pt state after each completed round (tensors only)
-    metrics.json             final metrics (shape documented in README)
-``--resume RUN_DIR`` reloads config.yaml and the newest checkpoint and carries on; all
-training randomness is derived from (seed, round, client), so the result equals that of
-an uninterrupted run.
+A run directory holds everything a run produced; ``audit.schema`` names its files and
+ledger records, ``docs/audit.md`` describes them. ``--resume RUN_DIR`` reloads the run's
+configuration and newest checkpoint and carries on; all training randomness is derived
+from (seed, round, client), so the result equals that of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -23,6 +20,21 @@ import torch
 from tqdm import tqdm
 
 from audit.ledger import read_entries
+from audit.schema import (
+    ACCOUNTANT_FILE,
+    CHECKPOINT_GLOB,
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    METRICS_FILE,
+    PROTOTYPES_PLOT_FILE,
+    SECAGG_PARTICIPATION_FILE,
+    DecomposabilitySelftestRecord,
+    LedgerKind,
+    RoundRecord,
+    RunEndRecord,
+    RunStartRecord,
+    checkpoint_name,
+)
 from fedskill.client import Client, LocalUpdate, local_update
 from fedskill.config import Config, config_to_dict, dp_model_settings, load_config, save_config
 from fedskill.data.gridworld import N_ACTIONS, Expert, generate_gridworld
@@ -44,9 +56,6 @@ from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp import default_delta
 from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
-
-CHECKPOINTS = "checkpoints"
-ACCOUNTANT_FILE = "accountant.json"  # a DP client's accountant, in its private directory
 
 
 class RunDirError(ValueError):
@@ -106,16 +115,16 @@ def save_checkpoint(run_dir: Path, federation: Federation) -> None:
         "centroids": torch.from_numpy(federation.server.centroids),
         "client_prototypes": torch.from_numpy(np.stack([c.prototypes for c in federation.clients])),
     }
-    directory = run_dir / CHECKPOINTS
+    directory = run_dir / CHECKPOINTS_DIR
     directory.mkdir(exist_ok=True)
-    final = directory / f"round_{federation.server.rounds_done:04d}.pt"
+    final = directory / checkpoint_name(federation.server.rounds_done)
     partial = final.with_suffix(".tmp")
     torch.save(state, partial)
     os.replace(partial, final)  # a crash mid-write never leaves a truncated checkpoint
 
 
 def load_latest_checkpoint(run_dir: Path, federation: Federation) -> None:
-    checkpoints = sorted((run_dir / CHECKPOINTS).glob("round_*.pt"))
+    checkpoints = sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))
     if not checkpoints:
         return
     state = torch.load(checkpoints[-1], weights_only=True)
@@ -180,14 +189,14 @@ def prepare_run_dir(config: Config, out: Path) -> Path:
     if out.exists():
         raise RunDirError(f"{out} already exists; choose a new --out or --resume it")
     out.mkdir(parents=True)
-    save_config(config, out / "config.yaml")
+    save_config(config, out / CONFIG_FILE)
     return out
 
 
 def resume_run_dir(run_dir: Path) -> Config:
-    if not (run_dir / "config.yaml").is_file():
-        raise RunDirError(f"{run_dir} is not a run directory (no config.yaml)")
-    return load_config(run_dir / "config.yaml")
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise RunDirError(f"{run_dir} is not a run directory (no {CONFIG_FILE})")
+    return load_config(run_dir / CONFIG_FILE)
 
 
 def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInjector) -> SumAggregator:
@@ -207,7 +216,7 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
         bits=config.secagg.bits,
         dropouts=dropouts,
         on_instance=recorder.secure_instance,
-        participation={c: ParticipationLog(recorder.client_dir(c) / "secagg_participation.json") for c in roster},
+        participation={c: ParticipationLog(recorder.client_dir(c) / SECAGG_PARTICIPATION_FILE) for c in roster},
     )
 
 
@@ -271,7 +280,9 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
 
 def _ledger_steps(recorder: RunRecorder) -> dict[int, int]:
     """Each client's DP-SGD steps so far, as the ledger records them."""
-    return {e["client"]: e["total_steps"] for e in read_entries(recorder.ledger.path) if e["kind"] == "dp_round"}
+    return {
+        e["client"]: e["total_steps"] for e in read_entries(recorder.ledger.path) if e["kind"] == LedgerKind.DP_ROUND
+    }
 
 
 def _restore_accountant(client_id: int, trainer: PrivateTrainer, state_file: Path, spent: dict[int, int]) -> None:
@@ -316,15 +327,12 @@ def _write_atomically(path: Path, text: str) -> None:
 def _account_interrupted_attempt(private: dict[int, PrivateTrainer], recorder: RunRecorder, round_index: int) -> None:
     """After a crash mid-round, steps taken in the lost attempt are in the accountant but in
     no ledger entry; record them, so the ledger still adds up to what was spent."""
-    recorded = {}
-    for entry in read_entries(recorder.ledger.path):
-        if entry["kind"] == "dp_round":
-            recorded[entry["client"]] = entry["total_steps"]
+    recorded = _ledger_steps(recorder)
     for client_id, trainer in private.items():
         missing = trainer.engine.accountant.total_steps - recorded.get(client_id, 0)
         if missing > 0:
             record = trainer.engine.record(client_id, round_index, missing, False, "interrupted attempt before resume")
-            recorder.ledger.append("dp_round", **record.fields())
+            recorder.ledger.append_record(record)
 
 
 # --- the run -----------------------------------------------------------------------------
@@ -342,18 +350,17 @@ def train(
     fed = config.federation
     local = build_local_training(federation, config, recorder)
     if federation.server.rounds_done == 0 and not any(read_entries(recorder.ledger.path)):
-        recorder.ledger.append(
-            "run_start",
-            config=config_to_dict(config),
-            secagg=config.secagg.enabled,
-            privacy=privacy_declaration(config),
+        recorder.ledger.append_record(
+            RunStartRecord(
+                config=config_to_dict(config), secagg=config.secagg.enabled, privacy=privacy_declaration(config)
+            )
         )
         if local.private:
             try:
                 selftest = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
             except SelftestError as err:
                 raise RunDirError(str(err)) from None
-            recorder.ledger.append("decomposability_selftest", **selftest.ledger_fields())
+            recorder.ledger.append_record(DecomposabilitySelftestRecord(**selftest.ledger_fields()))
             if not selftest.passed:
                 raise RunDirError(f"DP self-test failed, refusing to train: {selftest.summary()}")
     _account_interrupted_attempt(local.private, recorder, federation.server.rounds_done)
@@ -364,7 +371,7 @@ def train(
         dropouts.start_round(round_index, [c.id for c in federation.clients])
         report = _run_round(round_index, federation, local, config, aggregator, recorder, progress)
         for client_id, trainer in local.private.items():
-            recorder.ledger.append("dp_round", **trainer.ledger_fields(round_index))
+            recorder.ledger.append(LedgerKind.DP_ROUND, **trainer.ledger_fields(round_index))
         save_checkpoint(run_dir, federation)
         if report is not None:
             on_round(report)
@@ -372,8 +379,8 @@ def train(
     metrics = evaluate(federation, projections)
     if local.private:
         metrics["privacy"] = {str(c): {"epsilon": t.epsilon, "delta": t.delta} for c, t in local.private.items()}
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    recorder.ledger.append("run_end", rounds_done=federation.server.rounds_done)
+    (run_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2))
+    recorder.ledger.append_record(RunEndRecord(rounds_done=federation.server.rounds_done))
     return metrics
 
 
@@ -407,11 +414,13 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
         except (ThresholdError, NoUploads) as abort:
             # Nothing was committed: the next round starts from the last good state.
             federation.server.rounds_done = round_index + 1
-            recorder.ledger.append("round", round=round_index, included=[], skipped=True, reason=str(abort))
+            recorder.ledger.append_record(RoundRecord(round=round_index, included=[], skipped=True, reason=str(abort)))
             if progress:
                 tqdm.write(f"round {round_index + 1}: skipped ({abort})")
             return None
-    recorder.ledger.append("round", round=round_index, included=list(report.included), skipped=False, reason=None)
+    recorder.ledger.append_record(
+        RoundRecord(round=round_index, included=list(report.included), skipped=False, reason=None)
+    )
     return report
 
 
@@ -438,7 +447,7 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
         plot_prototype_segments(
             windows,
             projection.usage,
-            recorder.client_dir(client.id) / "prototypes.png",
+            recorder.client_dir(client.id) / PROTOTYPES_PLOT_FILE,
             f"client {client.id}: projected prototypes (share of its training segments)",
         )
     return projections

@@ -31,6 +31,11 @@ from privacy.dp.optimizer import SecureDPOptimizer
 from privacy.dp.record import DPRoundRecord, adjacency
 
 
+def poisson_sample(random: SecureRandom, n_units: int, sample_rate: float) -> np.ndarray:
+    """Indices of the units in one Poisson sample: one Bernoulli(``sample_rate``) draw per unit."""
+    return np.flatnonzero(random.bernoulli(n_units, sample_rate))
+
+
 class PrivacyEngine:
     def __init__(
         self,
@@ -75,7 +80,7 @@ class PrivacyEngine:
     def sample_units(self, n_units: int) -> np.ndarray:
         """One Poisson sample of the ``n_units`` units the client actually holds: each is in
         this step's batch with probability ``sample_rate``, independently (maybe none)."""
-        return np.flatnonzero(self.random.bernoulli(n_units, self.sample_rate))
+        return poisson_sample(self.random, n_units, self.sample_rate)
 
     def make_optimizer(
         self,
