@@ -3,9 +3,8 @@
 Every failure the audit reports is a :class:`Finding` with a location a reader can open:
 ``ledger.jsonl:12`` (file and line), ``server_view/000003.json: messages[4]`` (file and
 item) or ``clients/1/projection.npz``. Reading code that meets data it cannot interpret
-raises :class:`AuditDataError` carrying such a finding, and the check registry turns it
-into a failed verdict instead of a traceback: malformed run data is an audit result, not
-a crash.
+raises :class:`AuditDataError` carrying such a finding, and ``run_checks`` turns it into a
+failed verdict instead of a traceback: malformed run data is an audit result, not a crash.
 """
 
 from __future__ import annotations

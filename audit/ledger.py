@@ -21,6 +21,7 @@ the audit prints) with a copy kept elsewhere.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -30,7 +31,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .findings import AuditDataError, Finding
-from .schema import ENVELOPE_FIELDS, LEDGER_FILE, LedgerRecord, entry_problem, kind_of, record_fields
+from .schema import ENVELOPE_FIELDS, LEDGER_FILE, LedgerRecord, entry_problem, kind_of
 
 GENESIS = "0" * 64
 NUMBER = (int, float)  # JSON writes the float 1.0 as 1 when the writer had an int
@@ -69,7 +70,7 @@ class PrivacyLedger:
 
     def append_record(self, record: LedgerRecord) -> dict[str, Any]:
         """Write ``record`` as an entry of its kind; returns the entry as written."""
-        return self.append(kind_of(record), **record_fields(record))
+        return self.append(kind_of(record), **dataclasses.asdict(record))
 
     def append(self, kind: str, **fields: Any) -> dict[str, Any]:
         """Write one entry of ``kind`` (a ``LedgerKind``); its fields must be exactly those of

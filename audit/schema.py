@@ -1,21 +1,9 @@
 """The run directory's contract: every file a run writes and every ledger entry's fields.
 
 The trainer (``fedskill``) writes a run directory and the audit (``audit``) reads it; both
-take the names below from here, and nowhere else spells them. ``docs/audit.md`` describes
-the layout and each entry in prose.
-
-Paths, relative to the run directory:
-
-    config.yaml                         CONFIG_FILE
-    metrics.json                        METRICS_FILE
-    ledger.jsonl                        LEDGER_FILE
-    server_view/NNNNNN.json             server_view_file(server_view_name(instance))
-    checkpoints/round_NNNN.pt           CHECKPOINTS_DIR, checkpoint_name(rounds_done)
-    dp_audit.json                       DP_AUDIT_FILE (benchmarks/dp_audit.py)
-    clients/<id>/projection.npz         client_file(id, PROJECTION_FILE)
-    clients/<id>/prototypes.png         client_file(id, PROTOTYPES_PLOT_FILE)
-    clients/<id>/accountant.json        client_file(id, ACCOUNTANT_FILE)
-    clients/<id>/secagg_participation.json  client_file(id, SECAGG_PARTICIPATION_FILE)
+take every file name and ledger kind from here, and no other module spells one
+(``tests/audit/test_schema.py``). ``docs/audit.md`` ("The run directory") describes the
+layout and each entry.
 
 Ledger entries: every entry is ``ENVELOPE_FIELDS`` (written by ``audit.ledger``) plus
 exactly the fields of its kind's record (:data:`RECORDS`). The writer refuses an entry
@@ -192,11 +180,6 @@ _KIND_OF: dict[type[LedgerRecord], LedgerKind] = {record: kind for kind, record 
 
 def kind_of(record: LedgerRecord) -> LedgerKind:
     return _KIND_OF[type(record)]
-
-
-def record_fields(record: LedgerRecord) -> dict[str, Any]:
-    """The entry's fields, without the envelope."""
-    return dataclasses.asdict(record)
 
 
 def entry_problem(kind: Any, fields: Iterable[str]) -> str | None:

@@ -8,7 +8,7 @@ from ..run_dir import Run
 from ..schema import LEDGER_FILE, LedgerKind
 
 
-def privacy_declaration(run: Run) -> LedgerEntry | Finding:
+def declared_privacy(run: Run) -> LedgerEntry | Finding:
     """The run_start entry if it declares whether the run was private, else the finding that
     says it does not: a missing declaration must not read as a non-private run."""
     start = run.run_start

@@ -7,11 +7,11 @@ from ..epsilon import ABS_TOL, REL_TOL, TARGET_SLACK, Recomputed, Spend, recompu
 from ..findings import Finding, Verdict
 from ..run_dir import Run, included
 from ..schema import LEDGER_FILE, LedgerKind
-from .declared import not_private, privacy_declaration
+from .declared import declared_privacy, not_private
 
 
 def check_epsilon(run: Run) -> Verdict:
-    declared = privacy_declaration(run)
+    declared = declared_privacy(run)
     if isinstance(declared, Finding):
         return Verdict.fail([declared])
     rounds = run.entries(LedgerKind.DP_ROUND)

@@ -8,11 +8,11 @@ from typing import Any
 from ..findings import Finding, Verdict
 from ..run_dir import Run
 from ..schema import LEDGER_FILE, LedgerKind
-from .declared import not_private, privacy_declaration
+from .declared import declared_privacy, not_private
 
 
 def check_selftest(run: Run) -> Verdict:
-    declared = privacy_declaration(run)
+    declared = declared_privacy(run)
     if isinstance(declared, Finding):
         return Verdict.fail([declared])
     if not run.is_private:
