@@ -26,7 +26,7 @@ def check_chain(run: Run) -> Verdict:
         findings.append(Finding(f"{LEDGER_FILE}:{status.broken.line}", status.broken.reason))
     else:
         findings += _completeness(run.ledger.entries)
-    findings += [Finding(line.where, line.problem) for line in run.ledger.entries if line.problem is not None]
+    findings += [Finding(line.where, problem) for line in run.ledger.entries if (problem := line.problem) is not None]
     if findings:
         return Verdict.fail(findings + ([crash] if crash else []))
     reason = (
