@@ -23,6 +23,7 @@ import numpy as np
 
 from audit import open_run, write_report
 from audit.ledger import read_entries
+from audit.schema import CONFIG_FILE, ENVELOPE_FIELDS, LEDGER_FILE, SERVER_VIEW_DIR, SERVER_VIEW_GLOB, server_view_file
 from fedskill.config import load_config
 from fedskill.dp_client import PRIVACY_UNITS
 from fedskill.train import build_federation
@@ -59,7 +60,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir", type=Path)
     run_dir = parser.parse_args().run_dir
-    config = load_config(run_dir / "config.yaml")
+    config = load_config(run_dir / CONFIG_FILE)
     if config.dp.epsilon is None:
         print(f"error: {run_dir} is not a DP run: the counts are not claimed private there", file=sys.stderr)
         return 2
@@ -67,13 +68,13 @@ def main() -> int:
     counts = [unit.count(c.train_segments) for c in build_federation(config).clients]
     figures = derived_from_counts(counts, config.dp.expected_batch_units)
     found: dict[str, list[str]] = {}
-    for view in sorted((run_dir / "server_view").glob("*.json")):
+    for view in sorted((run_dir / SERVER_VIEW_DIR).glob(SERVER_VIEW_GLOB)):
         hit = matches(numbers(json.loads(view.read_text()).get("decoded_sum", [])), figures)
         if hit:
-            found[f"server_view/{view.name} decoded_sum"] = hit
-    for entry in read_entries(run_dir / "ledger.jsonl"):
+            found[f"{server_view_file(view.name)} decoded_sum"] = hit
+    for entry in read_entries(run_dir / LEDGER_FILE):
         # The configuration is public by definition: data.n_trajectories is a setting, not a count.
-        fields = {k: v for k, v in entry.items() if k not in ("config", "hash", "prev", "time", "seq")}
+        fields = {k: v for k, v in entry.items() if k != "config" and k not in ENVELOPE_FIELDS}
         hit = matches(numbers(fields), figures)
         if hit:
             found[f"ledger seq {entry['seq']} ({entry['kind']})"] = hit

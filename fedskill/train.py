@@ -55,6 +55,7 @@ from fedskill.recording import RunRecorder
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp import default_delta
+from privacy.dp.record import adjacency
 from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
 
 
@@ -245,7 +246,7 @@ def privacy_declaration(config: Config) -> dict:
     public = public_units(config)
     return {
         "unit": dp.privacy_unit,
-        "adjacency": f"add/remove one {dp.privacy_unit}",
+        "adjacency": adjacency(dp.privacy_unit),
         "target_epsilon": dp.epsilon,
         "delta": dp.delta if dp.delta is not None else default_delta(public),
         "accountant": f"opacus.{dp.accountant}",

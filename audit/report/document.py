@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Union
 
+from privacy.dp.record import count_of
+
 from .model import PrivacyReport, SecAggSummary
 
 
@@ -65,6 +67,12 @@ def document(report: PrivacyReport) -> list[Block]:
     return blocks
 
 
+def _public_size(report: PrivacyReport) -> str:
+    if report.public_units is None or report.privacy_unit is None:
+        return "not recorded: this run's sampling rate and weights may come from each client's true count"
+    return f"{count_of(report.public_units, report.privacy_unit)} (declared, not counted)"
+
+
 def _privacy_table(report: PrivacyReport) -> Table:
     if not report.private:
         return Table(
@@ -76,7 +84,7 @@ def _privacy_table(report: PrivacyReport) -> Table:
             ("differential privacy", "yes"),
             ("privacy unit", str(report.privacy_unit)),
             ("adjacency", str(report.adjacency)),
-            ("each site's public size", f"{report.public_units} {report.privacy_unit}s (declared, not counted)"),
+            ("each site's public size", _public_size(report)),
             ("target", f"epsilon {report.target_epsilon} at delta {report.delta or 'per client (below)'}"),
             ("accountants", "; ".join(report.accountants)),
             ("sampling", str(report.sampling)),

@@ -84,9 +84,9 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         ),
         projected,
         StatementItem(
-            "Privacy unit and adjacency", f"Unit: one {unit}. {adjacency_statement(unit).capitalize()}.{weaker}"
+            "Privacy unit and adjacency", f"Unit: one {unit}. {_sentence(adjacency_statement(unit))}{weaker}"
         ),
-        StatementItem("Assumed public", public_statement(unit, report.public_units).capitalize() + "."),
+        StatementItem("Assumed public", _sentence(public_statement(unit, report.public_units))),
         StatementItem(
             "Accounting",
             "; ".join(report.accountants)
@@ -111,3 +111,8 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         ),
         verifiable,
     )
+
+
+def _sentence(clause: str) -> str:
+    """A clause as a sentence: first letter up (only it: ``capitalize`` would lower FedAvg)."""
+    return clause[0].upper() + clause[1:] + "."
