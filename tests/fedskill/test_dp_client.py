@@ -99,6 +99,7 @@ def test_the_default_delta_is_a_tenth_of_one_over_the_public_size(any_noise):
     assert PrivateTrainer(client, config).delta == 2e-5
 
 
+@pytest.mark.slow
 def test_a_resumed_trainer_continues_the_budget_and_a_dropped_round_spends_nothing():
     config, federation, client = _setup()
     first = _trainer(config, client)

@@ -33,6 +33,7 @@ def _checkpoints(run_dir: Path) -> list[dict]:
 
 
 @pytest.mark.parametrize("clustering", ["kmeans", "gmm"])
+@pytest.mark.slow
 def test_secure_run_equals_plaintext_run_round_by_round(tmp_path, clustering):
     plain = _config({"clustering": clustering}, {"enabled": False})
     secure = _config({"clustering": clustering})
@@ -51,6 +52,7 @@ def test_secure_run_equals_plaintext_run_round_by_round(tmp_path, clustering):
         assert secure_avg[kind] == pytest.approx(plain_avg[kind], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_server_view_holds_no_individual_upload_prototype_or_membership(tmp_path, monkeypatch):
     uploads: list[np.ndarray] = []
     original = SecureAggregator.aggregate
@@ -87,6 +89,7 @@ def test_server_view_holds_no_individual_upload_prototype_or_membership(tmp_path
     assert types <= {"AdvertiseKeys", "EncryptedShares", "MaskedInput", "ListSignature", "UnmaskResponse"}
 
 
+@pytest.mark.slow
 def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp_path):
     config = config_from_dict(
         {
@@ -114,6 +117,7 @@ def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp
             assert log["purposes"][entry["purpose"]] == entry["included"]
 
 
+@pytest.mark.slow
 def test_rounds_below_threshold_are_skipped_from_the_last_good_state(tmp_path):
     config = config_from_dict(
         {**SMALL, "federation": {**SMALL["federation"], "clients": 4, "rounds": 3, "dropout_rate": 0.95}}

@@ -33,6 +33,7 @@ def test_plan_counts_poisson_steps_so_an_epoch_visits_each_unit_once_in_expectat
     assert PLAN.steps_per_round == 20 and PLAN.total_steps == 80
 
 
+@pytest.mark.slow
 def test_a_calibrated_plan_ends_within_five_percent_below_the_target(target=1.0):
     sigma = calibrate_noise_multiplier(target, DELTA, PLAN.sample_rate, PLAN.total_steps)
     accountant = PrivacyAccountant()
