@@ -6,15 +6,14 @@ from functools import partial
 import numpy as np
 import pytest
 import torch
-from opacus import GradSampleModule
 
 from fedskill.config import LossConfig, ModelConfig
 from fedskill.data.gridworld import N_ACTIONS, generate_gridworld
 from fedskill.data.segments import UnitBatch, segment_batch, segment_trajectories, trajectory_batch
-from fedskill.dp_client import PRIVACY_UNITS, data_independent_loss, unit_losses
+from fedskill.dp_client import PRIVACY_UNITS, data_independent_loss, unit_gradients, unit_losses
+from fedskill.dp_selftest import NEGATIVE_CONTROLS
 from fedskill.losses import (
     clustering_loss,
-    evidence_loss,
     fedskill_loss,
     imitation_loss,
     last_step,
@@ -98,23 +97,19 @@ def test_a_units_gradient_ignores_its_batch_companions(layout, objective):
         torch.testing.assert_close(grads[0][name], grads[1][name], rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.filterwarnings("ignore:Full backward hook is firing")
-def test_the_papers_batch_minimum_L_e_fails_the_same_check():
-    """The check can see coupling: Opacus's per-sample gradient of the coupled L_e does move."""
+@pytest.mark.parametrize("control", sorted(NEGATIVE_CONTROLS))
+def test_coupled_losses_fail_the_same_check_through_the_trainers_path(control):
+    """The check can see coupling: through the trainer's own ``unit_gradients``, the
+    self-test's negative controls (the paper's batch-minimum L_e, a loss divided by the
+    realised batch size) move a unit's gradient when its companions change."""
     unit, first, second = _batches("trajectory")
     model = _model()
-    encoder = GradSampleModule(model.encoder)
     grads = []
     for index in (first, second):
         batch = PRIVACY_UNITS["trajectory"].batch(SEGMENTS, index)
-        unit_batch = UnitBatch(batch.windows, batch.actions, batch.step_mask)
-        representation = encoder(batch.windows)
-        distance = last_step(model.prototype_layer.distances(representation), unit_batch)
-        encoder.zero_grad()
-        evidence_loss(distance, unit_batch.segment_mask).backward()
-        grads.append(model.encoder.kernels.weight.grad_sample[int(np.flatnonzero(index == unit)[0])].clone())
-    encoder._close()
-    assert not torch.allclose(grads[0], grads[1])
+        g, _ = unit_gradients(model, LOSS, batch, NEGATIVE_CONTROLS[control])
+        grads.append(g["encoder.kernels.weight"][int(np.flatnonzero(index == unit)[0])])
+    assert not torch.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)
 
 
 def test_the_dp_loss_of_a_single_unit_is_the_papers_mean_reduced_loss_on_that_unit():
