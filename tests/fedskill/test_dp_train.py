@@ -8,15 +8,7 @@ import pytest
 from audit import open_run, run_checks
 from audit.ledger import read_entries
 from fedskill.cli import main
-from fedskill.config import config_from_dict
-from fedskill.train import prepare_run_dir, train
-
-SMALL_DP = {
-    "data": {"n_trajectories": 600},
-    "model": {"prototypes": 6},
-    "federation": {"clients": 3, "rounds": 3, "local_epochs": 1, "batch_size": 64, "clusters": 6},
-    "dp": {"epsilon": 4.0, "expected_batch_units": 32.0},
-}
+from fedskill.train import prepare_run_dir
 
 
 def _dp_rounds(run):
@@ -24,9 +16,10 @@ def _dp_rounds(run):
 
 
 @pytest.mark.slow
-def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(tmp_path, train_interrupted_after_first_round):
-    config = config_from_dict(SMALL_DP)
-    straight = train(config, prepare_run_dir(config, tmp_path / "a"), progress=False)
+def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(
+    tmp_path, small_dp_run, train_interrupted_after_first_round
+):
+    config, _, straight = small_dp_run
     resumed_dir = prepare_run_dir(config, tmp_path / "b")
     train_interrupted_after_first_round(config, resumed_dir)
     after_first = {e["client"]: e["total_steps"] for e in _dp_rounds(resumed_dir)}

@@ -17,15 +17,6 @@ from fedskill.federation import RoundReport
 from fedskill.train import build_federation, prepare_run_dir, train
 from privacy.dp.calibration import default_delta
 
-# 610 trajectories: 366 for training, 122 per client; the public figure the run derives
-# from its configuration (366 / 3, rounded up to two significant figures) is 130.
-LEAK_RUN = {
-    "data": {"n_trajectories": 610},
-    "model": {"prototypes": 6},
-    "federation": {"clients": 3, "rounds": 2, "local_epochs": 1, "batch_size": 64, "clusters": 6},
-    "dp": {"epsilon": 4.0, "expected_batch_units": 32.0},
-}
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
@@ -43,18 +34,10 @@ def _numbers(value):
             yield from _numbers(item)
 
 
-@pytest.fixture(scope="module")
-def dp_run(tmp_path_factory):
-    config = config_from_dict(LEAK_RUN)
-    run = prepare_run_dir(config, tmp_path_factory.mktemp("leak") / "run")
-    train(config, run, progress=False)
-    counts = [len(c.train_trajectories) for c in build_federation(config).clients]
-    return run, counts
-
-
 @pytest.mark.slow
-def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(dp_run):
-    run, counts = dp_run
+def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(small_dp_run):
+    config, run, _ = small_dp_run
+    counts = [len(c.train_trajectories) for c in build_federation(config).clients]
     assert len(set(counts)) == 1 and counts[0] != 130  # the count is not the public figure
     n = counts[0]
     leaks = {float(n), float(sum(counts)), 32.0 / n, 1.0 / n}
@@ -67,13 +50,17 @@ def test_no_released_number_is_a_clients_trajectory_count_or_computed_from_it(dp
 
 
 @pytest.mark.slow
-def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path):
+def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path, small_dp_raw):
     """Two federations whose clients hold different numbers of trajectories, with the same
     declared public size: the weight sums and every dp_round field but the noise are equal."""
     released = []
     for n_trajectories in (610, 640):
-        raw = {**LEAK_RUN, "data": {"n_trajectories": n_trajectories}, "dp": {**LEAK_RUN["dp"], "public_units": 150}}
-        raw["federation"] = {**LEAK_RUN["federation"], "rounds": 1}
+        raw = {
+            **small_dp_raw,
+            "data": {"n_trajectories": n_trajectories},
+            "dp": {**small_dp_raw["dp"], "public_units": 150},
+        }
+        raw["federation"] = {**small_dp_raw["federation"], "rounds": 1}
         config = config_from_dict(raw)
         run = prepare_run_dir(config, tmp_path / str(n_trajectories))
         train(config, run, progress=False)
@@ -90,8 +77,10 @@ def test_the_released_sums_and_ledger_do_not_change_with_a_clients_size(tmp_path
 
 
 @pytest.mark.slow
-def test_a_resume_without_a_clients_accountant_state_is_refused(tmp_path, capsys, train_interrupted_after_first_round):
-    config = config_from_dict({**LEAK_RUN, "federation": {**LEAK_RUN["federation"], "rounds": 3}})
+def test_a_resume_without_a_clients_accountant_state_is_refused(
+    tmp_path, capsys, train_interrupted_after_first_round, small_dp_raw
+):
+    config = config_from_dict(small_dp_raw)
     run = prepare_run_dir(config, tmp_path / "run")
     train_interrupted_after_first_round(config, run)
     (run / "clients" / "0" / "accountant.json").unlink()
@@ -119,8 +108,8 @@ def _batch_normalised(unit_losses):
     return losses
 
 
-def test_the_selftest_fails_a_loss_normalised_by_the_realised_batch_size(monkeypatch):
-    config = config_from_dict(LEAK_RUN)
+def test_the_selftest_fails_a_loss_normalised_by_the_realised_batch_size(monkeypatch, small_dp_raw):
+    config = config_from_dict(small_dp_raw)
     federation = build_federation(config)
     import fedskill.dp_client as dp_client
 
@@ -130,8 +119,8 @@ def test_the_selftest_fails_a_loss_normalised_by_the_realised_batch_size(monkeyp
     assert not passed
 
 
-def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic():
-    config = config_from_dict(LEAK_RUN)
+def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic(small_dp_raw):
+    config = config_from_dict(small_dp_raw)
     federation = build_federation(config)
     result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
     assert not isinstance(result, tuple), "the self-test returns a typed result, not free text"
