@@ -107,7 +107,7 @@ class _Writer:
                     passed=True,
                     relative_change=1e-8,
                     tolerance=1e-5,
-                    companion_sizes=[2, 5],
+                    companion_sizes=[1, 4],
                     units_compared=4,
                     controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
                 )
