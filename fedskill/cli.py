@@ -7,6 +7,7 @@ exit with code 2; they never show a traceback.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -131,9 +132,20 @@ def _train(args: argparse.Namespace) -> int:
     else:
         print("\nno differential privacy (use --epsilon): the released aggregates are not DP")
     print(f"\nrun directory: {run_dir}")
-    print(f"audit it:      fedskill-secure audit {run_dir}")
-    print(f"report on it:  fedskill-secure report {run_dir} --format html --out {run_dir / 'report.html'}")
+    tool, run = self_command(), shlex.quote(str(run_dir))
+    print(f"audit it:      {tool} audit {run}")
+    print(f"report on it:  {tool} report {run} --format html --out {shlex.quote(str(run_dir / 'report.html'))}")
     return 0
+
+
+def self_command() -> str:
+    """How to run this tool again from where the user stands: the executable that is running
+    (``.venv/bin/fedskill-secure`` is not on the PATH unless the venv is activated), or the
+    interpreter with ``-m fedskill.cli`` when it was not started as a script."""
+    script = Path(sys.argv[0])
+    if script.name == "fedskill-secure" and script.is_file():
+        return shlex.quote(str(script.absolute()))
+    return f"{shlex.quote(sys.executable)} -m fedskill.cli"
 
 
 def _audit(args: argparse.Namespace) -> int:
