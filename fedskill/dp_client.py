@@ -77,6 +77,12 @@ def public_units(config: Config) -> int:
     return int(math.ceil(planned / step) * step)
 
 
+def run_delta(config: Config) -> float:
+    """The delta every client of the run is held to: ``dp.delta``, or the default for the
+    public size (``default_delta``)."""
+    return config.dp.delta if config.dp.delta is not None else default_delta(public_units(config))
+
+
 PRIVACY_UNITS: dict[str, PrivacyUnit] = {
     # Rows as wide as a typical trajectory: the rare long one continues in an extra row
     # instead of padding every row of the batch to its length.
@@ -177,12 +183,11 @@ class PrivateTrainer:
         self.unit = PRIVACY_UNITS[dp.privacy_unit]
         # The units this client actually holds: only its Poisson sampler reads the count.
         self.n_units = self.unit.count(client.train_segments)
-        public = public_units(config)
         self.engine = PrivacyEngine(
             target_epsilon=dp.epsilon,
-            delta=dp.delta if dp.delta is not None else default_delta(public),
+            delta=run_delta(config),
             max_grad_norm=dp.max_grad_norm,
-            plan=TrainingPlan(public, dp.expected_batch_units, fed.rounds, fed.local_epochs),
+            plan=TrainingPlan(public_units(config), dp.expected_batch_units, fed.rounds, fed.local_epochs),
             privacy_unit=dp.privacy_unit,
             mechanism=dp.accountant,
             random=random,

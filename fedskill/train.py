@@ -43,7 +43,7 @@ from fedskill.data.segments import segment_trajectories
 from fedskill.data.splits import partition, split_trajectories
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import step_windows
-from fedskill.dp_client import PrivateTrainer, public_units
+from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.dropout import DropoutInjector
 from fedskill.explain import plot_prototype_segments
@@ -54,7 +54,6 @@ from fedskill.projection import Projection, project_prototypes
 from fedskill.recording import RunRecorder
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
-from privacy.dp import default_delta
 from privacy.dp.record import adjacency
 from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
 
@@ -243,14 +242,13 @@ def privacy_declaration(config: Config) -> dict:
             "accountant": None,
             "public_units": None,
         }
-    public = public_units(config)
     return {
         "unit": dp.privacy_unit,
         "adjacency": adjacency(dp.privacy_unit),
         "target_epsilon": dp.epsilon,
-        "delta": dp.delta if dp.delta is not None else default_delta(public),
+        "delta": run_delta(config),
         "accountant": f"opacus.{dp.accountant}",
-        "public_units": public,  # each site's declared size: FedAvg weight, Poisson rate, step plan
+        "public_units": public_units(config),  # each site's declared size: FedAvg weight, Poisson rate, step plan
     }
 
 
