@@ -10,7 +10,7 @@ A check that cannot fail proves nothing, so the same comparison runs on two loss
 do couple units, and each must be caught: the paper's L_e (a minimum over the whole
 batch) and the DP loss divided by the realised batch size.
 
-What the ledger gets is ``SelftestResult.ledger_fields()``: pass/fail, the relative
+What the ledger gets is ``SelftestResult.ledger_record()``: pass/fail, the relative
 change, the tolerance and the companion set sizes. No unit index, gradient entry or loss
 value: those are computed from the client's data without noise.
 """
@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
 
+from audit.schema import DecomposabilitySelftestRecord
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch
 from fedskill.dp_client import PRIVACY_UNITS, UnitLosses, unit_gradients, unit_losses
@@ -69,15 +69,15 @@ class SelftestResult:
     relative_change: float  # max over trials of max |g_1 - g_2| / max |g_1|, for the DP loss
     controls_detected: dict[str, bool]  # control name -> its change exceeded the tolerance
 
-    def ledger_fields(self) -> dict[str, Any]:
-        return {
-            "passed": self.passed,
-            "relative_change": self.relative_change,
-            "tolerance": TOLERANCE,
-            "companion_sizes": list(COMPANION_SIZES),
-            "units_compared": TRIALS,
-            "controls_detected": self.controls_detected,
-        }
+    def ledger_record(self) -> DecomposabilitySelftestRecord:
+        return DecomposabilitySelftestRecord(
+            passed=self.passed,
+            relative_change=self.relative_change,
+            tolerance=TOLERANCE,
+            companion_sizes=list(COMPANION_SIZES),
+            units_compared=TRIALS,
+            controls_detected=self.controls_detected,
+        )
 
     def summary(self) -> str:
         missed = [name for name, seen in self.controls_detected.items() if not seen]

@@ -28,7 +28,6 @@ from audit.schema import (
     METRICS_FILE,
     PROTOTYPES_PLOT_FILE,
     SECAGG_PARTICIPATION_FILE,
-    DecomposabilitySelftestRecord,
     LedgerKind,
     RoundRecord,
     RunEndRecord,
@@ -358,7 +357,7 @@ def train(
                 selftest = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
             except SelftestError as err:
                 raise RunDirError(str(err)) from None
-            recorder.ledger.append_record(DecomposabilitySelftestRecord(**selftest.ledger_fields()))
+            recorder.ledger.append_record(selftest.ledger_record())
             if not selftest.passed:
                 raise RunDirError(f"DP self-test failed, refusing to train: {selftest.summary()}")
     _account_interrupted_attempt(local.private, recorder, federation.server.rounds_done)

@@ -4,7 +4,7 @@ public size, the start-up self-test can see coupling, and unsound settings are r
 
 import json
 import re
-from dataclasses import fields
+from dataclasses import asdict, fields
 
 import numpy as np
 import pytest
@@ -125,7 +125,7 @@ def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic(small_dp_
     result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
     assert not isinstance(result, tuple), "the self-test returns a typed result, not free text"
     assert result.passed and result.controls_detected and all(result.controls_detected.values())
-    entry = result.ledger_fields()
+    entry = asdict(result.ledger_record())
     assert set(entry) == {
         "passed",
         "relative_change",
