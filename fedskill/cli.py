@@ -17,11 +17,19 @@ from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.dp_client import public_units
 from fedskill.metrics import METRIC_NAMES
-from fedskill.train import RunDirError, prepare_run_dir, resume_run_dir, train
+from fedskill.train import (
+    ResumableRunDir,
+    RunDirError,
+    TrainingInterrupted,
+    prepare_run_dir,
+    resume_run_dir,
+    train,
+)
 from privacy.dp.record import adjacency_statement, public_statement
 
 EXIT_USAGE = 2
 EXIT_AUDIT_FAILED = 1  # `audit`: some check failed
+EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports a process it interrupted
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -112,9 +120,23 @@ def _train(args: argparse.Namespace) -> int:
                 "dp.privacy_unit": args.privacy_unit,
             },
         )
-        run_dir = prepare_run_dir(config, args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
+        try:
+            run_dir = prepare_run_dir(config, args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
+        except ResumableRunDir as err:
+            raise RunDirError(f"{err}; resume it with: {resume_command(err.run_dir)}, or choose a new --out") from None
     print(f"run directory: {run_dir}")
-    metrics = train(config, run_dir, progress=not args.no_progress)
+    try:
+        metrics = train(config, run_dir, progress=not args.no_progress)
+    except TrainingInterrupted as stop:
+        done, rounds = stop.rounds_done, stop.rounds
+        if done is None:
+            where = "while opening the run"
+        elif done:
+            where = f"after round {done} of {rounds} (the last complete one)"
+        else:
+            where = f"during round 1 of {rounds} (no round is complete)"
+        print(f"interrupted {where}; resume with: {resume_command(run_dir)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(format_table(metrics))
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
@@ -148,6 +170,11 @@ def self_command() -> str:
     return f"{shlex.quote(sys.executable)} -m fedskill.cli"
 
 
+def resume_command(run_dir: Path) -> str:
+    """The command line that continues the run in ``run_dir``, quoted to paste into a shell."""
+    return f"{self_command()} train --resume {shlex.quote(str(run_dir))}"
+
+
 def _audit(args: argparse.Namespace) -> int:
     """One line per check; exit 0 if all pass, 1 if any fails, 2 if RUN_DIR is not a run."""
     run = open_run(args.run_dir)  # NotARunDir: main prints it and exits with EXIT_USAGE
@@ -171,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, RunDirError, NotARunDir) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # `train` says where it stopped; `audit` and `report` have nothing to resume
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

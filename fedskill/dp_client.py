@@ -36,6 +36,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
@@ -217,6 +218,11 @@ class PrivateTrainer:
         decision = self.engine.check_round()
         if not decision.allowed:
             self._outcomes[round_index] = RoundOutcome(0, True, decision.reason)
+            # Said even without a progress bar: the client stops contributing to the model.
+            tqdm.write(
+                f"round {round_index + 1}/{self.config.federation.rounds}: client {self.client.id} does not train "
+                f"({decision.reason})"
+            )
             return None
         config, engine = self.config, self.engine
         dp, fed = config.dp, config.federation

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import sys
+import zipfile
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -25,6 +28,7 @@ from audit.schema import (
     CHECKPOINT_GLOB,
     CHECKPOINTS_DIR,
     CONFIG_FILE,
+    LEDGER_FILE,
     METRICS_FILE,
     PROTOTYPES_PLOT_FILE,
     SECAGG_PARTICIPATION_FILE,
@@ -59,6 +63,23 @@ from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
 
 class RunDirError(ValueError):
     """A run directory that cannot be resumed; the CLI reports it and exits with code 2."""
+
+
+class ResumableRunDir(RunDirError):
+    """``--out`` names an unfinished run; the CLI completes the message with the command that resumes it."""
+
+    def __init__(self, run_dir: Path) -> None:
+        super().__init__(f"{run_dir} already exists and is an unfinished run directory")
+        self.run_dir = run_dir
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`. ``rounds_done`` rounds are checkpointed and ``--resume``
+    carries on after them; None if the run's checkpoints had not been read yet."""
+
+    def __init__(self, rounds_done: int | None, rounds: int) -> None:
+        super().__init__(rounds_done, rounds)
+        self.rounds_done, self.rounds = rounds_done, rounds
 
 
 @dataclass
@@ -122,16 +143,108 @@ def save_checkpoint(run_dir: Path, federation: Federation) -> None:
     os.replace(partial, final)  # a crash mid-write never leaves a truncated checkpoint
 
 
-def load_latest_checkpoint(run_dir: Path, federation: Federation) -> None:
-    checkpoints = sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))
-    if not checkpoints:
-        return
-    state = torch.load(checkpoints[-1], weights_only=True)
-    federation.server.rounds_done = int(state["rounds_done"])
-    federation.server.shared = state["shared"].numpy()
-    federation.server.centroids = state["centroids"].numpy()
-    for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
-        client.prototypes = prototypes
+DAMAGED_SUFFIX = ".damaged"  # a damaged checkpoint moved aside; CHECKPOINT_GLOB no longer matches it
+
+# What torch.load raises on a truncated, overwritten or foreign file (weights_only=True).
+_CHECKPOINT_READ_ERRORS = (
+    OSError,
+    EOFError,
+    RuntimeError,
+    KeyError,
+    ValueError,
+    pickle.UnpicklingError,
+    zipfile.BadZipFile,
+)
+
+
+class DamagedCheckpoint(Exception):
+    """A checkpoint that cannot be read, or whose tensors do not fit the run's federation."""
+
+
+def _checkpoint_layout(federation: Federation) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Name -> (shape, dtype) of every tensor ``save_checkpoint`` writes for this federation."""
+    server = federation.server
+    client_prototypes = (len(federation.clients), *federation.clients[0].prototypes.shape)
+    return {
+        "rounds_done": ((), torch.int64),
+        "shared": (server.shared.shape, torch.float64),
+        "centroids": (server.centroids.shape, torch.float64),
+        "client_prototypes": (client_prototypes, torch.float64),
+    }
+
+
+def read_checkpoint(path: Path, federation: Federation) -> dict[str, torch.Tensor]:
+    """The checkpoint's tensors, or :class:`DamagedCheckpoint` saying what is wrong with it."""
+    try:
+        state = torch.load(path, weights_only=True)
+    except _CHECKPOINT_READ_ERRORS as err:
+        # torch's messages run to paragraphs; their first sentence says what failed.
+        detail = str(err).strip().split("\n")[0].split(". ")[0]
+        raise DamagedCheckpoint(f"unreadable: {type(err).__name__}" + (f": {detail}" if detail else "")) from None
+    if not isinstance(state, dict):
+        raise DamagedCheckpoint(f"holds a {type(state).__name__}, not the named tensors of a checkpoint")
+    for name, (shape, dtype) in _checkpoint_layout(federation).items():
+        tensor = state.get(name)
+        if not isinstance(tensor, torch.Tensor):
+            raise DamagedCheckpoint(f"has no {name} tensor")
+        if (tuple(tensor.shape), tensor.dtype) != (shape, dtype):
+            raise DamagedCheckpoint(
+                f"its {name} is {tensor.dtype} of shape {tuple(tensor.shape)}; this run needs {dtype} of shape {shape}"
+            )
+    if path.name != checkpoint_name(int(state["rounds_done"])):
+        raise DamagedCheckpoint(f"holds the state after {int(state['rounds_done'])} rounds, not what its name says")
+    return state
+
+
+def load_latest_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Path, str]]:
+    """Load the newest intact checkpoint into ``federation`` (none: it stays at round 0).
+
+    Returns the newer checkpoints that are damaged, newest first, each with what is wrong
+    with it; they are left in place (:func:`set_aside` moves them)."""
+    damaged = []
+    for path in sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB), reverse=True):
+        try:
+            state = read_checkpoint(path, federation)
+        except DamagedCheckpoint as err:
+            damaged.append((path, str(err)))
+            continue
+        federation.server.rounds_done = int(state["rounds_done"])
+        federation.server.shared = state["shared"].numpy()
+        federation.server.centroids = state["centroids"].numpy()
+        for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
+            client.prototypes = prototypes
+        break
+    return damaged
+
+
+def set_aside(damaged: list[tuple[Path, str]]) -> None:
+    """Rename each damaged checkpoint to ``<name>.damaged``, so that the next resume does not
+    trip on it again and the bytes stay there to inspect, and say so, one line each."""
+    for path, problem in damaged:
+        aside = path.with_name(path.name + DAMAGED_SUFFIX)
+        os.replace(path, aside)
+        tqdm.write(f"warning: {path} is damaged ({problem}); moved it aside to {aside.name}", file=sys.stderr)
+
+
+def _rounds_checkpointed_per_ledger(run_dir: Path) -> int:
+    """How many rounds the ledger proves were checkpointed. A round starts only from the
+    checkpoint of the one before it, so every round with a round entry but the newest had
+    its checkpoint written (the newest may have been interrupted before its own)."""
+    rounds = {e["round"] for e in read_entries(run_dir / LEDGER_FILE) if e["kind"] == LedgerKind.ROUND}
+    return max(len(rounds) - 1, 0)
+
+
+def _restore_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Path, str]]:
+    """The newest intact checkpoint into ``federation``; the damaged newer ones, to set aside.
+    Refuses to start again from round 1 when rounds were checkpointed but none is intact."""
+    damaged = load_latest_checkpoint(run_dir, federation)
+    if federation.server.rounds_done == 0 and (damaged or _rounds_checkpointed_per_ledger(run_dir)):
+        found = "; ".join(f"{path.name}: {problem}" for path, problem in damaged) or "none found"
+        raise RunDirError(
+            f"{run_dir / CHECKPOINTS_DIR} has no intact checkpoint ({found}) but the ledger records completed "
+            "rounds; refusing to start the run again from round 1"
+        )
+    return damaged
 
 
 # --- evaluation --------------------------------------------------------------------------
@@ -188,16 +301,46 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
 
 
 def prepare_run_dir(config: Config, out: Path) -> Path:
-    if out.exists():
-        raise RunDirError(f"{out} already exists; choose a new --out or --resume it")
-    out.mkdir(parents=True)
+    """Create ``out``, or take it if it is an empty directory (as ``git init`` does), and write
+    the run's configuration into it. Anything already in ``out`` is refused, never touched."""
+    if (out / CONFIG_FILE).is_file():
+        finished = finished_rounds(out)
+        if finished is not None:
+            raise RunDirError(
+                f"{out} already exists and holds a run that finished at round {finished}; choose a new --out"
+            )
+        raise ResumableRunDir(out)
+    try:
+        if out.exists() and not out.is_dir():
+            raise RunDirError(f"{out} already exists and is not a directory; choose a new --out")
+        if out.is_dir() and any(out.iterdir()):
+            raise RunDirError(
+                f"{out} already exists, is not empty and is not a run directory (no {CONFIG_FILE}); "
+                "choose a new or empty --out"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunDirError(f"cannot make {out} the run directory: {err.strerror or err}") from None
     save_config(config, out / CONFIG_FILE)
     return out
 
 
+def finished_rounds(run_dir: Path) -> int | None:
+    """The rounds a finished run did (its ledger's run_end record), or None if it has not finished."""
+    try:
+        ends = [e["rounds_done"] for e in read_entries(run_dir / LEDGER_FILE) if e["kind"] == LedgerKind.RUN_END]
+    except ValueError as err:  # an unreadable line: resuming onto it would hide the damage
+        raise RunDirError(f"its ledger is damaged ({err}); refusing to touch {run_dir}") from None
+    return ends[-1] if ends else None
+
+
 def resume_run_dir(run_dir: Path) -> Config:
+    """The configuration of the unfinished run in ``run_dir``; reads, never writes."""
     if not (run_dir / CONFIG_FILE).is_file():
         raise RunDirError(f"{run_dir} is not a run directory (no {CONFIG_FILE})")
+    finished = finished_rounds(run_dir)
+    if finished is not None:
+        raise RunDirError(f"run already finished at round {finished}; nothing to do")
     return load_config(run_dir / CONFIG_FILE)
 
 
@@ -335,18 +478,47 @@ def _account_interrupted_attempt(private: dict[int, PrivateTrainer], recorder: R
 # --- the run -----------------------------------------------------------------------------
 
 
+@dataclass
+class _OnDisk:
+    """What a resume would carry on after, kept current while training."""
+
+    rounds_done: int | None = None  # None: the run's checkpoints have not been read yet
+
+
 def train(
     config: Config,
     run_dir: Path,
     progress: bool = True,
     on_round: Callable[[RoundReport], None] = lambda report: None,
 ) -> dict:
+    """Train into ``run_dir``, continuing from its newest intact checkpoint if it has one.
+
+    Ctrl-C raises :class:`TrainingInterrupted` (a ``KeyboardInterrupt``) with the rounds
+    checkpointed so far; the ledger then verifies up to its last complete entry."""
+    on_disk = _OnDisk()
+    try:
+        return _train(config, run_dir, progress, on_round, on_disk)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(on_disk.rounds_done, config.federation.rounds) from None
+
+
+def _train(
+    config: Config, run_dir: Path, progress: bool, on_round: Callable[[RoundReport], None], on_disk: _OnDisk
+) -> dict:
     federation = build_federation(config)
-    load_latest_checkpoint(run_dir, federation)
+    damaged = _restore_checkpoint(run_dir, federation)
+    resuming = any(read_entries(run_dir / LEDGER_FILE))
     recorder = RunRecorder(run_dir)
     fed = config.federation
+    # It may refuse (a DP client's accountant state is missing): damaged checkpoints stay put until it has not.
     local = build_local_training(federation, config, recorder)
-    if federation.server.rounds_done == 0 and not any(read_entries(recorder.ledger.path)):
+    set_aside(damaged)
+    on_disk.rounds_done = federation.server.rounds_done
+    if resuming:
+        done = federation.server.rounds_done
+        where = f"after round {done} of {fed.rounds}" if done else f"at round 1 of {fed.rounds} (no round was complete)"
+        tqdm.write(f"resuming {run_dir} {where}")
+    if federation.server.rounds_done == 0 and not resuming:
         recorder.ledger.append_record(
             RunStartRecord(
                 config=config_to_dict(config), secagg=config.secagg.enabled, privacy=privacy_declaration(config)
@@ -370,6 +542,7 @@ def train(
         for client_id, trainer in local.private.items():
             recorder.ledger.append(LedgerKind.DP_ROUND, **trainer.ledger_fields(round_index))
         save_checkpoint(run_dir, federation)
+        on_disk.rounds_done = federation.server.rounds_done
         if report is not None:
             on_round(report)
     projections = _project(federation, recorder)
@@ -412,8 +585,7 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
             # Nothing was committed: the next round starts from the last good state.
             federation.server.rounds_done = round_index + 1
             recorder.ledger.append_record(RoundRecord(round=round_index, included=[], skipped=True, reason=str(abort)))
-            if progress:
-                tqdm.write(f"round {round_index + 1}: skipped ({abort})")
+            tqdm.write(f"round {round_index + 1}/{fed.rounds}: skipped ({abort})")
             return None
     recorder.ledger.append_record(
         RoundRecord(round=round_index, included=list(report.included), skipped=False, reason=None)
@@ -434,17 +606,25 @@ def project_clients(federation: Federation) -> dict[int, Projection]:
 
 
 def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Projection]:
-    """Algorithm 2, once per client, after the last round; its output stays on the client."""
+    """Algorithm 2, once per client, after the last round; its output stays on the client.
+
+    A client whose projection entry is already in the ledger (a run interrupted during
+    projection) is not recorded again: the projection is a function of the final
+    checkpoint, so it is the same, and the audit allows one per client."""
     projections = project_clients(federation)
+    recorded = {e["client"] for e in read_entries(recorder.ledger.path) if e["kind"] == LedgerKind.PROJECTION}
     for client in federation.clients:
+        if client.id in recorded:
+            continue
         projection = projections[client.id]
         last_steps = client.train_segments.step_mask.sum(1) - 1
         windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
-        recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds - 1)
         plot_prototype_segments(
             windows,
             projection.usage,
             recorder.client_dir(client.id) / PROTOTYPES_PLOT_FILE,
             f"client {client.id}: projected prototypes (share of its training segments)",
         )
+        # The ledger entry last: a recorded projection has all its files.
+        recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds - 1)
     return projections
