@@ -2,8 +2,9 @@
 
 A run directory holds everything a run produced; ``audit.schema`` names its files and
 ledger records, ``docs/audit.md`` describes them. ``--resume RUN_DIR`` reloads the run's
-configuration and newest checkpoint and carries on; all training randomness is derived
-from (seed, round, client), so the result equals that of an uninterrupted run.
+configuration and newest intact checkpoint (damaged newer ones are set aside) and carries
+on; all training randomness is derived from (seed, round, client), so the result equals
+that of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -330,7 +331,7 @@ def finished_rounds(run_dir: Path) -> int | None:
     try:
         ends = [e["rounds_done"] for e in read_entries(run_dir / LEDGER_FILE) if e["kind"] == LedgerKind.RUN_END]
     except ValueError as err:  # an unreadable line: resuming onto it would hide the damage
-        raise RunDirError(f"its ledger is damaged ({err}); refusing to touch {run_dir}") from None
+        raise RunDirError(f"the run's ledger is damaged ({err}); refusing to touch {run_dir}") from None
     return ends[-1] if ends else None
 
 

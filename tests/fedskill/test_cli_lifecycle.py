@@ -120,6 +120,18 @@ def test_resume_of_a_finished_run_refuses_and_changes_nothing(finished_run):
     assert _hashes(finished_run) == before
 
 
+def test_resume_onto_a_ledger_with_an_unreadable_line_refuses_and_changes_nothing(tmp_path):
+    run = prepare_run_dir(config_from_dict(_tiny(2)), tmp_path / "run")
+    (run / "ledger.jsonl").write_text("{not json\n")
+    before = _hashes(run)
+    result = _cli("train", "--resume", run, "--no-progress")
+    assert (result.returncode, result.stderr) == (
+        2,
+        f"error: the run's ledger is damaged ({run / 'ledger.jsonl'}:1: not valid JSON); refusing to touch {run}\n",
+    )
+    assert _hashes(run) == before
+
+
 # -- item 4: Ctrl-C -----------------------------------------------------------------------
 
 
