@@ -17,7 +17,7 @@ from collections import deque
 
 import numpy as np
 
-from fedskill.data.types import Trajectory
+from fedskill.data.types import SourceMetadata, Trajectory
 
 # Row 0 is at the top; "w" is a wall. The classic options layout (Sutton, Precup & Singh).
 LAYOUT = (
@@ -63,6 +63,14 @@ DEFAULT_EXPLORATION = 0.05
 # references.py account for the cap exactly anyway, so any exploration rate is supported.
 MAX_STEPS = 200
 DEFAULT_N_TRAJECTORIES = 14195  # the paper's Table 1
+
+METADATA = SourceMetadata(
+    feature_names=tuple(f"{whose} {axis} / {SIZE - 1}" for whose in ("agent", "target") for axis in ("row", "column")),
+    action_names=ACTIONS,
+    ordinal_actions=False,
+    segment_length=8,  # the paper's m for the grid-world (section 4.1.1)
+    evaluation_subset="all",  # no negative trajectories (paper section 4.3)
+)
 
 
 def style_name(style: int) -> str:

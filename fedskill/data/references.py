@@ -30,9 +30,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from fedskill.data.gridworld import MAX_STEPS, N_STYLES, STATE_DIM, Expert
+from fedskill.data.types import Trajectory
+from fedskill.data.windows import stacked_windows
 
 
 def oracle_action_probs(states: np.ndarray, styles: np.ndarray | int, expert: Expert | None = None) -> np.ndarray:
@@ -120,3 +124,40 @@ class WindowBayesPredictor:
         posterior = self._posterior(positions, slots, real)
         policy = self.expert.policy[:, slots, positions[:, -1]]  # (g, N, 4)
         return np.einsum("ng,gna->na", posterior, policy)
+
+
+# --- the two predictors as a source's references (fedskill.data.types.ReferencePredictor) ---
+
+
+class OracleReference:
+    """``oracle_action_probs`` over the steps of whole trajectories, from their styles."""
+
+    name = "oracle"
+
+    def __init__(self, expert: Expert) -> None:
+        self.expert = expert
+
+    def predict(self, trajectories: Sequence[Trajectory], window_length: int) -> np.ndarray:
+        probs = []
+        for t in trajectories:
+            if t.style is None:
+                raise ValueError(f"the oracle needs every trajectory's latent style; trajectory {t.id} has none")
+            probs.append(oracle_action_probs(t.states, t.style, self.expert))
+        return np.concatenate(probs)
+
+
+class WindowBayesReference:
+    """``WindowBayesPredictor`` over the model's windows of whole trajectories."""
+
+    name = "window_bayes"
+
+    def __init__(self, expert: Expert) -> None:
+        self.expert = expert
+        # One predictor per window length: building one propagates the occupancy over the
+        # whole horizon, and every client's test set asks for the same m.
+        self._by_length: dict[int, WindowBayesPredictor] = {}
+
+    def predict(self, trajectories: Sequence[Trajectory], window_length: int) -> np.ndarray:
+        if window_length not in self._by_length:
+            self._by_length[window_length] = WindowBayesPredictor(self.expert, window_length)
+        return self._by_length[window_length].predict(stacked_windows(trajectories, window_length))

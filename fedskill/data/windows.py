@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
+
+from fedskill.data.types import Trajectory
 
 
 def step_windows(states: np.ndarray, m: int) -> np.ndarray:
@@ -20,3 +24,8 @@ def step_windows(states: np.ndarray, m: int) -> np.ndarray:
     padded = np.concatenate([np.zeros((m - 1, states.shape[1]), dtype=states.dtype), states])
     rows = np.arange(len(states))[:, None] + np.arange(m)[None, :]
     return padded[rows]
+
+
+def stacked_windows(trajectories: Sequence[Trajectory], m: int) -> np.ndarray:
+    """Windows (N, m, d) of every step of the trajectories, concatenated in order."""
+    return np.concatenate([step_windows(t.states, m) for t in trajectories])

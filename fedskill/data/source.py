@@ -1,0 +1,45 @@
+"""Data sources: from settings and a seed to trajectories, metadata and exact references.
+
+A source is a frozen dataclass of its settings with ``load(seed)``, deterministic in both.
+``SOURCES`` maps the name a configuration gives (``data.source``) to the class, whose
+fields are that source's configuration keys. The data types the sources return are in
+``fedskill.data.types``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from fedskill.data import gridworld
+from fedskill.data.gridworld import DEFAULT_EXPLORATION, DEFAULT_N_TRAJECTORIES, Expert, generate_gridworld
+from fedskill.data.references import OracleReference, WindowBayesReference
+from fedskill.data.sepsis import SepsisSource
+from fedskill.data.types import SourceData
+
+
+class DataSource(Protocol):
+    def __init__(self, **settings: Any) -> None: ...
+
+    def load(self, seed: int) -> SourceData:
+        """The source's data for ``seed``: the same settings and seed give the same data."""
+        ...
+
+
+@dataclass(frozen=True)
+class GridworldSource:
+    """The four-rooms grid-world (``fedskill.data.gridworld``) with its oracle and window-Bayes."""
+
+    n_trajectories: int = DEFAULT_N_TRAJECTORIES
+    exploration: float = DEFAULT_EXPLORATION
+
+    def load(self, seed: int) -> SourceData:
+        expert = Expert(self.exploration)
+        return SourceData(
+            trajectories=tuple(generate_gridworld(self.n_trajectories, seed=seed, exploration=self.exploration)),
+            metadata=gridworld.METADATA,
+            references=(OracleReference(expert), WindowBayesReference(expert)),
+        )
+
+
+SOURCES: dict[str, type[DataSource]] = {"gridworld": GridworldSource, "sepsis": SepsisSource}
