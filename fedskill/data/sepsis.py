@@ -16,13 +16,15 @@ this is simulated benchmark data, not a secret.
 
 The arrays are read from the wheel's ``envs/assets/dynamics.npz`` without importing the
 ``icu_sepsis`` package, whose ``__init__`` imports gym and gymnasium only to register
-environments (install it with ``pip install --no-deps icu-sepsis==2.0.1``).
+environments; ``requirements/sepsis.txt`` installs the wheel without its dependencies.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.util
+import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -34,7 +36,12 @@ import numpy as np
 from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
 
 PACKAGE = "icu_sepsis"
+RELEASE = "2.0.1"  # the release requirements/sepsis.txt pins
 DYNAMICS_FILE = ("envs", "assets", "dynamics.npz")  # inside the installed package directory
+# The arrays of that release (also those of the upstream repository's main branch): the data
+# and every number in docs/sepsis.md follow from them.
+DYNAMICS_SHA256 = "36498f924c693c6be7ae18f3ce9e1a8e48d41f80f2cc553b3993b1373c8a9109"
+INSTALL = "pip install --no-deps -r requirements/sepsis.txt"
 
 N_STATES = 716
 N_LIVE = 713  # states 0..712 are patients under treatment
@@ -113,7 +120,7 @@ def dynamics_path() -> Path:
         path = Path(location, *DYNAMICS_FILE)
         if path.is_file():
             return path
-    raise FileNotFoundError("the icu-sepsis MDP is not installed: pip install --no-deps icu-sepsis==2.0.1")
+    raise FileNotFoundError(f"the icu-sepsis MDP is not installed: {INSTALL}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,9 +155,12 @@ class SepsisMDP:
             raise ValueError("a live state from which survival is impossible")
 
     @classmethod
-    def load(cls, path: Path | None = None) -> SepsisMDP:
-        """The MDP as shipped in icu-sepsis 2.0.1 (``dynamics_path``), or from ``path``; read-only."""
-        with np.load(dynamics_path() if path is None else path) as arrays:  # r_mat is not needed
+    def load(cls) -> SepsisMDP:
+        """The MDP as shipped in icu-sepsis 2.0.1 (``dynamics_path``), read-only."""
+        raw = dynamics_path().read_bytes()
+        if hashlib.sha256(raw).hexdigest() != DYNAMICS_SHA256:
+            raise ValueError(f"{dynamics_path()} is not the icu-sepsis {RELEASE} MDP: {INSTALL}")
+        with np.load(io.BytesIO(raw)) as arrays:  # r_mat is not needed
             tables = {
                 "transition": arrays["tx_mat"],
                 "policy": arrays["expert_policy"],

@@ -4,6 +4,8 @@ its exact references checked against Monte Carlo on sampled stays."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
+from fedskill.data import sepsis
 from fedskill.data.sepsis import (
     ABSORBING,
     ACTION_SPACES,
@@ -20,6 +23,7 @@ from fedskill.data.sepsis import (
     LEVELS,
     LOG_ZSCORED_FEATURES,
     N_LIVE,
+    RELEASE,
     SURVIVAL,
     ZSCORED_FEATURES,
     SepsisActions,
@@ -34,7 +38,14 @@ from fedskill.data.sepsis import (
 from fedskill.data.source import SOURCES
 from fedskill.data.types import DIED, SURVIVED
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sepsis.yaml"
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "configs" / "sepsis.yaml"
+REQUIREMENTS = ROOT / "requirements" / "sepsis.txt"
+# Every test that reads the MDP; without the wheel they say how to install it.
+needs_mdp = pytest.mark.skipif(
+    importlib.util.find_spec("icu_sepsis") is None,
+    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
+)
 IV = ACTION_SPACES["iv"]
 # The live state where conditioning on survival moves the clinicians' IV-level distribution
 # most (level 1: 0.290 -> 0.259), so that rollouts from it can tell the two apart.
@@ -65,12 +76,36 @@ def within_binomial(counts: np.ndarray, probs: np.ndarray, z: float) -> bool:
 # --- the arrays ---------------------------------------------------------------------------
 
 
+def test_the_requirement_pins_the_release_whose_arrays_are_checked():
+    """requirements/sepsis.txt and fedskill.data.sepsis name the same release; where it is
+    installed, it is that release (its arrays' hash is checked on every load)."""
+    pins = [line.split()[0] for line in REQUIREMENTS.read_text().splitlines() if line and not line.startswith("#")]
+    assert pins == [f"icu-sepsis=={RELEASE}"]
+    if importlib.util.find_spec("icu_sepsis") is not None:
+        assert importlib.metadata.version("icu-sepsis") == RELEASE
+
+
+@needs_mdp
 def test_the_arrays_are_found_without_importing_the_package():
     path = dynamics_path()
     assert path.name == "dynamics.npz" and path.parent.name == "assets"
     assert "icu_sepsis" not in sys.modules and "gym" not in sys.modules
 
 
+def test_a_missing_package_says_how_to_install_it(monkeypatch):
+    monkeypatch.setattr(sepsis, "PACKAGE", "no_such_package_here")
+    with pytest.raises(FileNotFoundError, match="--no-deps -r requirements/sepsis.txt"):
+        dynamics_path()
+
+
+@needs_mdp
+def test_other_arrays_than_the_pinned_releases_are_refused(monkeypatch):
+    monkeypatch.setattr(sepsis, "DYNAMICS_SHA256", "0" * 64)
+    with pytest.raises(ValueError, match=f"not the icu-sepsis {RELEASE} MDP"):
+        SepsisMDP.load()
+
+
+@needs_mdp
 def test_the_shipped_tables_have_the_documented_semantics(mdp: SepsisMDP):
     """Shapes, end states and distributions are checked on load (SepsisMDP.__post_init__);
     here: what loading must refuse, and the facts docs/sepsis.md states."""
@@ -90,6 +125,7 @@ def test_the_shipped_tables_have_the_documented_semantics(mdp: SepsisMDP):
         dataclasses.replace(mdp, transition=leaking)
 
 
+@needs_mdp
 def test_the_feature_names_are_the_centre_columns(mdp: SepsisMDP):
     """create_rl_table.py's order: 4 "binary", 32 z-scored, 11 log z-scored. The first four
     columns show their shifts; the SOFA column is (almost) affine in the per-state mean SOFA
@@ -108,6 +144,7 @@ def test_the_feature_names_are_the_centre_columns(mdp: SepsisMDP):
     assert np.corrcoef(column["GCS"], sofa)[0, 1] < -0.5
 
 
+@needs_mdp
 def test_survival_values_solve_the_bellman_equation(mdp: SepsisMDP):
     v, q = mdp.survival, mdp.action_survival
     assert (v[DEATH], v[SURVIVAL]) == (0.0, 1.0)
@@ -119,6 +156,7 @@ def test_survival_values_solve_the_bellman_equation(mdp: SepsisMDP):
 # --- the cohort ---------------------------------------------------------------------------
 
 
+@needs_mdp
 def test_the_cohort_is_deterministic_in_the_seed_and_follows_the_tables(mdp: SepsisMDP):
     cohort = simulate_cohort(mdp, 400, seed=7, max_steps=5)
     again = simulate_cohort(mdp, 400, seed=7, max_steps=5)
@@ -144,6 +182,7 @@ def test_the_cohort_is_deterministic_in_the_seed_and_follows_the_tables(mdp: Sep
     assert (mdp.transition[cohort.states[rows, last], cohort.actions[rows, last], end_state] > 0).all()
 
 
+@needs_mdp
 @pytest.mark.parametrize("actions", ["iv", "joint"])
 def test_the_source_gives_the_cohort_as_trajectories(mdp: SepsisMDP, actions: SepsisActions):
     data = SepsisSource(n_trajectories=300, actions=actions, max_steps=20).load(5)
@@ -175,6 +214,7 @@ def test_the_source_refuses_bad_settings():
 # --- the exact references, against Monte Carlo -----------------------------------------------
 
 
+@needs_mdp
 def test_a_survivors_action_follows_the_survivor_policy_even_past_the_record(mdp: SepsisMDP, rollouts):
     """Among the stays from CONDITIONED_STATE that survive, the first action's frequencies are
     pi(a | s) Q(s, a) / V(s), although most of them outlast their 2-action record; and these
@@ -193,6 +233,7 @@ def test_a_survivors_action_follows_the_survivor_policy_even_past_the_record(mdp
     assert not within_binomial(iv_counts, IV.marginal(within_record / within_record.sum()), z=4.0)
 
 
+@needs_mdp
 def test_window_bayes_is_the_survivor_policy_at_the_windows_last_state(mdp: SepsisMDP, rollouts):
     """Second steps of survivors, grouped by their window of m = 2 states (CONDITIONED_STATE,
     s_1): at every frequent window the action frequencies are the window-Bayes prediction,
@@ -218,6 +259,7 @@ def calibration_z(survivors: list, predicted: np.ndarray, n_actions: int) -> np.
     return (taken - predicted).sum(axis=0) / np.sqrt((predicted * (1 - predicted)).sum(axis=0))
 
 
+@needs_mdp
 def test_the_references_are_calibrated_over_a_whole_survivor_cohort(mdp: SepsisMDP):
     """Over every survivor step of a cohort (default start, the 20-action record), the actions
     taken minus the predicted probabilities sum to zero within their standard error, per
@@ -235,6 +277,7 @@ def test_the_references_are_calibrated_over_a_whole_survivor_cohort(mdp: SepsisM
     assert np.abs(calibration_z(survivors, misplaced, LEVELS)).max() > 10.0
 
 
+@needs_mdp
 def test_the_references_refuse_what_they_are_not_exact_for(mdp: SepsisMDP):
     data = SepsisSource(n_trajectories=50).load(3)
     died = next(t for t in data.trajectories if t.outcome == DIED)
