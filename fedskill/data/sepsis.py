@@ -21,13 +21,12 @@ environments; ``requirements/sepsis.txt`` installs the wheel without its depende
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import importlib.util
 import io
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -95,7 +94,7 @@ class ActionSpace:
 
 
 _JOINT = np.arange(N_JOINT_ACTIONS)
-ACTION_SPACES: dict[str, ActionSpace] = {
+ACTION_SPACES: dict[SepsisActions, ActionSpace] = {
     # The paper's 5 actions: the IV-fluid level, marginal over the vasopressor level.
     "iv": ActionSpace(tuple(f"IV fluid level {f}" for f in range(LEVELS)), _JOINT // LEVELS, ordinal=True),
     # All 25: a grid of two doses, which no single order ranks.
@@ -121,6 +120,36 @@ def dynamics_path() -> Path:
         if path.is_file():
             return path
     raise FileNotFoundError(f"the icu-sepsis MDP is not installed: {INSTALL}")
+
+
+@dataclass(frozen=True, eq=False)
+class RowSampler:
+    """Inverse-CDF draws from the rows of a table of distributions, reading only each row's
+    nonzero entries (at most 213 of the transition table's 716 columns)."""
+
+    support: np.ndarray  # (rows, W) each row's columns of positive probability, in order, then padding
+    cdf: np.ndarray  # (rows, W) cumulative probabilities over the support, 1.0 from the last one on
+
+    @classmethod
+    def of(cls, probs: np.ndarray) -> RowSampler:
+        """For probabilities (rows, K), every row a distribution."""
+        rows, columns = np.nonzero(probs > 0)  # row-major: by row, then by column
+        counts = np.bincount(rows, minlength=len(probs))
+        place = np.arange(len(rows)) - np.repeat(np.cumsum(counts) - counts, counts)
+        support = np.zeros((len(probs), counts.max()), dtype=np.int64)
+        support[rows, place] = columns
+        kept = np.zeros(support.shape)
+        kept[rows, place] = probs[rows, columns]
+        cdf = np.cumsum(kept, axis=1)
+        # x / x is exactly 1, so the last positive entry's cdf (and the padding's) is 1.0 even
+        # when a row sums to slightly below 1: a uniform u < 1 never passes it.
+        cdf /= cdf[:, -1:]
+        return cls(support, cdf)
+
+    def draw(self, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One column per entry of ``rows``, from its row's distribution."""
+        position = (self.cdf[rows] <= rng.random(len(rows))[:, None]).sum(axis=1)
+        return self.support[rows, position]
 
 
 @dataclass(frozen=True, eq=False)
@@ -157,9 +186,10 @@ class SepsisMDP:
     @classmethod
     def load(cls) -> SepsisMDP:
         """The MDP as shipped in icu-sepsis 2.0.1 (``dynamics_path``), read-only."""
-        raw = dynamics_path().read_bytes()
+        path = dynamics_path()
+        raw = path.read_bytes()
         if hashlib.sha256(raw).hexdigest() != DYNAMICS_SHA256:
-            raise ValueError(f"{dynamics_path()} is not the icu-sepsis {RELEASE} MDP: {INSTALL}")
+            raise ValueError(f"{path} is not the icu-sepsis {RELEASE} MDP: {INSTALL}")
         with np.load(io.BytesIO(raw)) as arrays:  # r_mat is not needed
             tables = {
                 "transition": arrays["tx_mat"],
@@ -220,7 +250,7 @@ class SepsisMDP:
         return self.policy[live] * self.action_survival[live] / self.survival[live, None]
 
 
-@functools.cache
+@cache
 def shipped_mdp() -> SepsisMDP:
     """``SepsisMDP.load()`` once per process: the tables never change and take seconds to read."""
     return SepsisMDP.load()
@@ -241,36 +271,6 @@ class Cohort:
     def truncated(self) -> np.ndarray:
         """(n,) bool: the stay outlasted its record."""
         return self.stay_lengths > self.lengths
-
-
-@dataclass(frozen=True, eq=False)
-class RowSampler:
-    """Inverse-CDF draws from the rows of a table of distributions, reading only each row's
-    nonzero entries (at most 213 of the transition table's 716 columns)."""
-
-    support: np.ndarray  # (rows, W) each row's columns of positive probability, in order, then padding
-    cdf: np.ndarray  # (rows, W) cumulative probabilities over the support, 1.0 from the last one on
-
-    @classmethod
-    def of(cls, probs: np.ndarray) -> RowSampler:
-        """For probabilities (rows, K), every row a distribution."""
-        rows, columns = np.nonzero(probs > 0)  # row-major: by row, then by column
-        counts = np.bincount(rows, minlength=len(probs))
-        place = np.arange(len(rows)) - np.repeat(np.cumsum(counts) - counts, counts)
-        support = np.zeros((len(probs), counts.max()), dtype=np.int64)
-        support[rows, place] = columns
-        kept = np.zeros(support.shape)
-        kept[rows, place] = probs[rows, columns]
-        cdf = np.cumsum(kept, axis=1)
-        # x / x is exactly 1, so the last positive entry's cdf (and the padding's) is 1.0 even
-        # when a row sums to slightly below 1: a uniform u < 1 never passes it.
-        cdf /= cdf[:, -1:]
-        return cls(support, cdf)
-
-    def draw(self, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One column per entry of ``rows``, from its row's distribution."""
-        position = (self.cdf[rows] <= rng.random(len(rows))[:, None]).sum(axis=1)
-        return self.support[rows, position]
 
 
 def simulate_cohort(mdp: SepsisMDP, n: int, seed: int, max_steps: int = DEFAULT_MAX_STEPS) -> Cohort:

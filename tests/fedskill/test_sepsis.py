@@ -8,6 +8,7 @@ import importlib.metadata
 import importlib.util
 import sys
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -205,6 +206,7 @@ def test_the_source_gives_the_cohort_as_trajectories(mdp: SepsisMDP, actions: Se
 
 
 def test_the_source_refuses_bad_settings():
+    assert set(ACTION_SPACES) == set(get_args(SepsisActions))
     with pytest.raises(ValueError, match="actions"):
         SepsisSource(actions="vaso")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="at least 1"):
