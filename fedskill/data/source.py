@@ -2,8 +2,13 @@
 
 A source is a frozen dataclass of its settings with ``load(seed)``, deterministic in both.
 ``SOURCES`` maps the name a configuration gives (``data.source``) to the class, whose
-fields are that source's configuration keys. The data types the sources return are in
-``fedskill.data.types``.
+fields are that source's configuration keys::
+
+    data = SOURCES[name](**settings).load(seed)
+    evaluated = data.metadata.evaluated(test_trajectories)
+    rows = {r.name: r.predict(evaluated, m) for r in data.references}
+
+The data types the sources return are in ``fedskill.data.types``.
 """
 
 from __future__ import annotations
@@ -11,14 +16,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from fedskill.data import gridworld
 from fedskill.data.gridworld import DEFAULT_EXPLORATION, DEFAULT_N_TRAJECTORIES, Expert, generate_gridworld
+from fedskill.data.gridworld import METADATA as GRIDWORLD_METADATA
 from fedskill.data.references import OracleReference, WindowBayesReference
 from fedskill.data.sepsis import SepsisSource
 from fedskill.data.types import SourceData
 
 
 class DataSource(Protocol):
+    """Built from its settings as keyword arguments (a configuration section's keys)."""
+
     def __init__(self, **settings: Any) -> None: ...
 
     def load(self, seed: int) -> SourceData:
@@ -37,7 +44,7 @@ class GridworldSource:
         expert = Expert(self.exploration)
         return SourceData(
             trajectories=tuple(generate_gridworld(self.n_trajectories, seed=seed, exploration=self.exploration)),
-            metadata=gridworld.METADATA,
+            metadata=GRIDWORLD_METADATA,
             references=(OracleReference(expert), WindowBayesReference(expert)),
         )
 
