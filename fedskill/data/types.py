@@ -47,7 +47,7 @@ class Trajectory:
 # Which test trajectories the metrics are computed on. The paper evaluates on the positive
 # trajectories only where a dataset has negative ones (section 4.1.1: sepsis survivors).
 EvaluationSubset = Literal["all", "survivors"]
-EVALUATION_SUBSETS: dict[str, Callable[[Trajectory], bool]] = {
+EVALUATION_SUBSETS: dict[EvaluationSubset, Callable[[Trajectory], bool]] = {
     "all": lambda trajectory: True,
     "survivors": lambda trajectory: trajectory.outcome == SURVIVED,
 }
