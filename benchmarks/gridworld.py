@@ -2,7 +2,7 @@
 
     python benchmarks/gridworld.py [--config PATH] [--rounds N] [--no-secagg]
 
-Targets (issue 2): local-model Jaccard, MI-AUC and MA-AUC each at least 0.97 of the
+Goals: local-model Jaccard, MI-AUC and MA-AUC each at least 0.97 of the
 window-Bayes predictor's; the whole run under 10 minutes on a 2-core machine.
 """
 

@@ -6,7 +6,7 @@
    plaintext aggregator and with secure aggregation, from the same state, on the default
    configuration and with 20 clients.
 2. End metrics of a full default training run with and without secure aggregation.
-Targets (issue 4): every final metric within 0.005; a secure round at most 1.5x a
+Goals: every final metric within 0.005; a secure round at most 1.5x a
 plaintext round on the default configuration.
 """
 

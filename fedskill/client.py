@@ -1,6 +1,6 @@
 """A client (one hospital): its private data, its own prototypes, and LocalUpdate.
 
-What a client keeps between rounds is only its prototypes (design section 4.1); the shared
+What a client keeps between rounds is only its prototypes (the server never needs them); the shared
 encoder and policy weights arrive from the server every round. Training randomness comes
 from generators seeded by (run seed, round, client), so any round can be replayed exactly,
 which is what makes ``--resume`` give the same result as an uninterrupted run.

@@ -105,7 +105,7 @@ class FederationConfig:
 
 @dataclass(frozen=True)
 class SecAggConfig:
-    """Secure aggregation of every upload (design section 5); off = the plaintext reference."""
+    """Secure aggregation of every upload (docs/secagg.md); off = the plaintext reference."""
 
     enabled: bool = True
     threshold: float = checked(2 / 3, STRICT_MAJORITY)  # fraction of an instance's clients needed to unmask
@@ -123,7 +123,7 @@ class SecAggConfig:
 
 @dataclass(frozen=True)
 class DPConfig:
-    """DP-SGD per client (design section 6); ``epsilon: None`` trains without privacy."""
+    """DP-SGD per client (docs/dp.md); ``epsilon: None`` trains without privacy."""
 
     epsilon: float | None = checked(None, POSITIVE)  # each client's target for the whole run
     delta: float | None = checked(None, OPEN_UNIT_INTERVAL)  # None: 1 / (10 public_units), one significant digit

@@ -10,7 +10,7 @@ state travels with the run's checkpoints through ``state_dict``). Each round it
    ``trajectory_batch`` / ``segment_batch``; an empty sample is a noise-only step;
 3. records the round for the ledger (``ledger_fields``).
 
-The loss in DP mode (design section 6: every data-dependent term a sum of per-unit terms):
+The loss in DP mode (every data-dependent term a sum of per-unit terms; docs/dp.md):
 
     L = 1/B * sum_{u in batch} l(u)  +  l3 L_d / (k (k - 1))  [+ mu/2 ||w - W||^2]
     l(u) = mean_{steps of u} CE  +  l1 mean_{segments of u} min_i ||r - p_i||^2

@@ -1,4 +1,4 @@
-"""The start-up decomposability self-test of a DP run (design section 6, audit check 5).
+"""The start-up decomposability self-test of a DP run (docs/dp.md; audit check 5).
 
 DP-SGD's guarantee needs every data-dependent loss term to be a sum of per-unit terms.
 Before any training, each DP run checks this on its own first client's data, through the

@@ -60,7 +60,8 @@ def evidence_loss(segment_distance: torch.Tensor, segment_mask: torch.Tensor) ->
     """L_e: each prototype is pulled to its nearest segment representation in the batch.
 
     The minimum runs over the whole batch, so this term couples units: it is not allowed
-    under DP-SGD (design section 6), which uses a decomposable replacement.
+    under DP-SGD, which needs a sum of per-unit terms and uses a decomposable replacement
+    (docs/dp.md).
     """
     return _unreal_segments_at_infinity(segment_distance, segment_mask).flatten(0, -2).min(0).values.sum()
 

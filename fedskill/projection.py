@@ -2,7 +2,7 @@
 
 Each prototype is replaced by the representation of the nearest training segment (its
 last step), so that it *is* a real segment the client can show as an explanation. The
-result is patient data: it stays on the client and is never uploaded (design section 4).
+result is patient data: it stays on the client and is never uploaded, and no round runs after it.
 """
 
 from __future__ import annotations

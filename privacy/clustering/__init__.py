@@ -1,4 +1,4 @@
-"""Prototype alignment by clustering on summed statistics (design section 4, steps 4-5).
+"""Prototype alignment by clustering on summed statistics, then each client's local match.
 
 The server never sees a prototype or a membership: each iteration it receives only the
 sum over clients of sum-compatible statistics, through a ``SumAggregator``. Clients keep

@@ -1,4 +1,4 @@
-"""DP-SGD for federated clients, model-agnostic (design section 6).
+"""DP-SGD for federated clients, model-agnostic (docs/dp.md).
 
 - ``engine.PrivacyEngine``: one client's calibrated noise, accountant, budget guard and
   CSPRNG, for the whole run; the front door.

@@ -1,6 +1,6 @@
 """Choosing the noise once for the whole planned training, and guarding the budget.
 
-Design section 6: for a target (epsilon, delta) the noise multiplier is chosen once, for
+For a target (epsilon, delta) the noise multiplier is chosen once, for
 all the DP-SGD steps the client is planned to take (rounds x local epochs x steps per
 epoch), so that the target is reached at the end of the plan and not before. Before each
 round the client asks the guard whether that round's planned steps would take it past

@@ -1,5 +1,5 @@
 """DP mode's losses are sums of per-unit terms: a unit's per-sample gradient does not
-depend on which other units share its batch (design section 6)."""
+depend on which other units share its batch (docs/dp.md, "The loss in DP mode")."""
 
 from functools import partial
 

@@ -1,8 +1,8 @@
-"""Review issue 12: attacks on secure aggregation, each reproduced, each refused.
-
-The reproductions of the review's findings were run first on the code before the fixes
-and failed there (the attack succeeded, or a bare OverflowError escaped); they now show
-the attack refused with a typed error. The other tests cover the rest of each fix.
+"""Attacks on secure aggregation by a server that lies (docs/secagg.md, "Threat model
+coverage"), each reproduced, each refused with a typed error: a sum of one or of too few
+clients, survivors split into pieces, a server-chosen graph, a re-run round unmasked for
+other survivors, a wrong share, an encoding that wraps. The other tests cover the rest of
+each defence.
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def _sparse_after_advertise():
 
 
 def test_sparse_survivors_split_into_pieces_are_refused_by_every_client():
-    """The review's attack: the server claims everyone but two far-apart cycles dropped at
+    """The attack: the server claims everyone but two far-apart cycles dropped at
     ShareKeys; each cycle keeps t = 3 holders per client, so each piece could be unmasked
     on its own. Every client of both pieces refuses to sign the survivor list."""
     deployment, graph, downloads = _sparse_after_advertise()
