@@ -32,18 +32,20 @@ $(BIN)/pip:
 	  echo "error: '$(PYTHON) -m venv' failed; on Debian/Ubuntu install the venv module: sudo apt install python3-venv (or python$$version-venv)" >&2; \
 	  exit 1; }
 
-# Three installs, each announced with what it installs and how long it took on a first
+# Four installs, each announced with what it installs and how long it took on a first
 # install from a fresh clone on a busy 2-core machine (README.md, "Install"). torch goes
 # first, on its own, so that TORCH_INDEX decides which build is installed and no later
 # dependency resolution pulls another one.
-$(STAMP): pyproject.toml | $(BIN)/pip
-	@echo "==> [1/3] upgrading pip (about 10 s)"
+$(STAMP): pyproject.toml requirements/sepsis.txt | $(BIN)/pip
+	@echo "==> [1/4] upgrading pip (about 10 s)"
 	$(PIP_INSTALL) --upgrade pip
-	@echo "==> [2/3] installing torch$(if $(TORCH_INDEX), from $(TORCH_INDEX)) (about 2.5 min from a local wheel; a download is about 200 MB for the CPU-only build, several GB for the CUDA build PyPI serves on Linux)"
+	@echo "==> [2/4] installing torch$(if $(TORCH_INDEX), from $(TORCH_INDEX)) (about 2.5 min from a local wheel; a download is about 200 MB for the CPU-only build, several GB for the CUDA build PyPI serves on Linux)"
 	@$(if $(TORCH_INDEX),:,echo "    for the CPU-only build: make TORCH_INDEX=https://download.pytorch.org/whl/cpu")
 	$(PIP_INSTALL)$(if $(TORCH_INDEX), --index-url $(TORCH_INDEX)) "torch>=2.3,<2.14"
-	@echo "==> [3/3] installing fedskill-secure and its dependencies: opacus, cryptography, scikit-learn, dp-accounting, matplotlib, pytest, ruff, mypy, ... (about 2 min)"
+	@echo "==> [3/4] installing fedskill-secure and its dependencies: opacus, cryptography, scikit-learn, dp-accounting, matplotlib, pytest, ruff, mypy, ... (about 2 min)"
 	$(PIP_INSTALL) -e ".[test,lint]"
+	@echo "==> [4/4] installing the sepsis cohort's MDP (icu-sepsis, 2 MB, without its gym dependencies; about 5 s)"
+	$(PIP_INSTALL) --no-deps -r requirements/sepsis.txt
 	@touch $(STAMP)
 	@echo "==> installed in $(VENV)"
 

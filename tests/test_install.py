@@ -51,6 +51,7 @@ def run_make(tmp_path: Path, python: Path | str, target: str = ".venv/bin/pip") 
     work.mkdir()
     shutil.copy(ROOT / "Makefile", work / "Makefile")
     shutil.copy(ROOT / "pyproject.toml", work / "pyproject.toml")
+    shutil.copytree(ROOT / "requirements", work / "requirements")
     return subprocess.run(
         ["make", "--no-print-directory", target, f"PYTHON={python}"],
         cwd=work,
@@ -110,8 +111,16 @@ def test_each_install_step_is_announced_and_torch_can_come_from_the_cpu_index() 
     )
     assert dry.returncode == 0, dry.stderr
     lines = dry.stdout.splitlines()
-    for step in ("[1/3] upgrading pip", "[2/3] installing torch", "[3/3] installing fedskill-secure"):
+    steps = (
+        "[1/4] upgrading pip",
+        "[2/4] installing torch",
+        "[3/4] installing fedskill-secure",
+        "[4/4] installing the sepsis",
+    )
+    for step in steps:
         assert any(step in line and "about" in line for line in lines), step
     torch = [line for line in lines if "pip install" in line and '"torch>=2.3,<2.14"' in line]
     assert len(torch) == 1 and "--index-url https://download.pytorch.org/whl/cpu" in torch[0]
     assert not any("--quiet" in line for line in lines)
+    # The sepsis wheel comes without its dependencies (gym), pinned by hash.
+    assert any("--no-deps -r requirements/sepsis.txt" in line for line in lines)
