@@ -30,6 +30,7 @@ federation:
   prototype_aggregation: cluster   # cluster (FedSkill) | average (FedSkill_Avg / FedSkill_Prox)
   clustering: kmeans     # kmeans | gmm
   clusters: 20           # K
+  match: one_to_one      # one_to_one (keeps prototypes distinct) | nearest (the paper's rule)
   clustering_max_iter: 100
   dropout_rate: 0.0      # simulation: chance a client vanishes in a round
 secagg:

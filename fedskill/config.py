@@ -16,6 +16,7 @@ from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type
 
 import yaml
 
+from privacy.clustering import MatchRule
 from privacy.secagg import SecAggParams
 
 
@@ -97,6 +98,9 @@ class FederationConfig:
     )
     clustering: Literal["kmeans", "gmm"] = "kmeans"
     clusters: int = checked(20, at_least(1))  # K; the paper uses K = k
+    # How a client matches its prototypes to the aligned clusters: one_to_one keeps them
+    # distinct (docs/secure_clustering.md); nearest is the paper's rule.
+    match: MatchRule = "one_to_one"
     clustering_max_iter: int = checked(100, at_least(1))
     # Simulation: each client vanishes in a round with this probability, at a random
     # secure-aggregation stage.
@@ -246,6 +250,12 @@ def _check_consistency(config: Config, source: str) -> None:
         raise ConfigError(
             f"{source}: model.prototypes ({config.model.prototypes}) is below "
             f"federation.clusters ({config.federation.clusters})"
+        )
+    if config.federation.match == "one_to_one" and config.model.prototypes != config.federation.clusters:
+        raise ConfigError(
+            f"{source}: federation.match one_to_one gives each of a client's {config.model.prototypes} prototypes "
+            f"its own cluster, so federation.clusters must equal model.prototypes "
+            f"(got {config.federation.clusters}); use federation.match: nearest for fewer clusters"
         )
 
 

@@ -56,16 +56,16 @@ class Alignment:
     iterations: int
 
 
-def align_kmeans(centroids, prototypes, aggregator, max_iter, purpose) -> Alignment:
-    clients = [KMeansClient(c, p) for c, p in prototypes.items()]
+def align_kmeans(centroids, prototypes, match_rule, aggregator, max_iter, purpose) -> Alignment:
+    clients = [KMeansClient(c, p, match_rule) for c, p in prototypes.items()]
     result = secure_kmeans(clients, aggregator, centroids, max_iter=max_iter, purpose=purpose)
     # Match runs on each client; memberships stay in its KMeansClient.
     matched = {c.client_id: c.match(result.centroids) for c in clients if c.client_id in result.included}
     return Alignment(result.centroids, matched, result.n_iter)
 
 
-def align_gmm(centroids, prototypes, aggregator, max_iter, purpose) -> Alignment:
-    clients = [GaussianMixtureClient(c, p) for c, p in prototypes.items()]
+def align_gmm(centroids, prototypes, match_rule, aggregator, max_iter, purpose) -> Alignment:
+    clients = [GaussianMixtureClient(c, p, match_rule) for c, p in prototypes.items()]
     result = secure_gmm(clients, aggregator, centroids, max_iter=max_iter, purpose=purpose)
     matched = {c.client_id: c.match(result.mixture) for c in clients if c.client_id in result.included}
     return Alignment(result.mixture.means, matched, result.n_iter)
@@ -131,6 +131,7 @@ def federated_round(
         alignment = ALIGNMENTS[fed.clustering](
             server.centroids,
             {c: updates[c].prototypes for c in included},
+            fed.match,
             aggregator,
             fed.clustering_max_iter,
             f"round{round_index}/{fed.clustering}",

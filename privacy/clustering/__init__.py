@@ -1,4 +1,4 @@
-"""Prototype alignment by clustering on summed statistics (design section 4, steps 4-5).
+"""Prototype alignment by clustering on summed statistics, then a local match.
 
 The server never sees a prototype or a membership: each iteration it receives only the
 sum over clients of sum-compatible statistics, through a ``SumAggregator``. Clients keep
@@ -21,6 +21,7 @@ from privacy.clustering.kmeans import (
     max_abs_kmeans_statistic,
     secure_kmeans,
 )
+from privacy.clustering.protocol import MATCH_RULES, MatchRule, assign
 
 __all__ = [
     "DiagonalGaussianMixture",
@@ -28,6 +29,9 @@ __all__ = [
     "GaussianMixtureResult",
     "KMeansClient",
     "KMeansResult",
+    "MATCH_RULES",
+    "MatchRule",
+    "assign",
     "centroid_error_bound",
     "max_abs_gmm_statistic",
     "max_abs_kmeans_statistic",

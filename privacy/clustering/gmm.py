@@ -90,9 +90,9 @@ class GaussianMixtureClient(ClusteringClient[DiagonalGaussianMixture]):
             log_density.sum(),
         )
 
-    def _labels(self, mixture: DiagonalGaussianMixture) -> np.ndarray:
-        # The most responsible component (= GaussianMixture.predict).
-        return log_weighted_densities(self.prototypes, mixture).argmax(axis=1)
+    def _cost(self, mixture: DiagonalGaussianMixture) -> np.ndarray:
+        # Nearest = the most responsible component (= GaussianMixture.predict).
+        return -log_weighted_densities(self.prototypes, mixture)
 
     def _centers(self, mixture: DiagonalGaussianMixture) -> np.ndarray:
         return mixture.means
@@ -130,17 +130,45 @@ def gmm_server_step(
     lower_bound = float(total_log_density / resp_sums.sum())
     # Quantization noise can push a (near-)zero sum below zero; the true value is >= 0.
     nk = np.maximum(resp_sums, 0.0) + _RESP_FLOOR
-    # A component with (almost) no responsibility keeps its mean and variance, like an
-    # empty K-means cluster: its estimate would be noise over noise under quantization.
-    present = (resp_sums >= min_responsibility)[:, None]
-    means = np.divide(weighted_sums, nk[:, None], out=previous.means.copy(), where=present)
+    # A component with (almost) no responsibility cannot be estimated (noise over noise
+    # under quantization) and, at weight ~0, would never win a prototype back.
+    present = resp_sums >= min_responsibility
+    means = np.divide(weighted_sums, nk[:, None], out=previous.means.copy(), where=present[:, None])
     # E[x^2] - mean^2 >= 0 mathematically; clamp what rounding or quantization undercuts.
     spread = np.maximum(weighted_squares / nk[:, None] - means**2, 0.0)
-    variances = np.where(present, spread + reg_covar, previous.variances)
-    mixture = DiagonalGaussianMixture(weights=nk / nk.sum(), means=means, variances=variances)
+    variances = np.where(present[:, None], spread + reg_covar, previous.variances)
+    weights = nk / nk.sum()
+    relocated = split_for_dead_components(weights, means, variances, present)
+    mixture = DiagonalGaussianMixture(weights=weights, means=means, variances=variances)
     # Against -inf on the first iteration the change is inf: never converged there.
-    converged = abs(lower_bound - state.lower_bound) < tol
+    converged = abs(lower_bound - state.lower_bound) < tol and not relocated
     return GaussianMixtureState(mixture=mixture, lower_bound=lower_bound, converged=converged)
+
+
+def split_for_dead_components(
+    weights: np.ndarray, means: np.ndarray, variances: np.ndarray, present: np.ndarray
+) -> int:
+    """Revive each component without responsibility (in place) by splitting the heaviest
+    live one along its coordinate of largest variance, as secure K-means does for an
+    empty cluster: the two means move one standard deviation apart along it, and they
+    share its weight and keep its variances. All inputs come from the M-step on sums.
+    Returns how many components were revived."""
+    alive = present.copy()
+    revived = 0
+    for dead in np.flatnonzero(~present):
+        if not alive.any():
+            break
+        donor = int(np.argmax(np.where(alive, weights, -np.inf)))
+        axis = int(np.argmax(variances[donor]))
+        step = np.sqrt(variances[donor, axis])
+        means[dead] = means[donor]
+        means[dead, axis] += step
+        means[donor, axis] -= step
+        variances[dead] = variances[donor]
+        weights[np.array([donor, dead])] = weights[donor] / 2
+        alive[dead] = True
+        revived += 1
+    return revived
 
 
 def initial_variance(aggregate: AggregateResult, dim: int, reg_covar: float) -> float:

@@ -1,19 +1,30 @@
 """Secure K-means (Lloyd) on summed statistics.
 
 Per iteration the server broadcasts K centroids; each client assigns each of its k
-prototypes to the nearest centroid and uploads one vector
+prototypes to a centroid by its match rule and uploads one vector
 
-    [ per-cluster sums (K*h) | per-cluster counts (K) | inertia (1) | changed (1) ]
+    [ per-cluster sums (K*h) | per-cluster sums of squares (K*h) | per-cluster counts (K)
+      | inertia (1) | changed (1) ]
 
 where ``changed`` counts its prototypes whose assignment differs from its previous
 iteration's (all k on the first iteration). The server sees only the sum over clients,
-divides sums by counts (an empty cluster keeps its centroid) and stops once the summed
-change count is 0 or after ``max_iter`` iterations.
+divides sums by counts and stops once the summed change count is 0 or after
+``max_iter`` iterations.
 
-The loop is scikit-learn's Lloyd (assign, then recompute), so from the same start and
-as long as no cluster empties it returns the centroids, ``n_iter_`` and (client-side)
-``labels_`` of ``KMeans(init=..., n_init=1, algorithm="lloyd", tol=0)`` on the union of
-all prototypes. See docs/secure_clustering.md for the limits.
+Match rules (``privacy.clustering.protocol.assign``): ``nearest`` is scikit-learn's Lloyd
+(assign each prototype to its nearest centroid, then recompute), so from the same start
+and as long as no cluster empties it returns the centroids, ``n_iter_`` and
+(client-side) ``labels_`` of ``KMeans(init=..., n_init=1, algorithm="lloyd",
+tol=0)`` on the union of all prototypes. ``one_to_one`` constrains every assignment step
+so that no two prototypes of one client share a cluster; each step is still optimal
+under the constraint and each update is the mean, so the within-cluster sum of squares
+never increases and the loop stops. The final local match is then the last assignment.
+
+An empty cluster is re-placed from aggregates only: the cluster with the largest
+within-cluster sum of squares is split in two along its coordinate of largest variance
+(both read from the summed squares), one half taking the empty cluster's place.
+scikit-learn re-places it at an individual far point instead, which the server here
+never sees. See docs/secure_clustering.md for the limits.
 """
 
 from __future__ import annotations
@@ -25,13 +36,18 @@ from typing import Sequence
 import numpy as np
 
 from privacy.aggregation import AggregateResult, SumAggregator
-from privacy.clustering.protocol import ClusteringClient, pack, run_iterations, start_run, unpack
+from privacy.clustering.protocol import ClusteringClient, assign, pack, run_iterations, start_run, unpack
+
+
+def squared_distances(points: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """n x K squared Euclidean distances."""
+    return ((points[:, None, :] - centroids[None, :, :]) ** 2).sum(axis=2)
 
 
 def nearest_centroid(points: np.ndarray, centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index of each point's nearest centroid (squared Euclidean; ties go to the
     lowest index, like np.argmin and scikit-learn) and the squared distance to it."""
-    squared = ((points[:, None, :] - centroids[None, :, :]) ** 2).sum(axis=2)
+    squared = squared_distances(points, centroids)
     labels = squared.argmin(axis=1)
     return labels, squared[np.arange(len(points)), labels]
 
@@ -40,17 +56,24 @@ class KMeansClient(ClusteringClient[np.ndarray]):
     """A client's side of secure K-means; its prototypes and memberships stay here."""
 
     def upload(self, centroids: np.ndarray) -> np.ndarray:
-        labels, squared = nearest_centroid(self.prototypes, centroids)
+        squared = self._cost(centroids)
+        labels = assign(squared, self.match_rule)
         if self.assignment is None:
             changed = len(labels)  # first iteration: everything counts as changed
         else:
             changed = int(np.count_nonzero(labels != self.assignment))
         self.assignment = labels
         members = np.eye(len(centroids))[labels]  # k x K one-hot memberships
-        return pack(members.T @ self.prototypes, members.sum(axis=0), squared.sum(), changed)
+        return pack(
+            members.T @ self.prototypes,
+            members.T @ self.prototypes**2,
+            members.sum(axis=0),
+            squared[np.arange(len(labels)), labels].sum(),
+            changed,
+        )
 
-    def _labels(self, centroids: np.ndarray) -> np.ndarray:
-        return nearest_centroid(self.prototypes, centroids)[0]
+    def _cost(self, centroids: np.ndarray) -> np.ndarray:
+        return squared_distances(self.prototypes, centroids)
 
     def _centers(self, centroids: np.ndarray) -> np.ndarray:
         return centroids
@@ -73,12 +96,47 @@ def kmeans_server_step(state: KMeansState, aggregate: AggregateResult) -> KMeans
     """The server's whole computation in one iteration: the next centroids from the
     summed statistics. It never receives an individual client's vector."""
     n_clusters, dim = state.centroids.shape
-    sums, counts, inertia, changed = unpack(aggregate.sum, (n_clusters, dim), (n_clusters,), (), ())
+    sums, squares, counts, inertia, changed = unpack(
+        aggregate.sum, (n_clusters, dim), (n_clusters, dim), (n_clusters,), (), ()
+    )
     # Counts and change counts are integers; comparing with 0.5 keeps these decisions
     # exact under secure aggregation's quantization noise (which is far below 0.5).
     nonempty = counts >= 0.5
     centroids = np.divide(sums, counts[:, None], out=state.centroids.copy(), where=nonempty[:, None])
-    return KMeansState(centroids=centroids, inertia=float(inertia), converged=bool(changed < 0.5))
+    relocated = split_for_empty_clusters(centroids, sums, squares, counts)
+    return KMeansState(centroids=centroids, inertia=float(inertia), converged=bool(changed < 0.5) and not relocated)
+
+
+def split_for_empty_clusters(centroids: np.ndarray, sums: np.ndarray, squares: np.ndarray, counts: np.ndarray) -> int:
+    """Re-place each empty cluster's centroid (in place) by splitting the cluster of
+    largest within-cluster sum of squares along its coordinate of largest variance:
+    the two centres move one standard deviation apart along it. Only summed statistics
+    are used. Returns how many clusters were re-placed; a cluster stays where it is when
+    no cluster has two distinct members to split."""
+    counts = counts.copy()  # a view into the aggregate, which must stay as received
+    members = np.maximum(counts, 1.0)[:, None]
+    variances = np.maximum(squares / members - (sums / members) ** 2, 0.0)  # per cluster and coordinate
+    within = variances.sum(axis=1) * counts
+    splittable = counts >= 1.5  # at least two members, exactly under quantization noise
+    relocated = 0
+    for empty in np.flatnonzero(counts < 0.5):
+        if not np.any(splittable & (within > 0)):
+            break
+        donor = int(np.argmax(np.where(splittable, within, -np.inf)))
+        axis = int(np.argmax(variances[donor]))
+        step = np.sqrt(variances[donor, axis])
+        centroids[empty] = centroids[donor]
+        centroids[empty, axis] += step
+        centroids[donor, axis] -= step
+        # Each half holds about half the members and a quarter of the spread: the next
+        # empty cluster splits another cluster unless this one still dominates.
+        halves = np.array([donor, empty])
+        counts[halves] = counts[donor] / 2
+        within[halves] = within[donor] / 4
+        variances[empty] = variances[donor]
+        splittable[halves] = counts[donor] >= 1.5
+        relocated += 1
+    return relocated
 
 
 @dataclass(frozen=True)
@@ -127,10 +185,11 @@ def secure_kmeans(
 def max_abs_kmeans_statistic(k: int, dim: int, coordinate_bound: float) -> float:
     """Largest |entry| of one client's K-means upload when it holds k prototypes of
     dimension ``dim`` and every prototype and centroid coordinate lies in [-B, B]:
-    a cluster sum is at most k*B, a count or change count at most k, the inertia at
-    most k*dim*(2B)^2. The aggregator's clip must be at least this."""
+    a cluster sum is at most k*B, a sum of squares at most k*B^2, a count or change
+    count at most k, the inertia at most k*dim*(2B)^2. The aggregator's clip must be at
+    least this."""
     bound = float(coordinate_bound)
-    return max(k * bound, float(k), k * dim * (2 * bound) ** 2)
+    return max(k * bound, k * bound**2, float(k), k * dim * (2 * bound) ** 2)
 
 
 def centroid_error_bound(sum_error: float, coordinate_bound: float) -> float:

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Callable, Generic, Protocol, Sequence, TypeVar
+from typing import Callable, Generic, Literal, Protocol, Sequence, TypeVar, get_args
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from privacy.aggregation import AggregateResult, SumAggregator
 
@@ -43,18 +44,45 @@ class ServerState(Protocol[ModelT_co]):
 
 StateT = TypeVar("StateT", bound=ServerState)
 
+MatchRule = Literal["nearest", "one_to_one"]
+MATCH_RULES: tuple[MatchRule, ...] = get_args(MatchRule)
+
+
+def assign(cost: np.ndarray, rule: MatchRule) -> np.ndarray:
+    """Each of a client's k prototypes (rows) to one of K clusters (columns) of ``cost``.
+
+    ``nearest`` (the paper's rule): each prototype to its cheapest cluster, ties to the
+    lowest index. Two prototypes of one client can land in one cluster; the match then
+    makes them identical, and identical prototypes get identical gradients and never
+    separate again. ``one_to_one``: the assignment of minimal total cost in which no two
+    of the client's prototypes share a cluster (Hungarian algorithm; needs k <= K), so a
+    client's prototypes stay as distinct as the centres are.
+    """
+    if rule == "nearest":
+        return cost.argmin(axis=1)
+    if rule == "one_to_one":
+        if cost.shape[0] > cost.shape[1]:
+            raise ValueError(
+                f"a one-to-one match of {cost.shape[0]} prototypes needs as many clusters, got {cost.shape[1]}"
+            )
+        rows, columns = linear_sum_assignment(cost)
+        return columns[np.argsort(rows)]
+    raise ValueError(f"unknown match rule {rule!r}; expected one of {MATCH_RULES}")
+
 
 @dataclass(eq=False)
 class ClusteringClient(ABC, Generic[ModelT]):
     """Client-side state of one clustering run. None of it is ever uploaded.
 
     ``prototypes`` (k x h) are the client's own; ``assignment`` is its current
-    membership per prototype (None until known). ``active`` turns False for good once
-    the client's vector is missing from an iteration's sum (it dropped out).
+    membership per prototype (None until known), made by ``match_rule``. ``active`` turns
+    False for good once the client's vector is missing from an iteration's sum (it
+    dropped out).
     """
 
     client_id: int
     prototypes: np.ndarray
+    match_rule: MatchRule = "nearest"
     active: bool = field(default=True, init=False)
     assignment: np.ndarray | None = field(default=None, init=False)
 
@@ -82,8 +110,8 @@ class ClusteringClient(ABC, Generic[ModelT]):
         """This iteration's statistics vector, computed locally from the broadcast."""
 
     @abstractmethod
-    def _labels(self, model: ModelT) -> np.ndarray:
-        """Local hard assignment of each prototype under the final model."""
+    def _cost(self, model: ModelT) -> np.ndarray:
+        """k x K cost of putting each prototype in each cluster of ``model``."""
 
     @abstractmethod
     def _centers(self, model: ModelT) -> np.ndarray:
@@ -93,12 +121,12 @@ class ClusteringClient(ABC, Generic[ModelT]):
         """Local match: each prototype replaced by the centre of its own cluster.
 
         The assignment is recomputed against the final model (scikit-learn does the same
-        final E-step for ``labels_``) and kept here; it never leaves the client. A client
-        that dropped out of the run keeps its prototypes unchanged.
+        final E-step for ``labels_``) with ``match_rule`` and kept here; it never leaves
+        the client. A client that dropped out of the run keeps its prototypes unchanged.
         """
         if not self.active:
             return self.prototypes.copy()
-        self.assignment = self._labels(model)
+        self.assignment = assign(self._cost(model), self.match_rule)
         return self._centers(model)[self.assignment].copy()
 
 

@@ -3,6 +3,7 @@ of all prototypes, the server's view, dropouts, and the clip bounds."""
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from dataclasses import dataclass
 
@@ -19,6 +20,7 @@ from privacy.clustering import (
     DiagonalGaussianMixture,
     GaussianMixtureClient,
     KMeansClient,
+    assign,
     centroid_error_bound,
     max_abs_gmm_statistic,
     max_abs_kmeans_statistic,
@@ -27,7 +29,7 @@ from privacy.clustering import (
 )
 from privacy.clustering import gmm as gmm_module
 from privacy.clustering import kmeans as kmeans_module
-from privacy.clustering.kmeans import nearest_centroid
+from privacy.clustering.kmeans import KMeansState, kmeans_server_step, nearest_centroid
 from privacy.secagg import SecAggParams, SecureAggregator
 
 
@@ -88,12 +90,12 @@ def blob_case(seed: int, n_clients: int = 4, k: int = 6, spread: float = 0.05):
     return prototypes, init
 
 
-def kmeans_clients(prototypes):
-    return [KMeansClient(client_id=i, prototypes=p) for i, p in enumerate(prototypes)]
+def kmeans_clients(prototypes, match_rule="nearest"):
+    return [KMeansClient(client_id=i, prototypes=p, match_rule=match_rule) for i, p in enumerate(prototypes)]
 
 
-def gmm_clients(prototypes):
-    return [GaussianMixtureClient(client_id=i, prototypes=p) for i, p in enumerate(prototypes)]
+def gmm_clients(prototypes, match_rule="nearest"):
+    return [GaussianMixtureClient(client_id=i, prototypes=p, match_rule=match_rule) for i, p in enumerate(prototypes)]
 
 
 def sklearn_kmeans(union, init, max_iter):
@@ -102,7 +104,7 @@ def sklearn_kmeans(union, init, max_iter):
 
 
 def kmeans_counts(call: Call, n_clusters: int, dim: int) -> np.ndarray:
-    return call.result.sum[n_clusters * dim : n_clusters * dim + n_clusters]
+    return call.result.sum[2 * n_clusters * dim : 2 * n_clusters * dim + n_clusters]
 
 
 def kmeans_changes(call: Call) -> float:
@@ -189,7 +191,7 @@ def test_kmeans_cap_matches_sklearn_cut_short():
     np.testing.assert_array_equal(np.concatenate([c.assignment for c in clients]), reference.labels_)
 
 
-def test_empty_cluster_keeps_its_centroid():
+def test_an_empty_cluster_is_re_placed_by_splitting_the_widest_cluster_from_sums_only():
     prototypes, init = uniform_case(3)
     far = np.full((1, init.shape[1]), 50.0)  # nearest centroid of no prototype
     clients = kmeans_clients(prototypes)
@@ -198,11 +200,33 @@ def test_empty_cluster_keeps_its_centroid():
     result = secure_kmeans(clients, aggregator, np.vstack([init, far]))
 
     n_clusters, dim = init.shape[0] + 1, init.shape[1]
-    assert all(kmeans_counts(call, n_clusters, dim)[-1] == 0 for call in aggregator.calls)
-    np.testing.assert_array_equal(result.centroids[-1], far[0])
-    # A cluster that never has members does not influence the others.
-    reference = sklearn_kmeans(np.concatenate(prototypes), init, max_iter=300)
-    np.testing.assert_allclose(result.centroids[:-1], reference.cluster_centers_, rtol=0, atol=1e-12)
+    first = aggregator.calls[0].result.sum
+    assert kmeans_counts(aggregator.calls[0], n_clusters, dim)[-1] == 0
+    # The split the server makes is a function of the first sum alone: recompute it.
+    sums, squares = first[: n_clusters * dim].reshape(n_clusters, dim), first[n_clusters * dim : 2 * n_clusters * dim]
+    counts = kmeans_counts(aggregator.calls[0], n_clusters, dim)
+    means = sums / np.maximum(counts, 1)[:, None]
+    variances = squares.reshape(n_clusters, dim) / np.maximum(counts, 1)[:, None] - means**2
+    donor = int(np.argmax(variances.sum(1) * counts))
+    axis = int(np.argmax(variances[donor]))
+    after_split = means[donor].copy()
+    after_split[axis] += np.sqrt(variances[donor, axis])
+    state = kmeans_server_step(
+        KMeansState(np.vstack([init, far]), np.nan, False), AggregateResult(first, aggregator.calls[0].result.included)
+    )
+    np.testing.assert_allclose(state.centroids[-1], after_split, atol=1e-12)
+    assert not state.converged  # a re-placed centroid always gets another iteration
+    # It takes members from then on, and the run ends with no cluster empty.
+    assert kmeans_counts(aggregator.calls[-1], n_clusters, dim).min() >= 1
+    assert result.converged
+
+
+def test_a_cluster_is_left_in_place_when_no_cluster_can_be_split():
+    # Two identical prototypes and three centroids: nothing has spread to split.
+    clients = kmeans_clients([np.zeros((1, 2)), np.zeros((1, 2))])
+    result = secure_kmeans(clients, RecordingAggregator(), np.array([[0.0, 0.0], [5.0, 5.0], [9.0, 0.0]]))
+    np.testing.assert_array_equal(result.centroids, [[0.0, 0.0], [5.0, 5.0], [9.0, 0.0]])
+    assert result.converged
 
 
 def test_match_replaces_each_prototype_by_its_own_clusters_centroid():
@@ -304,14 +328,14 @@ def test_gmm_initial_variance_is_the_mean_squared_distance_to_the_nearest_centro
 # --------------------------------------------------------------------------- shared protocol
 
 
-def run_kmeans(prototypes, aggregator, init, **options):
-    clients = kmeans_clients(prototypes)
+def run_kmeans(prototypes, aggregator, init, match_rule="nearest", **options):
+    clients = kmeans_clients(prototypes, match_rule)
     result = secure_kmeans(clients, aggregator, init, **options)
     return clients, result, result.centroids
 
 
-def run_gmm(prototypes, aggregator, init, **options):
-    clients = gmm_clients(prototypes)
+def run_gmm(prototypes, aggregator, init, match_rule="nearest", **options):
+    clients = gmm_clients(prototypes, match_rule)
     result = secure_gmm(clients, aggregator, init, **options)
     return clients, result, result.mixture
 
@@ -358,7 +382,7 @@ def test_upload_layouts():
     run_gmm(prototypes, gmm_calls, init)
     kmeans_shapes = {v.shape for call in kmeans_calls.calls for v in call.inputs.values()}
     gmm_shapes = {v.shape for call in gmm_calls.calls[1:] for v in call.inputs.values()}
-    assert kmeans_shapes == {(n_clusters * dim + n_clusters + 2,)}
+    assert kmeans_shapes == {(2 * n_clusters * dim + n_clusters + 2,)}
     assert gmm_shapes == {(2 * n_clusters * dim + n_clusters + 1,)}
 
 
@@ -489,3 +513,76 @@ def test_gmm_through_secure_aggregation_equals_sklearn_em(seed):
     assert result.n_iter == reference.n_iter_
     np.testing.assert_allclose(result.mixture.means, reference.means_, rtol=0, atol=1e-6)
     np.testing.assert_allclose(result.mixture.weights, reference.weights_, rtol=0, atol=1e-6)
+
+
+# --------------------------------------------------------------- the one-to-one match
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 5), st.integers(0, 2), st.integers(0, 2**32 - 1))
+def test_one_to_one_assignment_is_injective_and_of_minimal_total_cost(k, extra, seed):
+    cost = np.random.default_rng(seed).uniform(0, 1, (k, k + extra)).round(1)  # rounding makes ties
+    labels = assign(cost, "one_to_one")
+    assert len(set(labels.tolist())) == k
+    best = min(sum(cost[i, p[i]] for i in range(k)) for p in itertools.permutations(range(k + extra), k))
+    assert cost[np.arange(k), labels].sum() == pytest.approx(best, abs=1e-12)
+
+
+def test_one_to_one_needs_as_many_clusters_as_prototypes():
+    with pytest.raises(ValueError, match="needs as many clusters"):
+        assign(np.zeros((3, 2)), "one_to_one")
+
+
+@pytest.mark.parametrize("name", ALGORITHMS)
+def test_nearest_match_collapses_a_clients_prototypes_and_one_to_one_does_not(name):
+    # Each client holds two prototypes near each of three centres, and there are six
+    # clusters started at client 0's prototypes: the nearest rule puts both of a pair in one.
+    prototypes = blob_case(0, n_clients=3, k=6, spread=0.02)[0]
+
+    def distinct_after_match(rule):
+        clients, _, model = ALGORITHMS[name][0](prototypes, RecordingAggregator(), prototypes[0], rule)
+        return [len(np.unique(client.match(model).round(9), axis=0)) for client in clients]
+
+    assert min(distinct_after_match("nearest")) < 6  # the paper's rule: duplicates
+    assert distinct_after_match("one_to_one") == [6, 6, 6]
+
+
+def constrained_lloyd(prototypes, init, max_iter=100):
+    """Plaintext reference of the one-to-one K-means: every client's assignment step is a
+    minimal-cost one-to-one matching; the update step is the mean."""
+    centroids = init.copy()
+    for _ in range(max_iter):
+        labels = [assign(((p[:, None, :] - centroids[None]) ** 2).sum(2), "one_to_one") for p in prototypes]
+        union, members = np.concatenate(prototypes), np.concatenate(labels)
+        new = np.array([union[members == j].mean(0) for j in range(len(centroids))])
+        if np.array_equal(new, centroids):
+            break
+        centroids = new
+    return centroids, labels
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_one_to_one_kmeans_through_secure_aggregation_equals_its_plaintext_reference(seed):
+    rng = np.random.default_rng(seed)
+    prototypes = [rng.uniform(-1, 1, (5, 3)) for _ in range(3)]
+    init = prototypes[0] + rng.normal(0, 0.05, (5, 3))
+    aggregator = SecureAggregator(
+        roster=range(3), params=SecAggParams(threshold=1.0, clip=max_abs_kmeans_statistic(5, 3, 1.0), bits=64)
+    )
+    clients = kmeans_clients(prototypes, "one_to_one")
+    calls = RecordingAggregator()
+    plain = secure_kmeans(kmeans_clients(prototypes, "one_to_one"), calls, init)
+    secure = secure_kmeans(clients, aggregator, init)
+    reference, labels = constrained_lloyd(prototypes, init)
+
+    bound = centroid_error_bound(aggregator.quantization_bound(3), 1.0)
+    np.testing.assert_allclose(secure.centroids, reference, rtol=0, atol=bound)
+    np.testing.assert_allclose(plain.centroids, reference, rtol=0, atol=1e-12)
+    for client, expected in zip(clients, labels):
+        client.match(secure.centroids)
+        np.testing.assert_array_equal(client.assignment, expected)
+    # Every cluster holds exactly one prototype of each client, so none empties, and the
+    # within-cluster sum of squares never increases.
+    assert all(np.array_equal(kmeans_counts(call, 5, 3), np.full(5, 3.0)) for call in calls.calls)
+    inertias = [call.result.sum[-2] for call in calls.calls]
+    assert all(later <= earlier + 1e-12 for earlier, later in zip(inertias, inertias[1:]))
