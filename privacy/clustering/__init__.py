@@ -21,6 +21,7 @@ from privacy.clustering.kmeans import (
     max_abs_kmeans_statistic,
     secure_kmeans,
 )
+from privacy.clustering.protocol import MATCH_RULES, MatchRule, assign
 
 __all__ = [
     "DiagonalGaussianMixture",
@@ -28,6 +29,9 @@ __all__ = [
     "GaussianMixtureResult",
     "KMeansClient",
     "KMeansResult",
+    "MATCH_RULES",
+    "MatchRule",
+    "assign",
     "centroid_error_bound",
     "max_abs_gmm_statistic",
     "max_abs_kmeans_statistic",
