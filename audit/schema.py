@@ -83,11 +83,15 @@ class LedgerKind(StrEnum):
 
 @dataclass(frozen=True)
 class RunStartRecord:
+    """The run's start: its envelope ``time`` is when the run began."""
+
     config: dict[str, Any]  # the resolved configuration, as in config.yaml
     secagg: bool  # False: plaintext aggregation (--no-secagg)
     # {unit (a PrivacyUnit), adjacency, target_epsilon, delta, accountant, public_units}, every
     # value null in a non-private run; public_units is each site's declared size
     privacy: dict[str, Any]
+    software_version: str | None  # the installed fedskill-secure distribution's version
+    git_commit: str | None  # HEAD of the checkout the trainer ran from; null when not a git checkout
 
 
 @dataclass(frozen=True)
@@ -102,10 +106,16 @@ class DecomposabilitySelftestRecord:
     controls_detected: dict[str, bool]  # coupled negative control -> caught
 
 
+# Every ``round`` field below, and ``after_round``, is the round's number as people count
+# it: 1 for the first round, R for the last (the trainer counts from 0 internally). Check 1
+# refuses a number below 1 or one that goes back.
+ROUND_NUMBER_FIELDS = ("round", "after_round")
+
+
 @dataclass(frozen=True)
 class SecAggInstanceRecord:
     round: int
-    purpose: str  # e.g. "round3/weights"
+    purpose: str  # e.g. "round3/weights" (round 3's weights)
     session: str  # hex
     participants: dict[str, list[int]]  # stage -> clients whose message the server accepted
     dropouts: dict[str, list[int]]  # stage -> clients missing by then
@@ -145,7 +155,7 @@ class ProjectionRecord:
 
     client: int
     n_prototypes: int
-    after_round: int
+    after_round: int  # the last round's number
     file: str  # client_file(client, PROJECTION_FILE)
 
 

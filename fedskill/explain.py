@@ -5,10 +5,16 @@ client can show what each skill means by drawing that segment. On the grid-world
 the agent's path over the window (start marked by a dot, end by an arrow head) and the
 target, on the four-rooms map. The figure shows real training data: it is written to the
 client's private directory only.
+
+Not every prototype is a skill the client uses: a prototype no training segment is nearest
+to (usage 0) explains nothing, and several prototypes may have become the same segment.
+The figure marks both, and :func:`prototype_counts` says how many distinct and used
+prototypes a client has (``metrics.json``, the table at the end of ``train``).
 """
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import matplotlib
@@ -16,38 +22,104 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 
 from fedskill.data.gridworld import FEATURE_SCALE, LAYOUT  # noqa: E402
+from fedskill.projection import Projection  # noqa: E402
+
+# Prototypes closer than this, coordinate by coordinate, are one prototype: aligned
+# prototypes that share a centroid are equal up to float noise, not bit for bit.
+DISTINCT_DECIMALS = 9
+
+PATH_COLOUR, TARGET_COLOUR, UNUSED_COLOUR = "tab:blue", "tab:red", "0.6"
 
 
-def plot_prototype_segments(windows: np.ndarray, weights: np.ndarray, path: Path, title: str) -> None:
-    """``windows``: (k, m, 4) the prototypes' segments; ``weights``: (k,) the share of the
-    client's training segments nearest to each projected prototype (``Projection.usage``),
-    shown in each panel's title."""
+@dataclass(frozen=True)
+class PrototypeCounts:
+    k: int  # prototypes per client
+    distinct: int  # distinct rows of the client's prototypes before projection (rounded to 1e-9)
+    used: int  # projected prototypes that are nearest to at least one training segment
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+def prototype_counts(prototypes: np.ndarray, projection: Projection) -> PrototypeCounts:
+    """``prototypes``: (k, h) the client's prototypes before projection; ``projection``: theirs."""
+    distinct = np.unique(np.round(prototypes, DISTINCT_DECIMALS), axis=0)
+    return PrototypeCounts(len(prototypes), len(distinct), int(np.count_nonzero(projection.usage)))
+
+
+def _first_with_same_segment(segment_index: np.ndarray) -> dict[int, int]:
+    """Prototype -> the first earlier prototype projected onto the same training segment."""
+    first: dict[int, int] = {}
+    duplicates = {}
+    for i, segment in enumerate(segment_index.tolist()):
+        if segment in first:
+            duplicates[i] = first[segment]
+        else:
+            first[segment] = i
+    return duplicates
+
+
+def _share(usage: float) -> str:
+    """A share in whole percent, where a used prototype never reads 0%."""
+    return "<1%" if 0 < usage < 0.005 else f"{usage:.0%}"
+
+
+def _legend_handles() -> list[Line2D]:
+    return [
+        Line2D([], [], color=PATH_COLOUR, lw=2, label="path over the segment"),
+        Line2D([], [], color=PATH_COLOUR, marker="o", ls="", ms=4, label="start"),
+        Line2D([], [], color=PATH_COLOUR, marker=r"$\rightarrow$", ls="", ms=9, label="end (arrow head)"),
+        Line2D([], [], color=TARGET_COLOUR, marker="*", ls="", ms=9, label="target"),
+        Line2D([], [], color=UNUSED_COLOUR, lw=2, label="UNUSED: no training segment is nearest to it"),
+        Line2D([], [], ls="", label="pN  x%: prototype N, share of training segments nearest to it"),
+    ]
+
+
+def plot_prototype_segments(windows: np.ndarray, projection: Projection, path: Path, title: str) -> None:
+    """``windows``: (k, m, 4) the prototypes' segments. Each panel's title gives the share of
+    the client's training segments nearest to that projected prototype (``Projection.usage``);
+    unused prototypes are drawn in grey, and a prototype projected onto the same segment as
+    an earlier one names it."""
     k = len(windows)
+    usage = projection.usage
+    duplicates = _first_with_same_segment(projection.segment_index)
     columns = min(k, 5)
     rows = -(-k // columns)
     walls = np.array([[cell == "w" for cell in row] for row in LAYOUT])
-    fig, axes = plt.subplots(rows, columns, figsize=(2.2 * columns, 2.4 * rows), squeeze=False)
+    fig, axes = plt.subplots(
+        rows, columns, figsize=(2.2 * columns, 2.5 * rows + 1.4), squeeze=False, layout="constrained"
+    )
     for i, ax in enumerate(axes.flat):
         ax.set_axis_off()
         if i >= k:
             continue
-        ax.imshow(walls, cmap="Greys", vmin=0, vmax=1.4)
+        used = usage[i] > 0
+        path_colour, target_colour = (PATH_COLOUR, TARGET_COLOUR) if used else (UNUSED_COLOUR, UNUSED_COLOUR)
+        ax.imshow(walls, cmap="Greys", vmin=0, vmax=1.4, alpha=1.0 if used else 0.3)
         real = windows[i][np.abs(windows[i]).sum(1) > 0] * FEATURE_SCALE  # drop padding rows
         rows_, cols_ = real[:, 0], real[:, 1]
-        ax.plot(cols_, rows_, "-", color="tab:blue", lw=2)
-        ax.plot(cols_[0], rows_[0], "o", color="tab:blue", ms=4)
+        ax.plot(cols_, rows_, "-", color=path_colour, lw=2)
+        ax.plot(cols_[0], rows_[0], "o", color=path_colour, ms=4)
         if len(real) > 1:
             ax.annotate(
                 "",
                 xy=(cols_[-1], rows_[-1]),
                 xytext=(cols_[-2], rows_[-2]),
-                arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 2},
+                arrowprops={"arrowstyle": "->", "color": path_colour, "lw": 2},
             )
-        ax.plot(real[-1, 3], real[-1, 2], "*", color="tab:red", ms=9)
-        ax.set_title(f"p{i}  {weights[i]:.0%}", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        ax.plot(real[-1, 3], real[-1, 2], "*", color=target_colour, ms=9)
+        notes = ([] if used else ["UNUSED"]) + ([f"same segment as p{duplicates[i]}"] if i in duplicates else [])
+        # Always two lines, so that every row of panels lines up.
+        ax.set_title(f"p{i}  {_share(usage[i])}\n{', '.join(notes)}", fontsize=8, color="black" if used else "0.4")
+    used_count = int(np.count_nonzero(usage))
+    segments = len(set(projection.segment_index.tolist()))
+    fig.suptitle(
+        f"{title}\n{used_count} of {k} prototypes used; they became {segments} different training segments",
+        fontsize=10,
+    )
+    fig.legend(handles=_legend_handles(), loc="outside lower center", ncol=3, fontsize=8, frameon=False)
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -101,6 +101,7 @@ def federated_round(
     """
     fed = config.federation
     weights = {c.id: c.fedavg_weight for c in clients}
+    label = f"round{round_index + 1}"  # purposes name the round as the ledger numbers it, from 1
 
     # Clients: LocalUpdate, starting from the broadcast W^g and their own prototypes.
     updates = {}
@@ -112,9 +113,7 @@ def federated_round(
         raise NoUploads("no client had an update to upload")
 
     # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
-    shared, included = weighted_mean(
-        aggregator, {c: u.shared for c, u in updates.items()}, weights, f"round{round_index}/weights"
-    )
+    shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
 
     # Prototypes: aligned by clustering on summed statistics, or averaged.
     if fed.prototype_aggregation == "average":
@@ -122,7 +121,7 @@ def federated_round(
             aggregator,
             {c: updates[c].prototypes.ravel() for c in included},
             weights,
-            f"round{round_index}/prototypes",
+            f"{label}/prototypes",
         )
         centroids = mean.reshape(server.centroids.shape)
         new_prototypes = {c.id: centroids.copy() for c in clients}  # a public broadcast
@@ -133,7 +132,7 @@ def federated_round(
             {c: updates[c].prototypes for c in included},
             aggregator,
             fed.clustering_max_iter,
-            f"round{round_index}/{fed.clustering}",
+            f"{label}/{fed.clustering}",
         )
         centroids, new_prototypes, iterations = alignment.centroids, alignment.matched, alignment.iterations
 

@@ -12,7 +12,9 @@ upload was ever held unmasked and that no projected prototype ever reached the s
 from __future__ import annotations
 
 import base64
+import importlib.metadata
 import json
+import subprocess
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -37,6 +39,36 @@ from privacy.secagg import SecAggError
 from privacy.secagg.messages import decode
 from privacy.secagg.simulation import SimulationResult
 
+DISTRIBUTION = "fedskill-secure"
+
+
+def software_version() -> str | None:
+    """The installed distribution's version, or None when the code runs uninstalled."""
+    try:
+        return importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def git_commit() -> str | None:
+    """HEAD of the git checkout this package was imported from, or None when it was not
+    imported from one (an installed copy, or no git)."""
+    source_root = Path(__file__).resolve().parent.parent
+    try:
+        # An installed copy may sit inside some other repository (a venv in a checkout):
+        # only a checkout whose top level holds this package describes the code that ran.
+        top, head = subprocess.run(
+            ["git", "rev-parse", "--show-toplevel", "HEAD"],
+            cwd=source_root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.split()
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return None
+    return head if Path(top).resolve() == source_root else None
+
 
 class RunRecorder:
     def __init__(self, run_dir: Path) -> None:
@@ -44,8 +76,13 @@ class RunRecorder:
         self.ledger = PrivacyLedger(run_dir / LEDGER_FILE)
         self.view_dir = run_dir / SERVER_VIEW_DIR
         self.view_dir.mkdir(exist_ok=True)
-        self.round = -1
+        self.round = -1  # the index of the round in progress, from 0 as train.py counts
         self._instance = len(list(self.view_dir.glob(SERVER_VIEW_GLOB)))
+
+    @property
+    def round_number(self) -> int:
+        """The round in progress as records number it, from 1."""
+        return self.round + 1
 
     def _write_view(self, view: dict[str, Any]) -> str:
         name = server_view_name(self._instance)
@@ -85,7 +122,7 @@ class RunRecorder:
         responded = {stage: [ids[i] for i in members] for stage, members in result.responded.items()}
         self.ledger.append_record(
             SecAggInstanceRecord(
-                round=self.round,
+                round=self.round_number,
                 purpose=purpose,
                 session=result.session_id.hex(),
                 participants=responded,
@@ -113,7 +150,9 @@ class RunRecorder:
             }
         )
         self.ledger.append_record(
-            PlaintextInstanceRecord(round=self.round, purpose=purpose, included=list(result.included), server_view=name)
+            PlaintextInstanceRecord(
+                round=self.round_number, purpose=purpose, included=list(result.included), server_view=name
+            )
         )
 
     def client_dir(self, client: int) -> Path:
@@ -122,7 +161,8 @@ class RunRecorder:
         return directory
 
     def projection(self, client: int, projection: Projection, windows: np.ndarray, after_round: int) -> None:
-        """Written to the client's own directory; only its size goes into the ledger."""
+        """Written to the client's own directory; only its size goes into the ledger.
+        ``after_round``: the last round's number (from 1)."""
         np.savez(
             self.client_dir(client) / PROJECTION_FILE,
             prototypes=projection.prototypes,

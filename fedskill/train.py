@@ -45,12 +45,12 @@ from fedskill.data.windows import step_windows
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.dropout import DropoutInjector
-from fedskill.explain import plot_prototype_segments
+from fedskill.explain import plot_prototype_segments, prototype_counts
 from fedskill.federation import LocalTrainer, NoUploads, RoundReport, ServerState, federated_round
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel
 from fedskill.projection import Projection, project_prototypes
-from fedskill.recording import RunRecorder
+from fedskill.recording import RunRecorder, git_commit, software_version
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp.record import adjacency
@@ -161,26 +161,35 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
 
     Global: the federated model before projection (W^g with the client's aligned prototypes,
     or the averaged prototypes). Local: the same after the client's local projection.
-    The references are scored on exactly the same test steps as the models.
+    The references are scored on exactly the same test steps as the models. Each client
+    also gets its prototype counts (``fedskill.explain.prototype_counts``): how many of its
+    k prototypes are distinct, and how many are used after projection.
     """
     config, model, server = federation.config, federation.model, federation.server
     m = config.data.segment_length
     expert = Expert(config.data.exploration)
     bayes = WindowBayesPredictor(expert, m)
-    clients: dict[str, dict[str, dict[str, float]]] = {}
-    references: dict[str, list[dict[str, float]]] = {"oracle": [], "window_bayes": []}
+    clients: dict[str, dict[str, dict[str, float] | dict[str, int]]] = {}
+    # The rows scored alike: the models' Global and Local, and the two references.
+    scores: dict[str, list[dict[str, float]]] = {"global": [], "local": [], "oracle": [], "window_bayes": []}
     for client in federation.clients:
         windows, actions, oracle = _test_steps(client.test_trajectories, m, expert)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
         local_metrics = _model_metrics(model, server.shared, projections[client.id].prototypes, windows, actions)
-        clients[str(client.id)] = {"global": global_metrics, "local": local_metrics}
-        references["oracle"].append(action_metrics(actions, oracle))
-        references["window_bayes"].append(action_metrics(actions, bayes.predict(windows)))
+        clients[str(client.id)] = {
+            "global": global_metrics,
+            "local": local_metrics,
+            "prototypes": prototype_counts(client.prototypes, projections[client.id]).as_dict(),
+        }
+        scores["global"].append(global_metrics)
+        scores["local"].append(local_metrics)
+        scores["oracle"].append(action_metrics(actions, oracle))
+        scores["window_bayes"].append(action_metrics(actions, bayes.predict(windows)))
     return {
-        "average": {kind: mean_metrics([row[kind] for row in clients.values()]) for kind in ("global", "local")},
+        "average": {kind: mean_metrics(scores[kind]) for kind in ("global", "local")},
         "clients": clients,
-        "oracle": mean_metrics(references["oracle"]),
-        "window_bayes": mean_metrics(references["window_bayes"]),
+        "oracle": mean_metrics(scores["oracle"]),
+        "window_bayes": mean_metrics(scores["window_bayes"]),
     }
 
 
@@ -349,7 +358,11 @@ def train(
     if federation.server.rounds_done == 0 and not any(read_entries(recorder.ledger.path)):
         recorder.ledger.append_record(
             RunStartRecord(
-                config=config_to_dict(config), secagg=config.secagg.enabled, privacy=privacy_declaration(config)
+                config=config_to_dict(config),
+                secagg=config.secagg.enabled,
+                privacy=privacy_declaration(config),
+                software_version=software_version(),
+                git_commit=git_commit(),
             )
         )
         if local.private:
@@ -411,12 +424,14 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
         except (ThresholdError, NoUploads) as abort:
             # Nothing was committed: the next round starts from the last good state.
             federation.server.rounds_done = round_index + 1
-            recorder.ledger.append_record(RoundRecord(round=round_index, included=[], skipped=True, reason=str(abort)))
+            recorder.ledger.append_record(
+                RoundRecord(round=round_index + 1, included=[], skipped=True, reason=str(abort))
+            )
             if progress:
                 tqdm.write(f"round {round_index + 1}: skipped ({abort})")
             return None
     recorder.ledger.append_record(
-        RoundRecord(round=round_index, included=list(report.included), skipped=False, reason=None)
+        RoundRecord(round=round_index + 1, included=list(report.included), skipped=False, reason=None)
     )
     return report
 
@@ -440,10 +455,10 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
         projection = projections[client.id]
         last_steps = client.train_segments.step_mask.sum(1) - 1
         windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
-        recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds - 1)
+        recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds)
         plot_prototype_segments(
             windows,
-            projection.usage,
+            projection,
             recorder.client_dir(client.id) / PROTOTYPES_PLOT_FILE,
             f"client {client.id}: projected prototypes (share of its training segments)",
         )

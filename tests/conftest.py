@@ -22,7 +22,7 @@ class Interrupt(Exception):
 
 @pytest.fixture
 def train_interrupted_after_first_round():
-    """Train ``config`` into ``run_dir`` and stop it by an exception after round 0."""
+    """Train ``config`` into ``run_dir`` and stop it by an exception after the first round (index 0)."""
     from fedskill.train import train
 
     def run(config, run_dir) -> None:

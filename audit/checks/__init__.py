@@ -7,8 +7,8 @@ order and :func:`run_checks` runs them. A failed verdict lists every
 never trust what they verify: the chain is recomputed, epsilon is recomputed with another
 library, and the server's view is parsed from the raw message bytes.
 
-1. chain (``chain.py``): the ledger's hash chain is intact and complete, and every entry
-   has its kind's fields (``audit.schema``).
+1. chain (``chain.py``): the ledger's hash chain is intact and complete, every entry
+   has its kind's fields (``audit.schema``), and rounds are numbered from 1, in order.
 2. epsilon (``epsilon.py``): each client's epsilon, recomputed with dp_accounting, is
    within the target and matches what the ledger reports.
 3. projection (``projection.py``): projection ran once per client after the last round,
@@ -57,7 +57,8 @@ CHECKS: tuple[Check, ...] = (
     Check(
         1,
         "chain",
-        "the ledger's hash chain is intact and complete, and every entry has its kind's fields",
+        "the ledger's hash chain is intact and complete, every entry has its kind's fields, "
+        "and rounds are numbered from 1, in order",
         check_chain,
     ),
     Check(

@@ -2,7 +2,8 @@
 
 Intact: :func:`~audit.ledger.verify_chain` finds no break. Complete: the chain opens with
 run_start and closes with run_end, since a ledger cut short keeps a valid chain. Well-formed:
-every entry has exactly the fields of its kind's record in ``audit.schema``.
+every entry has exactly the fields of its kind's record in ``audit.schema``, and its round
+numbers count from 1 and never go back (``ROUND_NUMBER_FIELDS``).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 from ..findings import Finding, Verdict
 from ..ledger import LedgerEntry, verify_chain
 from ..run_dir import Run
-from ..schema import LEDGER_FILE, LedgerKind
+from ..schema import LEDGER_FILE, ROUND_NUMBER_FIELDS, LedgerKind
 
 
 def check_chain(run: Run) -> Verdict:
@@ -27,13 +28,33 @@ def check_chain(run: Run) -> Verdict:
     else:
         findings += _completeness(run.ledger.entries)
     findings += [Finding(line.where, problem) for line in run.ledger.entries if (problem := line.problem) is not None]
+    findings += _round_numbering(run.ledger.entries)
     if findings:
         return Verdict.fail(findings + ([crash] if crash else []))
     reason = (
         f"{status.verified} entries, seq 0..{status.verified - 1}, every link and hash verifies, "
-        f"every entry has its kind's fields, {LedgerKind.RUN_START} to {LedgerKind.RUN_END}; head {status.head}"
+        f"every entry has its kind's fields, rounds numbered from 1, {LedgerKind.RUN_START} to "
+        f"{LedgerKind.RUN_END}; head {status.head}"
     )
     return Verdict.ok(reason + (f"; {crash}" if crash else ""))
+
+
+def _round_numbering(entries: tuple[LedgerEntry, ...]) -> list[Finding]:
+    """Rounds are numbered from 1, in order (a re-run round repeats its number): a ledger
+    counting from 0, or mixing the two numberings, would put every claim one round off."""
+    findings, latest = [], 1
+    for line in entries:
+        for name in ROUND_NUMBER_FIELDS:
+            if name not in line.entry:
+                continue
+            number = line.entry[name]
+            if not isinstance(number, int) or isinstance(number, bool) or number < 1:
+                findings.append(Finding(line.where, f"{name} is {number!r}: rounds are numbered from 1"))
+            elif number < latest:
+                findings.append(Finding(line.where, f"{name} is {number}, after round {latest}: rounds never go back"))
+            else:
+                latest = number
+    return findings
 
 
 def _completeness(entries: tuple[LedgerEntry, ...]) -> list[Finding]:

@@ -102,10 +102,11 @@ class PrivacyEngine:
         self.accountant.spend(self.noise_multiplier, self.sample_rate, steps)
 
     def record(self, client: int, round_index: int, steps: int, skipped: bool, reason: str) -> DPRoundRecord:
-        """The ledger entry for a round that has just ended (after ``spend``)."""
+        """The ledger entry for a round that has just ended (after ``spend``). ``round_index``
+        counts from 0, as the trainer does; the record holds the round's number, from 1."""
         return DPRoundRecord(
             client=client,
-            round=round_index,
+            round=round_index + 1,
             privacy_unit=self.privacy_unit,
             adjacency=adjacency(self.privacy_unit),
             sample_rate=self.sample_rate,

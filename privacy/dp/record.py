@@ -34,7 +34,7 @@ class Adjacency(StrEnum):
 @dataclass(frozen=True)
 class DPRoundRecord:
     client: int
-    round: int
+    round: int  # the round's number, counting from 1
     privacy_unit: str  # a PrivacyUnit: "trajectory" or "segment" (the weaker guarantee)
     adjacency: str  # adjacency(privacy_unit), e.g. "add/remove one trajectory"
     sample_rate: float  # Poisson rate q: each unit is in each step's batch with probability q

@@ -19,6 +19,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -73,15 +74,44 @@ def cumulative_pld_epsilons(sample_rate: float, rounds: int = ROUNDS) -> tuple[f
     return tuple(epsilons)
 
 
+PUBLIC_UNITS = 400  # each site's declared size
+STARTED = 1797465600.0  # 2026-12-17 00:00 UTC: the run_start entry's time
+SOFTWARE_VERSION, GIT_COMMIT = "0.1.0", "0123456789abcdef0123456789abcdef01234567"
+
+
 def _privacy(private: bool) -> dict:
     if not private:
-        return {"unit": None, "adjacency": None, "target_epsilon": None, "delta": None, "accountant": None}
+        return {
+            "unit": None,
+            "adjacency": None,
+            "target_epsilon": None,
+            "delta": None,
+            "accountant": None,
+            "public_units": None,
+        }
     return {
         "unit": "trajectory",
         "adjacency": "add/remove one trajectory",
         "target_epsilon": TARGET_EPSILON,
         "delta": DELTA,
         "accountant": "opacus.prv",
+        "public_units": PUBLIC_UNITS,
+    }
+
+
+def _config(private: bool, secagg: bool) -> dict:
+    """The privacy-relevant part of a resolved configuration, as run_start holds it."""
+    return {
+        "federation": {"clients": CLIENTS, "rounds": ROUNDS, "dropout_rate": 0.0},
+        "secagg": {"enabled": secagg, "threshold": 2 / 3, "graph": "complete"},
+        "dp": {
+            "epsilon": TARGET_EPSILON if private else None,
+            "delta": DELTA if private else None,
+            "max_grad_norm": 1.0,
+            "privacy_unit": "trajectory",
+            "public_units": PUBLIC_UNITS if private else None,
+            "accountant": "prv",
+        },
     }
 
 
@@ -99,8 +129,15 @@ class _Writer:
         self.rng = np.random.default_rng(7)
 
     def write(self) -> Path:
-        config = {"federation": {"clients": CLIENTS, "rounds": ROUNDS}}
-        self.ledger.append_record(RunStartRecord(config=config, secagg=self.secagg, privacy=_privacy(self.private)))
+        start = RunStartRecord(
+            config=_config(self.private, self.secagg),
+            secagg=self.secagg,
+            privacy=_privacy(self.private),
+            software_version=SOFTWARE_VERSION,
+            git_commit=GIT_COMMIT,
+        )
+        with mock.patch("audit.ledger.time.time", return_value=STARTED):
+            self.ledger.append_record(start)
         if self.private:
             self.ledger.append_record(
                 DecomposabilitySelftestRecord(
@@ -112,36 +149,36 @@ class _Writer:
                     controls_detected={"batch-minimum L_e": True, "realised batch mean": True},
                 )
             )
-        for round_index in range(ROUNDS):
+        for number in range(1, ROUNDS + 1):  # rounds as the ledger numbers them, from 1
             if self.private:
                 for client in range(CLIENTS):
-                    self._dp_round(client, round_index)
-            self._aggregate(round_index, f"round{round_index}/weights", WEIGHTS_LENGTH, drop=None)
-            # Round 1's clustering loses client 2 after it shared its keys: a survived dropout.
-            drop = {"masked_input": [2]} if round_index == 1 else None
-            self._aggregate(round_index, f"round{round_index}/kmeans/iter1", KMEANS_LENGTH, drop=drop)
+                    self._dp_round(client, number)
+            self._aggregate(number, f"round{number}/weights", WEIGHTS_LENGTH, drop=None)
+            # Round 2's clustering loses client 2 after it shared its keys: a survived dropout.
+            drop = {"masked_input": [2]} if number == 2 else None
+            self._aggregate(number, f"round{number}/kmeans/iter1", KMEANS_LENGTH, drop=drop)
             self.ledger.append_record(
-                RoundRecord(round=round_index, included=list(range(CLIENTS)), skipped=False, reason=None)
+                RoundRecord(round=number, included=list(range(CLIENTS)), skipped=False, reason=None)
             )
         for client in range(CLIENTS):
             self._projection(client)
         self.ledger.append_record(RunEndRecord(rounds_done=ROUNDS))
         return self.path
 
-    def _dp_round(self, client: int, round_index: int) -> None:
+    def _dp_round(self, client: int, number: int) -> None:
         self.ledger.append_record(
             DPRoundRecord(
                 client=client,
-                round=round_index,
+                round=number,
                 privacy_unit="trajectory",
                 adjacency="add/remove one trajectory",
                 sample_rate=SAMPLE_RATES[client],
                 noise_multiplier=NOISE_MULTIPLIER,
                 max_grad_norm=1.0,
                 steps=STEPS_PER_ROUND,
-                total_steps=STEPS_PER_ROUND * (round_index + 1),
+                total_steps=STEPS_PER_ROUND * number,
                 delta=DELTA,
-                epsilon=cumulative_pld_epsilons(SAMPLE_RATES[client])[round_index],
+                epsilon=cumulative_pld_epsilons(SAMPLE_RATES[client])[number - 1],
                 target_epsilon=TARGET_EPSILON,
                 accountant="opacus.prv",
                 skipped=False,
@@ -149,11 +186,11 @@ class _Writer:
             )
         )
 
-    def _aggregate(self, round_index: int, purpose: str, length: int, drop: dict | None) -> None:
+    def _aggregate(self, number: int, purpose: str, length: int, drop: dict | None) -> None:
         inputs = [self.rng.normal(scale=0.3, size=length) for _ in range(CLIENTS)]
         name = server_view_name(self.instances)
         if self.secagg:
-            self._secure_instance(round_index, purpose, name, inputs, drop)
+            self._secure_instance(number, purpose, name, inputs, drop)
         else:
             view = {
                 "instance": self.instances,
@@ -164,13 +201,11 @@ class _Writer:
             }
             (self.path / SERVER_VIEW_DIR / name).write_text(json.dumps(view))
             self.ledger.append_record(
-                PlaintextInstanceRecord(
-                    round=round_index, purpose=purpose, included=list(range(CLIENTS)), server_view=name
-                )
+                PlaintextInstanceRecord(round=number, purpose=purpose, included=list(range(CLIENTS)), server_view=name)
             )
         self.instances += 1
 
-    def _secure_instance(self, round_index: int, purpose: str, name: str, inputs: list, drop: dict | None) -> None:
+    def _secure_instance(self, number: int, purpose: str, name: str, inputs: list, drop: dict | None) -> None:
         result = simulate(inputs, SecAggParams(threshold=2 / 3, clip=1e6), drop=drop, seed=self.instances)
         messages = []
         for raw in result.server_view:
@@ -195,7 +230,7 @@ class _Writer:
         responded = {stage: list(members) for stage, members in result.responded.items()}
         self.ledger.append_record(
             SecAggInstanceRecord(
-                round=round_index,
+                round=number,
                 purpose=purpose,
                 session=result.session_id.hex(),
                 participants=responded,
@@ -225,7 +260,7 @@ class _Writer:
         )
         self.ledger.append_record(
             ProjectionRecord(
-                client=client, n_prototypes=K, after_round=ROUNDS - 1, file=client_file(client, PROJECTION_FILE)
+                client=client, n_prototypes=K, after_round=ROUNDS, file=client_file(client, PROJECTION_FILE)
             )
         )
 

@@ -1,4 +1,4 @@
-"""Checks 2 to 5 on synthetic runs: each damage is caught, and named by file and line or item."""
+"""Checks 1 to 5 on synthetic runs: each damage is caught, and named by file and line or item."""
 
 import base64
 import functools
@@ -7,9 +7,18 @@ import shutil
 import numpy as np
 import pytest
 
-from audit.checks import CHECKS, check_epsilon, check_masking, check_projection, check_selftest, run_checks
+from audit.checks import (
+    CHECKS,
+    check_chain,
+    check_epsilon,
+    check_masking,
+    check_projection,
+    check_selftest,
+    run_checks,
+)
 from audit.epsilon import tolerance
 from audit.run_dir import open_run
+from audit.schema import ROUND_NUMBER_FIELDS
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.messages import MaskedInput, RevealedShare, UnmaskResponse, decode
 
@@ -29,6 +38,33 @@ def test_an_honest_private_run_passes_every_check(private_run):
     assert all(r.passed for r in results), [r.verdict.reason for r in results if not r.passed]
 
 
+# -- 1. chain: round numbers (the chain itself: test_ledger.py, the fields: test_schema.py) -
+
+
+def test_rounds_counted_from_zero_fail_check_1(plaintext_run, files):
+    def from_zero(entries):
+        for entry in entries:
+            for name in ROUND_NUMBER_FIELDS:
+                if name in entry:
+                    entry[name] -= 1
+        return entries
+
+    files.rechain(plaintext_run, from_zero)
+    findings = _findings(check_chain(open_run(plaintext_run)))
+    # Round 0's entries, after run_start: two aggregations, then the round entry.
+    assert findings == [f"ledger.jsonl:{line}: round is 0: rounds are numbered from 1" for line in (2, 3, 4)]
+
+
+def test_a_round_number_that_goes_back_fails_check_1(plaintext_run, files):
+    def back_to_one(entries):
+        entries[-2]["after_round"] = 1  # the last projection, after round 3
+        return entries
+
+    files.rechain(plaintext_run, back_to_one)
+    (finding,) = _findings(check_chain(open_run(plaintext_run)))
+    assert finding.endswith("after_round is 1, after round 3: rounds never go back")
+
+
 # -- 2. epsilon ---------------------------------------------------------------------------
 
 
@@ -45,10 +81,10 @@ def test_a_recomputed_epsilon_above_the_target_fails(private_run, files):
     files.rechain(private_run, lower_target)  # the chain is valid: only the recomputation can tell
     verdict = check_epsilon(open_run(private_run))
     assert not verdict.passed
-    # Client 0 passes 2.0 in round 1 (line 9); client 2, which samples more often, in round 0.
-    assert verdict.reason.startswith("ledger.jsonl:9: client 0 round 1: PLD epsilon 2.4")
+    # Client 0 passes 2.0 in round 2 (line 9); client 2, which samples more often, in round 1.
+    assert verdict.reason.startswith("ledger.jsonl:9: client 0 round 2: PLD epsilon 2.4")
     assert "exceeds the target 2.0" in verdict.reason
-    assert "ledger.jsonl:5: client 2 round 0" in "".join(_findings(verdict))
+    assert "ledger.jsonl:5: client 2 round 1" in "".join(_findings(verdict))
 
 
 @pytest.mark.slow
@@ -63,34 +99,34 @@ def test_an_under_reported_epsilon_fails_with_both_numbers(private_run, files):
     verdict = check_epsilon(open_run(private_run))
     assert not verdict.passed
     assert len(verdict.findings) == 3  # one per round
-    assert verdict.reason.startswith("ledger.jsonl:4: client 1 round 0: reported epsilon 0.9")
+    assert verdict.reason.startswith("ledger.jsonl:4: client 1 round 1: reported epsilon 0.9")
     assert "(opacus.prv) but PLD recomputes 1.985 (tolerance 0.060)" in verdict.reason
 
 
 @pytest.mark.slow
 def test_an_accountant_reset_shows_as_a_mismatch(private_run, files):
-    """A trainer that restarts its accountant reports round 2 as if it were round 0."""
+    """A trainer that restarts its accountant reports round 3 as if it were round 1."""
 
     def reset(entries):
-        first = {e["client"]: e["epsilon"] for e in entries if e["kind"] == "dp_round" and e["round"] == 0}
+        first = {e["client"]: e["epsilon"] for e in entries if e["kind"] == "dp_round" and e["round"] == 1}
         for entry in entries:
-            if entry["kind"] == "dp_round" and entry["round"] == 2:
+            if entry["kind"] == "dp_round" and entry["round"] == 3:
                 entry["epsilon"] = first[entry["client"]]
         return entries
 
     files.rechain(private_run, reset)
     findings = _findings(check_epsilon(open_run(private_run)))
-    assert len(findings) == 3 and all("round 2: reported epsilon" in f for f in findings)
+    assert len(findings) == 3 and all("round 3: reported epsilon" in f for f in findings)
 
 
 @pytest.mark.slow
 def test_an_upload_without_accounted_training_fails(private_run, files):
     files.rechain(
         private_run,
-        lambda entries: [e for e in entries if not (e["kind"] == "dp_round" and e["client"] == 0 and e["round"] == 1)],
+        lambda entries: [e for e in entries if not (e["kind"] == "dp_round" and e["client"] == 0 and e["round"] == 2)],
     )
     findings = _findings(check_epsilon(open_run(private_run)))
-    assert any("round 1: client 0 is in the aggregate without a dp_round entry that trained" in f for f in findings)
+    assert any("round 2: client 0 is in the aggregate without a dp_round entry that trained" in f for f in findings)
     assert any("total_steps 60, but the steps so far sum to 40" in f for f in findings)
 
 
@@ -173,7 +209,7 @@ def test_a_representation_in_a_plaintext_upload_fails(plaintext_run, files):
 def test_a_round_after_projection_fails(private_run, files):
     def late_round(entries):
         end = entries.pop()  # run_end
-        return entries + [{"kind": "round", "round": 3, "included": [0, 1, 2], "skipped": False, "reason": None}, end]
+        return entries + [{"kind": "round", "round": 4, "included": [0, 1, 2], "skipped": False, "reason": None}, end]
 
     files.rechain(private_run, late_round)
     findings = _findings(check_projection(open_run(private_run)))
@@ -182,7 +218,7 @@ def test_a_round_after_projection_fails(private_run, files):
         f"ledger.jsonl:{line}: round entry after the projection at ledger.jsonl:{line - 3}: "
         "no round may follow projection" in findings
     )
-    assert any("after_round is 2, but the last round is 3" in f for f in findings)
+    assert any("after_round is 3, but the last round is 4" in f for f in findings)
 
 
 def test_a_second_projection_fails(private_run, files):

@@ -128,8 +128,8 @@ CHILD = """
 import sys
 from audit.ledger import PrivacyLedger
 ledger = PrivacyLedger(sys.argv[1])
-ledger.append("run_start", config={}, secagg=True, privacy={})
-i = 0
+ledger.append("run_start", config={}, secagg=True, privacy={}, software_version=None, git_commit=None)
+i = 1
 while True:  # large entries make a kill in the middle of a write likely
     ledger.append("round", round=i, included=[], skipped=True, reason="x" * 200_000)
     i += 1

@@ -74,9 +74,9 @@ def test_the_json_report_carries_the_numbers(private_run):
     report = json.loads(write_report(open_run(private_run), "json", None))
     assert report["private"] and report["privacy_unit"] == "trajectory"
     client = report["clients"][2]
-    assert client["rounds"] == [0, 1, 2] and client["steps"] == 60 and client["sample_rate"] == 0.08
+    assert client["rounds"] == [1, 2, 3] and client["steps"] == 60 and client["sample_rate"] == 0.08
     assert client["budget_left"] == pytest.approx(8.0 - max(client["epsilon"], client["epsilon_pld"]))
-    assert [point["round"] for point in client["history"]] == [0, 1, 2]
+    assert [point["round"] for point in client["history"]] == [1, 2, 3]
     secagg = report["secagg"]
     assert secagg["instances"] == 6 and secagg["completed"] == 6
     assert {"stage": "masked_input", "dropouts": 1, "survived": 1} in secagg["dropouts"]

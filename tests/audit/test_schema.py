@@ -29,9 +29,22 @@ def test_every_kind_has_a_frozen_record():
         assert not {field.name for field in dataclasses.fields(record)} & set(schema.ENVELOPE_FIELDS)
 
 
+def test_every_round_number_field_is_declared():
+    """Check 1 holds every field that numbers a round to the count from 1; a new one must be listed."""
+    numbered = {
+        field.name
+        for record in RECORDS.values()
+        for field in dataclasses.fields(record)
+        if field.name == "round" or field.name.endswith("_round")
+    }
+    assert numbered == set(schema.ROUND_NUMBER_FIELDS)
+
+
 def test_a_record_is_written_as_its_kind(tmp_path):
     ledger = PrivacyLedger(tmp_path / LEDGER_FILE)
-    ledger.append_record(RunStartRecord(config={}, secagg=True, privacy={"unit": None}))
+    ledger.append_record(
+        RunStartRecord(config={}, secagg=True, privacy={"unit": None}, software_version=None, git_commit=None)
+    )
     ledger.append_record(RunEndRecord(rounds_done=0))
     entries = list(read_entries(tmp_path / LEDGER_FILE))
     assert [e["kind"] for e in entries] == ["run_start", "run_end"] and entries[1]["rounds_done"] == 0

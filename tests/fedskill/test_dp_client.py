@@ -77,6 +77,7 @@ def test_a_planned_run_ends_in_budget_records_every_round_and_the_guard_then_ref
     assert epsilons == sorted(epsilons) and epsilons[0] > 0  # continues across rounds
     assert 0.95 * TARGET <= epsilons[-1] <= TARGET
     assert [r["steps"] for r in records] == [20] * 4
+    assert [r["round"] for r in records] == [1, 2, 3, 4]  # round indices 0-3, numbered from 1
     assert records[-1]["total_steps"] == sum(r["steps"] for r in records) == 80
     assert {r["privacy_unit"] for r in records} == {"trajectory"} and not any(r["skipped"] for r in records)
     # The audit's independent recomputation from the ledger fields.
@@ -108,7 +109,7 @@ def test_a_resumed_trainer_continues_the_budget_and_a_dropped_round_spends_nothi
 
     resumed = _trainer(config, client, key=None)  # a new process: fresh OS-seeded noise
     resumed.load_state_dict(json.loads(saved))
-    dropped = resumed.ledger_fields(1)  # the client was absent in round 1
+    dropped = resumed.ledger_fields(1)  # the client was absent in round index 1 (the second round)
     assert dropped["skipped"] and dropped["steps"] == 0 and dropped["epsilon"] == first.epsilon
     _, after = _run(resumed, federation, [2])[0]
     assert after["total_steps"] == 2 * resumed.engine.plan.steps_per_round

@@ -102,7 +102,7 @@ def test_training_with_dropouts_over_ten_clients_finishes_and_logs_inclusion(tmp
     metrics = train(config, run, progress=False)
     entries = list(read_entries(run / "ledger.jsonl"))
     rounds = [e for e in entries if e["kind"] == "round"]
-    assert [e["round"] for e in rounds] == [0, 1, 2, 3]
+    assert [e["round"] for e in rounds] == [1, 2, 3, 4]
     assert any(0 < len(e["included"]) < 10 for e in rounds), "no client dropped at rate 0.3"
     dropped_stages = {
         stage for e in entries if e["kind"] == "secagg_instance" for stage, ids in e["dropouts"].items() if ids

@@ -167,12 +167,12 @@ def _dp_run(path: Path) -> Path:
         "delta": DELTA,
         "accountant": "opacus.prv",
     }
-    ledger.append("run_start", config={}, secagg=True, privacy=privacy)
+    ledger.append("run_start", config={}, secagg=True, privacy=privacy, software_version=None, git_commit=None)
     for client in (0, 1):
         ledger.append(
             "dp_round",
             client=client,
-            round=0,
+            round=1,
             privacy_unit="trajectory",
             adjacency="add/remove one trajectory",
             sample_rate=Q,
@@ -187,7 +187,7 @@ def _dp_run(path: Path) -> Path:
             skipped=False,
             reason="trained",
         )
-    ledger.append("round", round=0, included=[0, 1], skipped=False, reason=None)
+    ledger.append("round", round=1, included=[0, 1], skipped=False, reason=None)
     return path
 
 
@@ -251,7 +251,9 @@ def test_errors_are_one_line_without_a_traceback(tmp_path, capsys):
     assert dp_audit.main([str(tmp_path / "missing")]) == 2
     non_dp = tmp_path / "non_dp"
     non_dp.mkdir()
-    PrivacyLedger(non_dp / "ledger.jsonl").append("run_start", config={}, secagg=True, privacy={"unit": None})
+    PrivacyLedger(non_dp / "ledger.jsonl").append(
+        "run_start", config={}, secagg=True, privacy={"unit": None}, software_version=None, git_commit=None
+    )
     assert dp_audit.main([str(non_dp)]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "is not a directory" in err[0] and "no dp_round entries" in err[1]

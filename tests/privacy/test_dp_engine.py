@@ -38,6 +38,7 @@ def test_rounds_spend_the_plan_and_the_state_survives_a_json_restart(tmp_path):
     ledger = PrivacyLedger(tmp_path / "ledger.jsonl")
     ledger.append_record(restarted.record(3, 4, 0, True, restarted.check_round().reason))
     (entry,) = read_entries(tmp_path / "ledger.jsonl")
+    assert entry["round"] == 5  # round index 4 is the fifth round: the record counts from 1
     assert entry["total_steps"] == PLAN.total_steps and entry["skipped"] is True
     assert entry["adjacency"] == "add/remove one trajectory" and entry["accountant"] == "opacus.prv"
 
