@@ -29,6 +29,7 @@ from privacy.dp.record import PrivacyUnit as PrivacyUnit
 
 CONFIG_FILE = "config.yaml"  # the resolved configuration, written before anything else
 METRICS_FILE = "metrics.json"  # final metrics (shape in README.md)
+METRICS_TABLE_FILE = "metrics_table.txt"  # every client's rows of the end-of-run table, above 10 clients
 LEDGER_FILE = "ledger.jsonl"  # the hash-chained privacy ledger (audit.ledger)
 SERVER_VIEW_DIR = "server_view"  # everything the server received, one JSON file per aggregation
 SERVER_VIEW_GLOB = "*.json"

@@ -16,7 +16,7 @@ from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.dp_client import public_units
-from fedskill.metrics import METRIC_NAMES
+from fedskill.summary import format_table
 from fedskill.train import RunDirError, prepare_run_dir, resume_run_dir, train
 from privacy.dp.record import adjacency_statement, public_statement
 
@@ -62,23 +62,6 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def format_table(metrics: dict) -> str:
-    header = f"{'':<22}" + "".join(f"{name:>10}" for name in METRIC_NAMES)
-    lines = [header, "-" * len(header)]
-
-    def row(label: str, values: dict[str, float]) -> None:
-        lines.append(f"{label:<22}" + "".join(f"{values[name]:>10.4f}" for name in METRIC_NAMES))
-
-    for client, rows in metrics["clients"].items():
-        row(f"client {client} (global)", rows["global"])
-        row(f"client {client} (local)", rows["local"])
-    row("average (global)", metrics["average"]["global"])
-    row("average (local)", metrics["average"]["local"])
-    row("oracle", metrics["oracle"])
-    row("window-Bayes", metrics["window_bayes"])
-    return "\n".join(lines)
-
-
 def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         given = [
@@ -115,7 +98,7 @@ def _train(args: argparse.Namespace) -> int:
         run_dir = prepare_run_dir(config, args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
     print(f"run directory: {run_dir}")
     metrics = train(config, run_dir, progress=not args.no_progress)
-    print(format_table(metrics))
+    print(format_table(metrics, run_dir))
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
         weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""

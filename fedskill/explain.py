@@ -17,15 +17,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
-
-from fedskill.data.gridworld import FEATURE_SCALE, LAYOUT  # noqa: E402
-from fedskill.projection import Projection  # noqa: E402
+from fedskill.data.gridworld import FEATURE_SCALE, LAYOUT
+from fedskill.projection import Projection
 
 # Prototypes closer than this, coordinate by coordinate, are one prototype: aligned
 # prototypes that share a centroid are equal up to float noise, not bit for bit.
@@ -79,19 +77,24 @@ def _legend_handles() -> list[Line2D]:
 
 
 def plot_prototype_segments(windows: np.ndarray, projection: Projection, path: Path, title: str) -> None:
-    """``windows``: (k, m, 4) the prototypes' segments. Each panel's title gives the share of
-    the client's training segments nearest to that projected prototype (``Projection.usage``);
-    unused prototypes are drawn in grey, and a prototype projected onto the same segment as
-    an earlier one names it."""
+    """Draw :func:`prototype_figure` to the PNG ``path``."""
+    prototype_figure(windows, projection, title).savefig(path, dpi=90)
+
+
+def prototype_figure(windows: np.ndarray, projection: Projection, title: str) -> Figure:
+    """``windows``: (k, m, 4) the prototypes' segments; one panel per prototype, drawn without
+    pyplot's global state. Each panel's title gives the share of the client's training
+    segments nearest to that projected prototype (``Projection.usage``); unused prototypes are
+    drawn in grey, and a prototype projected onto the same segment as an earlier one names it."""
     k = len(windows)
     usage = projection.usage
     duplicates = _first_with_same_segment(projection.segment_index)
     columns = min(k, 5)
     rows = -(-k // columns)
     walls = np.array([[cell == "w" for cell in row] for row in LAYOUT])
-    fig, axes = plt.subplots(
-        rows, columns, figsize=(2.2 * columns, 2.5 * rows + 1.4), squeeze=False, layout="constrained"
-    )
+    fig = Figure(figsize=(2.2 * columns, 2.5 * rows + 1.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, columns, squeeze=False)
     for i, ax in enumerate(axes.flat):
         ax.set_axis_off()
         if i >= k:
@@ -121,5 +124,4 @@ def plot_prototype_segments(windows: np.ndarray, projection: Projection, path: P
         fontsize=10,
     )
     fig.legend(handles=_legend_handles(), loc="outside lower center", ncol=3, fontsize=8, frameon=False)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    return fig

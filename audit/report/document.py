@@ -3,12 +3,14 @@ rendered format prints, so that Markdown and HTML cannot say different things.""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Union
 
 from privacy.dp.record import count_of
 
 from .model import PrivacyReport, SecAggSummary
+from .statement import threat_model
 
 
 @dataclass(frozen=True)
@@ -19,7 +21,7 @@ class Heading:
 
 @dataclass(frozen=True)
 class Paragraph:
-    text: str
+    text: str  # may hold `code` spans, as Markdown writes them
 
 
 @dataclass(frozen=True)
@@ -29,26 +31,43 @@ class Table:
 
 
 @dataclass(frozen=True)
+class Facts:
+    """Labelled values, one per row: a table without a header row."""
+
+    rows: tuple[tuple[str, str], ...]  # (label, value); values may hold `code` spans
+
+
+@dataclass(frozen=True)
 class Figure:
     caption: str
 
 
-Block = Union[Heading, Paragraph, Table, Figure]
+Block = Union[Heading, Paragraph, Table, Facts, Figure]
+
+NOT_RECORDED = "not recorded"
 
 
 def document(report: PrivacyReport) -> list[Block]:
     blocks: list[Block] = [
         Heading(f"Privacy-budget report: {report.run_dir}", 1),
         Paragraph(_overall(report)),
-        Heading("Privacy unit and accounting"),
-        _privacy_table(report),
+        _run_facts(report),
+        Heading("Privacy-relevant settings"),
+        _settings_facts(report),
         Heading("Per-client budget"),
         _client_table(report),
         *(Paragraph(line) for line in report.empirical_audit),
     ]
     if any(client.history for client in report.clients):
-        blocks.append(Figure("Cumulative epsilon per round: reported (solid) and recomputed with PLD (dashed)"))
+        target = "" if report.target_epsilon is None else f"; the dotted line is the target, {report.target_epsilon}"
+        blocks.append(
+            Figure(
+                "Cumulative epsilon after each round, one panel per client: as the trainer reported it (solid "
+                f"line) and as the audit recomputed it with PLD (dashed line, x markers){target}"
+            )
+        )
     blocks += [Heading("Secure aggregation"), *_secagg_blocks(report.secagg)]
+    blocks += [Heading("Threat model", 3), Facts(tuple((i.title, i.text) for i in threat_model(report.secagg)))]
     blocks += [
         Heading("Audit verdicts"),
         Table(
@@ -62,9 +81,51 @@ def document(report: PrivacyReport) -> list[Block]:
     blocks += [
         Heading("Privacy statement"),
         Paragraph('In the form recommended by Ponomareva et al., "How to DP-fy ML" (2023), section 5.3.'),
-        Table(("", ""), tuple((item.title, item.text) for item in report.statement)),
+        Facts(tuple((item.title, item.text) for item in report.statement)),
     ]
     return blocks
+
+
+def round_ranges(rounds: Sequence[int | None], rounds_run: int) -> str:
+    """Rounds a client took part in, for people: "all 40", or ranges such as "1-12, 14-40
+    (39 of 40)"; entries without a round number (check 1 reports them) are counted apart."""
+    numbers = sorted({r for r in rounds if r is not None})
+    unnumbered = sum(1 for r in rounds if r is None)
+    if not numbers:
+        text = "none"
+    elif numbers == list(range(1, rounds_run + 1)):
+        text = f"all {rounds_run}"
+    else:
+        spans: list[list[int]] = []  # [first, last] of each run of consecutive rounds
+        for number in numbers:
+            if spans and number == spans[-1][1] + 1:
+                spans[-1][1] = number
+            else:
+                spans.append([number, number])
+        listed = ", ".join(str(first) if first == last else f"{first}-{last}" for first, last in spans)
+        text = f"{listed} ({len(numbers)} of {rounds_run})"
+    return text + (f"; {unnumbered} without a round number" if unnumbered else "")
+
+
+def _or_not_recorded(value: object) -> str:
+    return NOT_RECORDED if value is None else str(value)
+
+
+def _number(value: float | None, spec: str = ".3f") -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def _run_facts(report: PrivacyReport) -> Facts:
+    started = NOT_RECORDED if report.started is None else report.started.replace("T", " ").replace("+00:00", " UTC")
+    return Facts(
+        (
+            ("run directory", report.run_dir),
+            ("started", started),
+            ("software", f"fedskill-secure {_or_not_recorded(report.software_version)}"),
+            ("git commit", _or_not_recorded(report.git_commit)),
+            ("ledger head", report.ledger_head),
+        )
+    )
 
 
 def _public_size(report: PrivacyReport) -> str:
@@ -73,22 +134,53 @@ def _public_size(report: PrivacyReport) -> str:
     return f"{count_of(report.public_units, report.privacy_unit)} (declared, not counted)"
 
 
-def _privacy_table(report: PrivacyReport) -> Table:
+def _per_client(values: Sequence[object]) -> str:
+    """One value if every client has it, else each client's."""
+    distinct = list(dict.fromkeys(values))
+    if not distinct:
+        return NOT_RECORDED
+    return str(distinct[0]) if len(distinct) == 1 else f"per client: {', '.join(map(str, values))}"
+
+
+def _settings_facts(report: PrivacyReport) -> Facts:
+    s = report.settings
+    rounds = f"{_or_not_recorded(s.rounds)} configured, {report.rounds_run} in the ledger"
+    threshold = NOT_RECORDED if s.secagg_threshold is None else f"{s.secagg_threshold:.4g}"
+    recorded_t = ", ".join(map(str, report.secagg.thresholds)) or NOT_RECORDED
+    secagg = (
+        "off (plaintext uploads)"
+        if s.secagg is False
+        else f"on: threshold {threshold} of the clients (t = {recorded_t}), {_or_not_recorded(s.secagg_graph)} graph"
+    )
+    common: list[tuple[str, str]] = [
+        ("clients", _or_not_recorded(s.clients)),
+        ("rounds", rounds),
+        ("simulated dropout rate", _or_not_recorded(s.dropout_rate)),
+        ("secure aggregation", secagg),
+    ]
     if not report.private:
-        return Table(
-            ("", ""), (("differential privacy", "no: no privacy unit, adjacency, target or accountant applies"),)
+        return Facts(
+            (("differential privacy", "no: no privacy unit, adjacency, target or accountant applies"), *common)
         )
-    return Table(
-        ("", ""),
+    private = [c for c in report.clients if c.epsilon is not None]
+    default = " (the default for the public size)" if s.delta is None and report.delta is not None else ""
+    return Facts(
         (
             ("differential privacy", "yes"),
+            ("target epsilon", _or_not_recorded(report.target_epsilon)),
+            ("delta", _or_not_recorded(report.delta) + default),
             ("privacy unit", str(report.privacy_unit)),
             ("adjacency", str(report.adjacency)),
             ("each site's public size", _public_size(report)),
-            ("target", f"epsilon {report.target_epsilon} at delta {report.delta or 'per client (below)'}"),
+            ("clipping norm", _or_not_recorded(s.max_grad_norm)),
             ("accountants", "; ".join(report.accountants)),
             ("sampling", str(report.sampling)),
-        ),
+            # As the per-client table writes them, so that the two read alike.
+            ("noise multiplier", _per_client([_number(c.noise_multiplier) for c in private])),
+            ("sample rate", _per_client([_number(c.sample_rate, ".4g") for c in private])),
+            ("DP-SGD steps", _per_client([_number(c.steps, "d") for c in private])),
+            *common,
+        )
     )
 
 
@@ -100,9 +192,6 @@ def _overall(report: PrivacyReport) -> str:
 
 
 def _client_table(report: PrivacyReport) -> Table:
-    def number(value: float | None, spec: str = ".3f") -> str:
-        return "n/a" if value is None else format(value, spec)
-
     return Table(
         (
             "client",
@@ -112,6 +201,7 @@ def _client_table(report: PrivacyReport) -> Table:
             "clipping norm",
             "sample rate",
             "steps",
+            "public size",
             "rounds taken part in",
             "budget left",
         ),
@@ -119,13 +209,14 @@ def _client_table(report: PrivacyReport) -> Table:
             (
                 str(c.client),
                 "n/a" if c.epsilon is None else f"{c.epsilon:.3f} / {c.epsilon_pld:.3f}",
-                number(c.delta, "g"),
-                number(c.noise_multiplier),
-                number(c.max_grad_norm, "g"),
-                number(c.sample_rate, ".4g"),
-                number(c.steps, "d"),
-                f"{len(c.rounds)}: {', '.join(map(str, c.rounds))}" if c.rounds else "0",
-                number(c.budget_left),
+                _number(c.delta, "g"),
+                _number(c.noise_multiplier),
+                _number(c.max_grad_norm, "g"),
+                _number(c.sample_rate, ".4g"),
+                _number(c.steps, "d"),
+                _number(c.public_units, "d"),
+                round_ranges(c.rounds, report.rounds_run),
+                _number(c.budget_left),
             )
             for c in report.clients
         ),

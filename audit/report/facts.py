@@ -5,16 +5,27 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
+from datetime import datetime, timezone
 from typing import Any
 
+from privacy.secagg.config import resolve_threshold
 from privacy.secagg.constants import STAGE_LABELS
+from privacy.secagg.errors import ConfigurationError
 
 from ..checks import run_checks
 from ..epsilon import PLD_DISCRETIZATION, Recomputed, recompute, spends_by_client
-from ..ledger import verify_chain
+from ..ledger import LedgerEntry, verify_chain
 from ..run_dir import Run, included
 from ..schema import DP_AUDIT_FILE, LedgerKind
-from .model import CheckVerdict, ClientBudget, EpsilonPoint, PrivacyReport, SecAggSummary, StageDropouts
+from .model import (
+    CheckVerdict,
+    ClientBudget,
+    EpsilonPoint,
+    PrivacyReport,
+    RunSettings,
+    SecAggSummary,
+    StageDropouts,
+)
 from .statement import statement
 
 SETTINGS = ("threshold", "graph", "bits", "clip", "frac_bits")  # SecAggInstanceRecord fields shown as settings
@@ -27,8 +38,13 @@ def build_report(run: Run) -> PrivacyReport:
     recomputed = {client: recompute(spends) for client, spends in by_client.items()}
     trainer_accountants = sorted({spend.accountant for spends in by_client.values() for spend in spends})
     clients = _client_budgets(run, recomputed)
+    start = run.run_start.entry if run.run_start else {}
+    settings = _settings(start.get("config"))
     report = PrivacyReport(
         run_dir=str(run.path),
+        started=_utc(start.get("time")),
+        software_version=start.get("software_version"),
+        git_commit=start.get("git_commit"),
         private=run.is_private,
         privacy_unit=privacy.get("unit"),
         adjacency=privacy.get("adjacency"),
@@ -41,8 +57,10 @@ def build_report(run: Run) -> PrivacyReport:
         ),
         sampling=privacy.get("sampling", "Poisson") if run.is_private else None,
         ledger_head=verify_chain(run.ledger).head,
+        settings=settings,
+        rounds_run=len(_recorded(run.entries(LedgerKind.ROUND), "round", int)),
         clients=clients,
-        secagg=_secagg_summary(run),
+        secagg=_secagg_summary(run, settings),
         verdicts=tuple(
             CheckVerdict(r.number, r.name, r.title, r.passed, r.verdict.reason, tuple(map(str, r.verdict.findings)))
             for r in results
@@ -51,6 +69,45 @@ def build_report(run: Run) -> PrivacyReport:
         empirical_audit=empirical_audit(run, clients),
     )
     return dataclasses.replace(report, statement=statement(report))
+
+
+def _utc(timestamp: Any) -> str | None:
+    """A ledger time (seconds since the epoch) as ISO 8601 in UTC, to the second."""
+    if not isinstance(timestamp, (int, float)) or isinstance(timestamp, bool):
+        return None
+    return datetime.fromtimestamp(timestamp, timezone.utc).isoformat(timespec="seconds")
+
+
+def _configured(config: Any, section: str, key: str) -> Any:
+    """``config[section][key]``, or None where the configuration does not record it."""
+    part = config.get(section) if isinstance(config, dict) else None
+    return part.get(key) if isinstance(part, dict) else None
+
+
+def _settings(config: Any) -> RunSettings:
+    return RunSettings(
+        clients=_configured(config, "federation", "clients"),
+        rounds=_configured(config, "federation", "rounds"),
+        dropout_rate=_configured(config, "federation", "dropout_rate"),
+        epsilon=_configured(config, "dp", "epsilon"),
+        delta=_configured(config, "dp", "delta"),
+        privacy_unit=_configured(config, "dp", "privacy_unit"),
+        max_grad_norm=_configured(config, "dp", "max_grad_norm"),
+        accountant=_configured(config, "dp", "accountant"),
+        secagg=_configured(config, "secagg", "enabled"),
+        secagg_threshold=_configured(config, "secagg", "threshold"),
+        secagg_graph=_configured(config, "secagg", "graph"),
+    )
+
+
+def _floor(settings: RunSettings) -> int | None:
+    """The fewest clients a sum may cover, as the protocol resolves it (privacy.secagg.config)."""
+    if settings.secagg_threshold is None or not isinstance(settings.clients, int):
+        return None
+    try:
+        return max(2, resolve_threshold(settings.secagg_threshold, settings.clients))
+    except ConfigurationError:
+        return None
 
 
 def _audit_accountant(recomputed: dict[int, tuple[Recomputed, ...]]) -> str:
@@ -66,12 +123,14 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
     for line in run.entries(LedgerKind.ROUND):
         for client in included(line):
             rounds.setdefault(client, []).append(line.entry.get("round"))
+    # One declared size for every site (dp.public_units, or derived from the configuration).
+    public_units = run.privacy.get("public_units")
     budgets = []
     for client in sorted(rounds.keys() | recomputed.keys()):
         taken = tuple(rounds.get(client, ()))
         results = recomputed.get(client)
         if not results:
-            budgets.append(ClientBudget(client, taken))
+            budgets.append(ClientBudget(client, taken, public_units))
             continue
         last = results[-1].spend
         spent = max(last.reported, results[-1].pld)
@@ -79,6 +138,7 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
             ClientBudget(
                 client=client,
                 rounds=taken,
+                public_units=public_units,
                 accountant=last.accountant,
                 epsilon=last.reported,
                 epsilon_pld=results[-1].pld,
@@ -136,12 +196,12 @@ def empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, .
     return tuple(lines)
 
 
-def _secagg_summary(run: Run) -> SecAggSummary:
+def _secagg_summary(run: Run, settings: RunSettings) -> SecAggSummary:
     instances = run.entries(LedgerKind.SECAGG_INSTANCE)
     dropouts = {stage: 0 for stage in STAGE_LABELS}
     survived = {stage: 0 for stage in STAGE_LABELS}
     aborted, clip_events = [], 0
-    settings: dict[str, None] = {}  # a dict keeps first-seen order
+    used: dict[str, None] = {}  # a dict keeps first-seen order
     for line in instances:
         entry = line.entry
         for stage, clients in _new_dropouts(entry.get("dropouts") or {}).items():
@@ -151,11 +211,15 @@ def _secagg_summary(run: Run) -> SecAggSummary:
         if not entry.get("completed"):
             aborted.append(f"{entry.get('purpose')} ({line.where}): {entry.get('error')}")
         setting = ", ".join(f"{name} {entry[name]}" for name in SETTINGS if entry.get(name) is not None)
-        settings[setting] = None
+        used[setting] = None
         clip_events += _count(entry.get("clip_events"))
     start = run.run_start
     return SecAggSummary(
         enabled=None if start is None else start.entry.get("secagg"),
+        federation_size=settings.clients,
+        thresholds=_recorded(instances, "threshold", int),
+        graphs=_recorded(instances, "graph", str),
+        floor=_floor(settings),
         instances=len(instances),
         plaintext_instances=len(run.entries(LedgerKind.PLAINTEXT_INSTANCE)),
         completed=sum(1 for line in instances if line.entry.get("completed")),
@@ -167,8 +231,14 @@ def _secagg_summary(run: Run) -> SecAggSummary:
             if line.entry.get("skipped")
         ),
         clip_events=clip_events,
-        settings=tuple(settings),
+        settings=tuple(used),
     )
+
+
+def _recorded(lines: list[LedgerEntry], name: str, kind: type) -> tuple[Any, ...]:
+    """The distinct values of a field over these entries, sorted; values of another type are
+    left out (check 1 and the checks that read the field report them)."""
+    return tuple(sorted({value for line in lines if isinstance(value := line.entry.get(name), kind)}))
 
 
 def _new_dropouts(dropouts: dict[str, list[int]]) -> dict[str, set[int]]:

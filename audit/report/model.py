@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class EpsilonPoint:
-    round: int
+    round: int  # the round's number, from 1
     reported: float
     recomputed_pld: float
 
@@ -20,6 +20,7 @@ class ClientBudget:
     # rounds whose released aggregate includes this client's upload (None: a round entry that
     # lacks its number, which check 1 reports)
     rounds: tuple[int | None, ...]
+    public_units: int | None = None  # the site's declared size (dp.public_units), not its true count
     accountant: str | None = None  # None in a non-private run, and so are the numbers below
     epsilon: float | None = None  # as reported by the trainer, cumulative at the end
     epsilon_pld: float | None = None  # recomputed by the audit
@@ -42,6 +43,10 @@ class StageDropouts:
 @dataclass(frozen=True)
 class SecAggSummary:
     enabled: bool | None
+    federation_size: int | None  # n: the clients of the whole federation (the roster)
+    thresholds: tuple[int, ...]  # t as the instances recorded it (shares needed per secret)
+    graphs: tuple[str, ...]  # "complete" or "sparse", as recorded
+    floor: int | None  # the fewest clients any sum may cover: max(2, t of the federation)
     instances: int
     plaintext_instances: int  # aggregations whose uploads the server received in the clear
     completed: int
@@ -50,6 +55,25 @@ class SecAggSummary:
     aborted_rounds: tuple[str, ...]  # "round 3: reason"
     clip_events: int
     settings: tuple[str, ...]  # distinct threshold/graph/encoding settings used
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The privacy-relevant settings of the run's configuration (run_start's ``config``); None
+    where it does not record one. What the trainer derives from them (noise multiplier,
+    sample rate, steps) is in each :class:`ClientBudget`."""
+
+    clients: int | None
+    rounds: int | None  # configured; the ledger says how many ran
+    dropout_rate: float | None  # simulated dropouts per client and round
+    epsilon: float | None
+    delta: float | None  # configured; None with DP on means the default for the public size
+    privacy_unit: str | None
+    max_grad_norm: float | None
+    accountant: str | None
+    secagg: bool | None
+    secagg_threshold: float | None  # a fraction of the clients, or a count
+    secagg_graph: str | None
 
 
 @dataclass(frozen=True)
@@ -71,6 +95,9 @@ class StatementItem:
 @dataclass(frozen=True)
 class PrivacyReport:
     run_dir: str
+    started: str | None  # when the run started (run_start's time), ISO 8601 in UTC
+    software_version: str | None  # fedskill-secure's version, as run_start records it
+    git_commit: str | None
     private: bool
     privacy_unit: str | None
     adjacency: str | None
@@ -80,6 +107,8 @@ class PrivacyReport:
     accountants: tuple[str, ...]  # the trainer's, then the audit's recomputation
     sampling: str | None
     ledger_head: str
+    settings: RunSettings
+    rounds_run: int  # distinct round numbers in the ledger's round entries
     clients: tuple[ClientBudget, ...]
     secagg: SecAggSummary
     verdicts: tuple[CheckVerdict, ...]

@@ -1,17 +1,20 @@
-"""The report's privacy statement, worded from its facts.
+"""The report's claims in words, worded from its facts: the privacy statement and the
+secure-aggregation threat model.
 
-It follows the reporting checklist of Ponomareva et al., "How to DP-fy ML: A Practical
-Guide to Machine Learning with Differential Privacy" (JAIR 2023, section 5.3): the DP
-setting, the data accesses and outputs covered, the unit and adjacency, the accounting
+The statement follows the reporting checklist of Ponomareva et al., "How to DP-fy ML: A
+Practical Guide to Machine Learning with Differential Privacy" (JAIR 2023, section 5.3): the
+DP setting, the data accesses and outputs covered, the unit and adjacency, the accounting
 (type, assumptions such as the sampling), the formal statement, and what it does not cover.
+The threat model states what ``privacy/secagg`` guarantees (``docs/secagg.md``) for the
+run's threshold and graph.
 """
 
 from __future__ import annotations
 
 from privacy.dp.record import adjacency_statement, public_statement
 
-from ..schema import PROJECTION_FILE, PrivacyUnit, client_file
-from .model import PrivacyReport, StatementItem
+from ..schema import PROJECTION_FILE, PROTOTYPES_PLOT_FILE, PrivacyUnit, client_file
+from .model import PrivacyReport, SecAggSummary, StatementItem
 
 
 def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
@@ -20,10 +23,13 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
     secagg = report.secagg.enabled
     projected = StatementItem(
         "What is not protected",
-        "The locally projected models. After the last round each client replaces its prototypes by "
-        "representations of real training segments (projection, Algorithm 2 of the paper). They are not "
-        f"differentially private: they stay on the client ({client_file('<id>', PROJECTION_FILE)}), and audit check 3 "
-        "verifies that none of them, nor the chosen segments, reached the server.",
+        "The locally projected models and their picture. After the last round each client replaces its "
+        "prototypes by representations of real training segments (projection, Algorithm 2 of the paper). "
+        f"Neither file is differentially private: {client_file('<id>', PROJECTION_FILE)} holds the "
+        f"representations and the chosen segments, and {client_file('<id>', PROTOTYPES_PLOT_FILE)} draws "
+        "those real training segments (each one's path, start, end and target). Both stay in the client's "
+        "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
+        "projected vectors, nor the chosen segments the picture draws, reached the server.",
     )
     verifiable = StatementItem(
         "Transparency and verifiability",
@@ -110,6 +116,93 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             "that of the idealised mechanism.",
         ),
         verifiable,
+    )
+
+
+def threat_model(secagg: SecAggSummary) -> tuple[StatementItem, ...]:
+    """What secure aggregation guarantees against the server, for the run's threshold and graph."""
+    if not secagg.enabled:
+        return (
+            StatementItem(
+                "Secure aggregation off",
+                "The server is trusted with every upload: it received each client's weights and clustering "
+                "statistics in the clear.",
+            ),
+        )
+    n, floor = secagg.federation_size, secagg.floor
+    if len(secagg.thresholds) != 1 or len(secagg.graphs) != 1 or n is None or floor is None:
+        recorded = ", ".join(map(str, secagg.thresholds)) or "none"
+        return (
+            StatementItem(
+                "Threshold",
+                f"Not stated: the ledger records thresholds {recorded} and graphs "
+                f"{', '.join(secagg.graphs) or 'none'}, not one of each for a federation of known size.",
+            ),
+            *_server_limits(),
+        )
+    (t,), (graph,) = secagg.thresholds, secagg.graphs
+    holders = (
+        f"the n = {n} clients" if graph == "complete" else "each client's holders (its graph neighbours and itself)"
+    )
+    threshold = StatementItem(
+        "Threshold",
+        f"t = {t} of {holders}. Each client's two mask secrets (its self-mask seed and its mask key) are "
+        "Shamir-shared so that any t shares rebuild a secret and fewer reveal nothing about it. The server "
+        "removes the masks from a sum only with the shares of t clients and t clients' signatures on one list "
+        f"of survivors, and no sum covers fewer than {floor} clients (the roster floor max(2, t of the "
+        "federation), counted against the whole federation: neither dropouts nor an instance with fewer "
+        "participants lowers it).",
+    )
+    if graph == "complete":
+        lying = max(0, 2 * t - n - 1)
+        tolerated = "no client colludes with it" if lying == 0 else f"at most {lying} clients collude with it"
+        collusion = (
+            f"A server that follows the protocol, together with up to t - 1 = {t - 1} colluding clients, cannot "
+            "rebuild any other client's secrets: it learns the sums, less the colluders' own uploads. When a sum "
+            "covers the colluders and a single other client, that is this client's upload; here a sum may cover "
+            f"as few as {floor} clients. A server that lies about who dropped out cannot obtain both secrets of "
+            f"a live client as long as {tolerated} (in general, at most 2t - n - 1 clients): every honest client "
+            "signs one survivor list, reveals one share per peer and unmasks only for a list that t clients "
+            "signed. With more colluders, who sign two different lists, the server could unmask one client's "
+            "upload."
+        )
+    else:
+        collusion = (
+            "The bounds hold per neighbourhood: a server colluding with fewer than t of a client's holders "
+            "cannot rebuild its secrets, and t is a majority of every neighbourhood, so that client's holders "
+            "cannot be split between two survivor lists. This implementation does not claim Bell et al.'s "
+            "full malicious-server analysis of the sparse graph (docs/secagg.md)."
+        )
+    return (threshold, StatementItem("Who may collude", collusion), *_server_limits())
+
+
+def _server_limits() -> tuple[StatementItem, ...]:
+    return (
+        StatementItem(
+            "What the server learns",
+            "Each released sum, which clients took part in each protocol stage and which dropped out, the "
+            "vectors' lengths and the encoding. Secure aggregation does not hide what several sums give away "
+            "together (differences between sums over different clients or clustering iterations, "
+            "docs/secure_clustering.md); only differential privacy bounds that.",
+        ),
+        StatementItem(
+            "What a lying server cannot do",
+            "Substitute a client's keys (every advertisement is signed with the client's Ed25519 identity key, "
+            "checked against the roster); replay keys or messages from another instance (the session id is in "
+            "every header and signed payload); ask a client for both shares of one peer, or ask twice (refused); "
+            "unmask a survivor set below the floor or, in the sparse graph, not connected; unmask a re-run round "
+            "for a second survivor set (each client's participation log allows one per purpose, across "
+            "restarts). Audit check 4 verifies from the server's view that every masked input looks uniform and "
+            "that no client's two secrets were both revealed.",
+        ),
+        StatementItem(
+            "What it can do, and what is assumed",
+            "It can make an instance fail (claim dropouts, withhold messages): the round is then skipped and "
+            "releases nothing. It chooses which advertisements to forward, and so can shrink an instance down to "
+            "the floor. Assumed, not checked: clients follow the protocol (a malicious client can spoil the sum, "
+            "not learn more), and each client's channel to the server is authenticated (TLS in a deployment; "
+            "the simulation's router plays that role).",
+        ),
     )
 
 

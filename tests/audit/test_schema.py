@@ -93,6 +93,7 @@ def test_check_1_reports_an_entry_that_is_not_its_kinds_record(private_run, file
 FILE_NAMES = (
     schema.CONFIG_FILE,
     schema.METRICS_FILE,
+    schema.METRICS_TABLE_FILE,
     schema.LEDGER_FILE,
     schema.DP_AUDIT_FILE,
     schema.PROJECTION_FILE,

@@ -1,0 +1,79 @@
+"""The table printed at the end of ``train``: every client for a few, a summary for many."""
+
+import numpy as np
+
+from audit.schema import METRICS_TABLE_FILE
+from fedskill.metrics import METRIC_NAMES
+from fedskill.summary import MAX_LISTED_CLIENTS, format_table
+
+K = 20
+
+
+def _metrics(n_clients: int) -> dict:
+    """A metrics.json dict as ``evaluate`` writes it, with client 137 the worst locally."""
+    rng = np.random.default_rng(0)
+
+    def scores(low: float) -> dict[str, float]:
+        return {name: float(rng.uniform(low, 0.9)) for name in METRIC_NAMES}
+
+    clients = {
+        str(c): {
+            "global": scores(0.6),
+            "local": scores(0.6),
+            "prototypes": {"k": K, "distinct": 15 + c % 6, "used": 3 + c % 5},
+        }
+        for c in range(n_clients)
+    }
+    if n_clients > 137:
+        clients["137"]["local"]["jaccard"] = 0.1
+    average = {
+        kind: {n: float(np.mean([r[kind][n] for r in clients.values()])) for n in METRIC_NAMES}
+        for kind in ("global", "local")
+    }
+    return {"average": average, "clients": clients, "oracle": scores(0.9), "window_bayes": scores(0.85)}
+
+
+def test_a_few_clients_are_listed_with_their_prototype_counts(tmp_path):
+    text = format_table(_metrics(3), tmp_path)
+    lines = text.splitlines()
+    assert [line.split("(")[0].strip() for line in lines if line.startswith("client ") and "(" in line] == [
+        "client 0",
+        "client 0",
+        "client 1",
+        "client 1",
+        "client 2",
+        "client 2",
+    ]
+    assert "prototypes (of k = 20): distinct before projection, used after" in text
+    # client 1: 16 distinct, 4 used
+    assert any(line.split() == ["client", "1", "16", "4"] for line in lines)
+    assert not (tmp_path / METRICS_TABLE_FILE).exists()
+
+
+def test_200_clients_print_a_summary_and_write_the_full_table(tmp_path):
+    metrics = _metrics(200)
+    text = format_table(metrics, tmp_path)
+    lines = text.splitlines()
+    assert len(lines) < 30, "the summary must not list the clients"
+    assert not any(line.startswith("client ") for line in lines)
+    assert lines[0] == "200 clients: average and spread over clients"
+    local_jaccard = [rows["local"]["jaccard"] for rows in metrics["clients"].values()]
+    (minimum,) = [line for line in lines if line.startswith("min (local)")]
+    assert float(minimum.split()[2]) == round(min(local_jaccard), 4) == 0.1
+    assert any(line.startswith("max (local)") for line in lines) and any(
+        line.startswith("std (global)") for line in lines
+    )
+    (worst,) = [line for line in lines if line.startswith("worst:")]
+    assert worst.startswith("worst: client 137 (local)")
+    assert "used prototypes of k = 20: 3-7, mean 5.0, fewest: client 0" in lines
+    assert "distinct prototypes of k = 20: 15-20" in text
+    full = tmp_path / METRICS_TABLE_FILE
+    assert lines[-1] == f"every client's rows: {full}"
+    table = full.read_text()
+    assert table.count("(local)") == 200 + 1 and "client 199 (global)" in table  # + the average row
+
+
+def test_the_threshold_is_more_than_ten_clients(tmp_path):
+    assert MAX_LISTED_CLIENTS == 10
+    assert "client 9 (local)" in format_table(_metrics(10), tmp_path)
+    assert "client 10 (local)" not in format_table(_metrics(11), tmp_path)
