@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Union
 
 from privacy.dp.record import count_of
@@ -116,12 +117,13 @@ def _number(value: float | None, spec: str = ".3f") -> str:
 
 
 def _run_facts(report: PrivacyReport) -> Facts:
-    started = NOT_RECORDED if report.started is None else report.started.replace("T", " ").replace("+00:00", " UTC")
+    started = report.started and datetime.fromisoformat(report.started).strftime("%Y-%m-%d %H:%M:%S %Z")
+    software = report.software_version and f"fedskill-secure {report.software_version}"
     return Facts(
         (
             ("run directory", report.run_dir),
-            ("started", started),
-            ("software", f"fedskill-secure {_or_not_recorded(report.software_version)}"),
+            ("started", _or_not_recorded(started)),
+            ("software", _or_not_recorded(software)),
             ("git commit", _or_not_recorded(report.git_commit)),
             ("ledger head", report.ledger_head),
         )

@@ -5,9 +5,10 @@ import json
 
 import pytest
 
-from audit import open_run, run_checks
+from audit import open_run, run_checks, write_report
 from audit.ledger import read_entries
 from fedskill.cli import main
+from fedskill.dp_client import run_delta
 from fedskill.train import prepare_run_dir
 
 
@@ -36,3 +37,18 @@ def test_dp_epsilon_continues_across_a_resume_and_the_audit_passes(
         assert totals[0] == first and totals == sorted(totals) and totals[-1] > first
     results = run_checks(open_run(resumed_dir))
     assert all(r.passed for r in results), [r for r in results if not r.passed]
+
+
+@pytest.mark.slow
+def test_a_dp_runs_ledger_and_report_number_rounds_from_one_and_state_delta(small_dp_run, tmp_path):
+    config, run, _ = small_dp_run
+    rounds = list(range(1, config.federation.rounds + 1))
+    for client in range(config.federation.clients):
+        assert [e["round"] for e in _dp_rounds(run) if e["client"] == client] == rounds
+    report = json.loads(write_report(open_run(run), "json", None))
+    assert report["delta"] == run_delta(config) is not None
+    assert report["rounds_run"] == len(rounds)
+    for client in report["clients"]:
+        assert client["rounds"] == rounds and [p["round"] for p in client["history"]] == rounds
+    html = write_report(open_run(run), "html", tmp_path / "report.html")
+    assert f"<td>all {len(rounds)}</td>" in html

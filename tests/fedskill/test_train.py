@@ -1,12 +1,16 @@
 """End-to-end plaintext federation on a small grid-world: learning, resume, run directory."""
 
+import importlib.metadata
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import fedskill
+from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.config import config_from_dict
 from fedskill.train import prepare_run_dir, train
@@ -45,11 +49,31 @@ def test_short_federated_run_beats_the_majority_action(tmp_path):
     assert saved == metrics
     assert set(saved) == {"average", "clients", "oracle", "window_bayes"}
     assert set(saved["clients"]) == {"0", "1", "2"}
+    for rows in saved["clients"].values():
+        counts = rows["prototypes"]
+        assert counts["k"] == 6 and 1 <= counts["used"] <= counts["distinct"] <= 6
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == [
         "round_0001.pt",
         "round_0002.pt",
         "round_0003.pt",
     ]
+    _assert_rounds_counted_from_one(tmp_path / "run", rounds=3)
+
+
+def _assert_rounds_counted_from_one(run_dir: Path, rounds: int) -> None:
+    """The ledger numbers rounds 1..R, as the progress bar and the checkpoints do, and
+    run_start records the software that ran."""
+    entries = list(read_entries(run_dir / "ledger.jsonl"))
+    assert [e["round"] for e in entries if e["kind"] == "round"] == list(range(1, rounds + 1))
+    instances = [e for e in entries if e["kind"] == "secagg_instance"]
+    assert {e["round"] for e in instances} == set(range(1, rounds + 1))
+    assert all(e["purpose"].startswith(f"round{e['round']}/") for e in instances)
+    assert {e["after_round"] for e in entries if e["kind"] == "projection"} == {rounds}
+    start = entries[0]
+    assert start["software_version"] == importlib.metadata.version("fedskill-secure")
+    package = Path(fedskill.__file__).parent  # the checkout that trained, wherever the tests are
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package, capture_output=True, text=True)
+    assert start["git_commit"] == head.stdout.strip()
 
 
 @pytest.mark.parametrize("aggregation", ["cluster", "average"])
