@@ -8,14 +8,17 @@ import json
 from datetime import datetime, timezone
 from typing import Any
 
+import numpy as np
+
 from privacy.secagg.config import resolve_threshold
 from privacy.secagg.constants import STAGE_LABELS
 from privacy.secagg.errors import ConfigurationError
 
 from ..checks import run_checks
 from ..epsilon import PLD_DISCRETIZATION, Recomputed, recompute, spends_by_client
+from ..findings import AuditDataError
 from ..ledger import LedgerEntry, verify_chain
-from ..run_dir import Run, included
+from ..run_dir import Run, included, load_projection
 from ..schema import DP_AUDIT_FILE, LedgerKind
 from .model import (
     CheckVerdict,
@@ -125,12 +128,13 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
             rounds.setdefault(client, []).append(line.entry.get("round"))
     # One declared size for every site (dp.public_units, or derived from the configuration).
     public_units = run.privacy.get("public_units")
+    projected = _projected_segments(run)
     budgets = []
     for client in sorted(rounds.keys() | recomputed.keys()):
         taken = tuple(rounds.get(client, ()))
         results = recomputed.get(client)
         if not results:
-            budgets.append(ClientBudget(client, taken, public_units))
+            budgets.append(ClientBudget(client, taken, public_units, projected.get(client)))
             continue
         last = results[-1].spend
         spent = max(last.reported, results[-1].pld)
@@ -139,6 +143,7 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
                 client=client,
                 rounds=taken,
                 public_units=public_units,
+                projected_segments=projected.get(client),
                 accountant=last.accountant,
                 epsilon=last.reported,
                 epsilon_pld=results[-1].pld,
@@ -152,6 +157,20 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
             )
         )
     return tuple(budgets)
+
+
+def _projected_segments(run: Run) -> dict[int, int]:
+    """Per client, how many distinct training segments its projection became: what its
+    prototypes.png draws. A file check 3 cannot read is left out (check 3 reports it)."""
+    counts = {}
+    for line in run.entries(LedgerKind.PROJECTION):
+        try:
+            client, relative = line.field("client", int), line.field("file", str)
+            arrays = load_projection(run.client_file(relative, line.where), relative)
+        except AuditDataError:
+            continue
+        counts[client] = len(np.unique(arrays["segment_index"]))
+    return counts
 
 
 def empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, ...]:

@@ -21,6 +21,9 @@ class ClientBudget:
     # lacks its number, which check 1 reports)
     rounds: tuple[int | None, ...]
     public_units: int | None = None  # the site's declared size (dp.public_units), not its true count
+    # distinct training segments its projection became, which its prototypes.png draws (None:
+    # no readable projection file, which check 3 reports)
+    projected_segments: int | None = None
     accountant: str | None = None  # None in a non-private run, and so are the numbers below
     epsilon: float | None = None  # as reported by the trainer, cumulative at the end
     epsilon_pld: float | None = None  # recomputed by the audit

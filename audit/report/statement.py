@@ -29,7 +29,7 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         f"representations and the chosen segments, and {client_file('<id>', PROTOTYPES_PLOT_FILE)} draws "
         "those real training segments (each one's path, start, end and target). Both stay in the client's "
         "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
-        "projected vectors, nor the chosen segments the picture draws, reached the server.",
+        "projected vectors, nor the chosen segments the picture draws, reached the server." + _segments_held(report),
     )
     verifiable = StatementItem(
         "Transparency and verifiability",
@@ -117,6 +117,11 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         ),
         verifiable,
     )
+
+
+def _segments_held(report: PrivacyReport) -> str:
+    counts = [f"client {c.client}: {c.projected_segments}" for c in report.clients if c.projected_segments is not None]
+    return f" Distinct training segments each client's files hold: {', '.join(counts)}." if counts else ""
 
 
 def threat_model(secagg: SecAggSummary) -> tuple[StatementItem, ...]:

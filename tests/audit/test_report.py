@@ -9,6 +9,7 @@ import subprocess
 from html.parser import HTMLParser
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from audit.report import build_report, write_report
@@ -17,6 +18,7 @@ from audit.report.model import SecAggSummary
 from audit.report.plot import RECOMPUTED, REPORTED, TARGET, epsilon_figure
 from audit.report.statement import threat_model
 from audit.run_dir import open_run
+from audit.schema import PROJECTION_FILE, client_file
 
 from .conftest import CLIENTS, DELTA, GIT_COMMIT, PUBLIC_UNITS, ROUNDS, SOFTWARE_VERSION
 
@@ -189,10 +191,14 @@ def test_rounds_taken_part_in_are_written_as_all_or_ranges():
     assert round_ranges([1, 2, None], 2) == "all 2; 1 without a round number"
 
 
-def test_what_is_not_protected_names_the_projection_and_its_picture(private_run):
+def test_what_is_not_protected_names_the_projection_and_its_picture(private_run, files):
+    # Client 1's five prototypes became three distinct training segments.
+    arrays = files.projection(private_run, 1)
+    np.savez(private_run / client_file(1, PROJECTION_FILE), **{**arrays, "segment_index": np.array([4, 4, 4, 7, 9])})
     report = build_report(open_run(private_run))
     (item,) = [item for item in report.statement if item.title == "What is not protected"]
     assert "clients/<id>/projection.npz" in item.text and "clients/<id>/prototypes.png" in item.text
+    assert "Distinct training segments each client's files hold: client 0: 5, client 1: 3, client 2: 5." in item.text
 
 
 def test_the_plot_draws_every_client_and_recomputation_visibly(private_run):
