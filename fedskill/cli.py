@@ -16,7 +16,7 @@ from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.dp_client import public_units
-from fedskill.metrics import METRIC_NAMES
+from fedskill.summary import format_table
 from fedskill.train import (
     ResumableRunDir,
     RunDirError,
@@ -70,23 +70,6 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def format_table(metrics: dict) -> str:
-    header = f"{'':<22}" + "".join(f"{name:>10}" for name in METRIC_NAMES)
-    lines = [header, "-" * len(header)]
-
-    def row(label: str, values: dict[str, float]) -> None:
-        lines.append(f"{label:<22}" + "".join(f"{values[name]:>10.4f}" for name in METRIC_NAMES))
-
-    for client, rows in metrics["clients"].items():
-        row(f"client {client} (global)", rows["global"])
-        row(f"client {client} (local)", rows["local"])
-    row("average (global)", metrics["average"]["global"])
-    row("average (local)", metrics["average"]["local"])
-    row("oracle", metrics["oracle"])
-    row("window-Bayes", metrics["window_bayes"])
-    return "\n".join(lines)
-
-
 def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         given = [
@@ -137,7 +120,7 @@ def _train(args: argparse.Namespace) -> int:
             where = f"during round 1 of {rounds} (no round is complete)"
         print(f"interrupted {where}; resume with: {resume_command(run_dir)}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    print(format_table(metrics))
+    print(format_table(metrics, run_dir))
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
         weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""
