@@ -24,6 +24,7 @@ import warnings
 from functools import lru_cache
 from typing import Any
 
+import numpy as np
 from opacus.accountants import PRVAccountant, RDPAccountant
 from opacus.accountants.accountant import IAccountant
 
@@ -55,7 +56,9 @@ def _epsilon(history: tuple[Composition, ...], delta: float, mechanism: str) -> 
         return 0.0
     accountant = ACCOUNTANTS[mechanism]()
     accountant.history = list(history)
-    with warnings.catch_warnings():
+    # At sample rate 1 PRV takes log(1 - q) = log 0 = -inf, which its np.where then sets
+    # aside: numpy's divide-by-zero warning there is about nothing, and would be printed.
+    with warnings.catch_warnings(), np.errstate(divide="ignore"):
         if mechanism == "prv":
             # PRV sizes its discretisation domain with an RDP bound; when that bound's best
             # order is at the edge of Opacus's grid, the domain is only larger (safe).
