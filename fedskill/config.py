@@ -2,13 +2,16 @@
 
 A config file may set any subset of keys; everything else keeps the defaults below, which
 are the grid-world values of the paper (Table 2) and mirror ``configs/gridworld.yaml``.
-Every user mistake (missing file, bad YAML, unknown key, wrong type, out-of-range value)
-raises ``ConfigError`` with one line that names the key and the file.
+Every user mistake (missing file, bad YAML, unknown key, wrong type, out-of-range value, a
+setting the others make meaningless) raises ``ConfigError`` with one line that names the
+key and the file, or the flag on the command line. The CLI creates no run directory
+before the whole configuration has passed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +19,7 @@ from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type
 
 import yaml
 
+from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, TrainingPlan, default_delta, least_epsilon
 from privacy.secagg import SecAggParams
 
 
@@ -30,6 +34,7 @@ class ConfigError(ValueError):
 class Rule:
     holds: Callable[[Any], bool]
     text: str  # what the value must be, as the error says it: "at least 1"
+    why: str = ""  # appended to the error; "{name}" stands for the key or flag
 
 
 def at_least(bound: int) -> Rule:
@@ -41,12 +46,21 @@ NON_NEGATIVE = Rule(lambda v: v >= 0, "non-negative")
 PROBABILITY_BELOW_ONE = Rule(lambda v: 0.0 <= v < 1.0, "in [0, 1)")
 OPEN_UNIT_INTERVAL = Rule(lambda v: 0.0 < v < 1.0, "in (0, 1)")
 STRICT_MAJORITY = Rule(lambda v: 0.5 < v <= 1.0, "in (0.5, 1] (a strict majority)")
+SEED = Rule(lambda v: 0 <= v < 2**64, "in [0, 2^64)")  # what numpy and torch.manual_seed both take
+
+# Why: privacy.dp.calibration.MAX_EPSILON.
+MEANINGFUL_EPSILON = Rule(
+    lambda v: v <= MAX_EPSILON,
+    f"at most {MAX_EPSILON:g}",
+    f"above {MAX_EPSILON:g} there is no meaningful privacy (e^{MAX_EPSILON:g} = {math.exp(MAX_EPSILON):.1e}); "
+    "train without {name} instead",
+)
 
 
-def checked(default: Any, rule: Rule) -> Any:
-    """A field whose value, when set in a config, must satisfy ``rule`` (None always may,
-    for the optional fields)."""
-    return field(default=default, metadata={"rule": rule})
+def checked(default: Any, *rules: Rule) -> Any:
+    """A field whose value, when set in a config, must satisfy ``rules`` (None always may,
+    for the optional fields); the first one it breaks is the error."""
+    return field(default=default, metadata={"rules": rules})
 
 
 # The names of fedskill.model.ACTIVATIONS (that module imports this one, not the reverse;
@@ -57,7 +71,7 @@ Activation = Literal["relu", "tanh"]
 @dataclass(frozen=True)
 class DataConfig:
     n_trajectories: int = checked(14195, at_least(10))
-    seed: int = 0
+    seed: int = checked(0, SEED)
     exploration: float = checked(0.05, PROBABILITY_BELOW_ONE)  # the expert's chance of a uniformly random action
     segment_length: int = checked(8, at_least(1))  # m
 
@@ -86,7 +100,7 @@ class LossConfig:
 @dataclass(frozen=True)
 class FederationConfig:
     clients: int = checked(3, at_least(1))
-    rounds: int = checked(40, NON_NEGATIVE)
+    rounds: int = checked(40, at_least(1))
     local_epochs: int = checked(3, at_least(1))
     batch_size: int = checked(256, at_least(1))  # segments per batch
     lr: float = checked(0.01, POSITIVE)
@@ -125,7 +139,7 @@ class SecAggConfig:
 class DPConfig:
     """DP-SGD per client (design section 6); ``epsilon: None`` trains without privacy."""
 
-    epsilon: float | None = checked(None, POSITIVE)  # each client's target for the whole run
+    epsilon: float | None = checked(None, POSITIVE, MEANINGFUL_EPSILON)  # each client's target for the whole run
     delta: float | None = checked(None, OPEN_UNIT_INTERVAL)  # None: 1 / (10 public_units), one significant digit
     max_grad_norm: float = checked(1.0, POSITIVE)  # clipping norm C of one unit's gradient
     privacy_unit: Literal["trajectory", "segment"] = "trajectory"  # segment: a weaker guarantee
@@ -151,13 +165,26 @@ class DPConfig:
 
 @dataclass(frozen=True)
 class Config:
-    seed: int = 0
+    seed: int = checked(0, SEED)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     federation: FederationConfig = field(default_factory=FederationConfig)
     secagg: SecAggConfig = field(default_factory=SecAggConfig)
     dp: DPConfig = field(default_factory=DPConfig)
+
+
+# The DP settings that make up the privacy guarantee, and what there is none of without DP:
+# set without dp.epsilon, each is a claim the run will not make. (dp.lr, hidden, activation
+# and evidence_weight only tune what a DP run trains; a file may keep them for its DP runs.)
+GUARANTEE_SETTINGS = {
+    "delta": "delta",
+    "max_grad_norm": "gradient clipping",
+    "privacy_unit": "privacy unit",
+    "public_units": "public size",
+    "expected_batch_units": "Poisson sampling",
+    "accountant": "privacy accounting",
+}
 
 
 def dp_model_settings(config: Config) -> ModelConfig:
@@ -196,10 +223,32 @@ def _check_type(value: Any, expected: Any, where: str) -> Any:
         return float(value)
     if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
         raise ConfigError(f"{where} must be {expected.__name__}, got {value!r}")
+    # No setting has a meaning at infinity, and NaN would pass every range check as False.
+    if expected is float and not math.isfinite(value):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
     return value
 
 
-def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
+@dataclass(frozen=True)
+class _Source:
+    """Where settings come from, as the errors name it: a file's keys by their dotted path,
+    the command line's by the flag (``override``'s keys, ``--max-grad-norm`` for
+    ``dp.max_grad_norm``, the spelling of ``fedskill-secure train``'s options)."""
+
+    label: str
+    flags: frozenset[str] = frozenset()  # the dotted keys the command line has a flag for
+    given: frozenset[str] = frozenset()  # those of them the user gave
+
+    def __str__(self) -> str:
+        return self.label
+
+    def name(self, path: str) -> str:
+        if path in self.flags:
+            return "--" + path.rsplit(".", 1)[-1].replace("_", "-")
+        return f"'{path}'"
+
+
+def _build(cls: type, raw: dict[str, Any], prefix: str, source: _Source) -> Any:
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}
@@ -213,20 +262,32 @@ def _build(cls: type, raw: dict[str, Any], prefix: str, source: str) -> Any:
                 raise ConfigError(f"{source}: '{path}' must be a mapping, got {value!r}")
             values[key] = _build(expected, value, f"{path}.", source)
             continue
-        values[key] = _check_type(value, expected, f"{source}: '{path}'")
-        rule = fields[key].metadata.get("rule")
-        if rule is not None and values[key] is not None and not rule.holds(values[key]):
-            raise ConfigError(f"{source}: '{path}' must be {rule.text}, got {value!r}")
+        name = source.name(path)
+        values[key] = _check_type(value, expected, f"{source}: {name}")
+        if values[key] is None:
+            continue
+        for rule in fields[key].metadata.get("rules", ()):
+            if not rule.holds(values[key]):
+                why = f": {rule.why.format(name=name)}" if rule.why else ""
+                raise ConfigError(f"{source}: {name} must be {rule.text}, got {value!r}{why}")
     return cls(**values)
 
 
-def _check_consistency(config: Config, source: str) -> None:
+def _check_consistency(config: Config, source: _Source) -> None:
     if config.secagg.enabled and config.federation.clients < 2:
         raise ConfigError(
             f"{source}: federation.clients must be at least 2 with secure aggregation "
             "(a sum of one client is that client's upload); use secagg.enabled: false to run one client"
         )
     dp = config.dp
+    if dp.epsilon is None:
+        defaults = DPConfig()
+        for key, what in GUARANTEE_SETTINGS.items():
+            path = f"dp.{key}"
+            if path in source.given or getattr(dp, key) != getattr(defaults, key):
+                raise ConfigError(
+                    f"{source}: {source.name(path)} needs {source.name('dp.epsilon')}: without DP there is no {what}"
+                )
     if dp.epsilon is not None and config.model.hard_selection:
         raise ConfigError(
             f"{source}: model.hard_selection cannot be used with dp.epsilon: its Gumbel noise is drawn "
@@ -247,9 +308,43 @@ def _check_consistency(config: Config, source: str) -> None:
             f"{source}: model.prototypes ({config.model.prototypes}) is below "
             f"federation.clusters ({config.federation.clusters})"
         )
+    if dp.epsilon is not None:
+        _check_dp_figures(config, dp.epsilon, source)
+
+
+def _check_dp_figures(config: Config, epsilon: float, source: _Source) -> None:
+    """What a DP run derives from its config, checked before it writes anything: a delta
+    that means something for the site's public size, and a target epsilon the accountant
+    can calibrate the noise for (``calibrate_noise_multiplier``; ``least_epsilon`` is one
+    accountant call at SIGMA_MAX, tenths of a second, cached)."""
+    # Imported here: fedskill.dp_client imports this module.
+    from fedskill.dp_client import public_units, run_delta
+
+    dp, fed = config.dp, config.federation
+    units = public_units(config)
+    if dp.delta is not None and dp.delta >= 1 / units:
+        raise ConfigError(
+            f"{source}: {source.name('dp.delta')} {dp.delta:g} is not below 1/{units}, one over each site's "
+            f"public size in privacy units ({source.name('dp.public_units')}): publishing one of the {units} "
+            f"units, chosen at random, outright is (0, 1/{units})-DP; leave it unset for the default "
+            f"{default_delta(units):g}"
+        )
+    delta = run_delta(config)
+    plan = TrainingPlan(units, dp.expected_batch_units, fed.rounds, fed.local_epochs)
+    floor = least_epsilon(delta, plan.sample_rate, plan.total_steps, dp.accountant)
+    if epsilon < floor:
+        raise ConfigError(
+            f"{source}: {source.name('dp.epsilon')} {epsilon:g} is below {floor:.3g}, the least the "
+            f"{dp.accountant} accountant can certify for this run (DP-SGD steps: {plan.total_steps}, delta "
+            f"{delta:g}) even with noise multiplier {SIGMA_MAX:g}; ask for at least {floor * 1.01:.3g}"
+        )
 
 
 def config_from_dict(raw: dict[str, Any], source: str = "<config>") -> Config:
+    return _config_from_dict(raw, _Source(source))
+
+
+def _config_from_dict(raw: dict[str, Any], source: _Source) -> Config:
     config = _build(Config, raw, "", source)
     _check_consistency(config, source)
     return config
@@ -276,7 +371,12 @@ def load_config(path: str | Path | None) -> Config:
 
 
 def override(config: Config, changes: dict[str, Any]) -> Config:
-    """Apply dotted-key overrides (``{"federation.rounds": 5}``) through the file's validation."""
+    """Apply dotted-key overrides (``{"federation.rounds": 5}``) through the file's validation.
+
+    They are the command line's: the errors name them as flags, and a key given (not None)
+    counts as set even where its value is the default (``--max-grad-norm 1`` needs
+    ``--epsilon`` as much as ``--max-grad-norm 2`` does).
+    """
     raw = config_to_dict(config)
     for dotted, value in changes.items():
         if value is None:
@@ -286,7 +386,8 @@ def override(config: Config, changes: dict[str, Any]) -> Config:
         for section in sections:
             node = node[section]
         node[key] = value
-    return config_from_dict(raw, "command line")
+    given = frozenset(dotted for dotted, value in changes.items() if value is not None)
+    return _config_from_dict(raw, _Source("command line", frozenset(changes), given))
 
 
 def config_to_dict(config: Config) -> dict[str, Any]:

@@ -25,7 +25,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     "text, message",
     [
         ("federation:\n  clients: 0\n", "'federation.clients' must be at least 1, got 0"),
-        ("federation:\n  rounds: -1\n", "'federation.rounds' must be non-negative, got -1"),
+        ("federation:\n  rounds: -1\n", "'federation.rounds' must be at least 1, got -1"),
         ("data:\n  segment_length: 0\n", "'data.segment_length' must be at least 1, got 0"),
         ("model:\n  prototypes: 5\n", "model.prototypes (5) is below federation.clusters (20)"),
         ("federation:\n  rounds: three\n", "'federation.rounds' must be int, got 'three'"),

@@ -1,0 +1,141 @@
+"""`fedskill-secure train` refuses a bad number the way a careful CLI does: one line on
+stderr naming the flag (or the file and key), exit code 2, no traceback, and no run
+directory, since the configuration is validated before the run directory is made.
+
+Each case runs the CLI as a user would, in its own interpreter. Starting one costs
+seconds (torch and Opacus are imported), so the cases selected for a session start
+together, two at a time, when the first of them is asked for.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class Case:
+    args: tuple[str, ...]  # after `train`; {config} is the case's config file
+    error: str  # the one line on stderr; {config} as above
+    config: str | None = None  # the config file's text, if the case has one
+
+
+DEFAULT_PLAN = "DP-SGD steps: 1440, delta 3e-05"  # the default config's: 40 x 3 x ceil(2900 / 256)
+CASES = {
+    # epsilon: a finite positive number, at most 100, and one the accountant can reach
+    "epsilon 1e9": Case(
+        ("--epsilon", "1e9"),
+        "command line: --epsilon must be at most 100, got 1000000000.0: above 100 there is no meaningful "
+        "privacy (e^100 = 2.7e+43); train without --epsilon instead",
+    ),
+    "epsilon inf": Case(("--epsilon", "inf"), "command line: --epsilon must be a finite number, got inf"),
+    "epsilon nan": Case(("--epsilon", "nan"), "command line: --epsilon must be a finite number, got nan"),
+    "epsilon -1": Case(("--epsilon", "-1"), "command line: --epsilon must be positive, got -1.0"),
+    "epsilon 0": Case(("--epsilon", "0"), "command line: --epsilon must be positive, got 0.0"),
+    "epsilon 1e-6": Case(
+        ("--epsilon", "1e-6"),
+        f"command line: --epsilon 1e-06 is below 0.00997, the least the prv accountant can certify for this run "
+        f"({DEFAULT_PLAN}) even with noise multiplier 1e+06; ask for at least 0.0101",
+    ),
+    "epsilon in a file": Case(
+        ("--config", "{config}"), "{config}: 'dp.epsilon' must be a finite number, got inf", "dp: {epsilon: .inf}\n"
+    ),
+    # delta: in (0, 1) and below 1 / the public size
+    "delta 1/1000": Case(
+        ("--epsilon", "8", "--delta", "0.001"),
+        "command line: --delta 0.001 is not below 1/2900, one over each site's public size in privacy units "
+        "('dp.public_units'): publishing one of the 2900 units, chosen at random, outright is (0, 1/2900)-DP; "
+        "leave it unset for the default 3e-05",
+    ),
+    "delta 1": Case(("--epsilon", "8", "--delta", "1"), "command line: --delta must be in (0, 1), got 1.0"),
+    # the other numeric flags
+    "rounds 0": Case(("--rounds", "0"), "command line: --rounds must be at least 1, got 0"),
+    "clients 0": Case(("--clients", "0"), "command line: --clients must be at least 1, got 0"),
+    "max-grad-norm nan": Case(
+        ("--epsilon", "8", "--max-grad-norm", "nan"), "command line: --max-grad-norm must be a finite number, got nan"
+    ),
+    "max-grad-norm inf": Case(
+        ("--epsilon", "8", "--max-grad-norm", "inf"), "command line: --max-grad-norm must be a finite number, got inf"
+    ),
+    "max-grad-norm -1": Case(
+        ("--epsilon", "8", "--max-grad-norm", "-1"), "command line: --max-grad-norm must be positive, got -1.0"
+    ),
+    "dropout-rate 1": Case(("--dropout-rate", "1"), "command line: --dropout-rate must be in [0, 1), got 1.0"),
+    "dropout-rate nan": Case(
+        ("--dropout-rate", "nan"), "command line: --dropout-rate must be a finite number, got nan"
+    ),
+    "seed -1": Case(("--seed", "-1"), "command line: --seed must be in [0, 2^64), got -1"),
+    # DP settings without DP
+    "delta without epsilon": Case(
+        ("--delta", "1e-5"), "command line: --delta needs --epsilon: without DP there is no delta"
+    ),
+    "max-grad-norm without epsilon": Case(
+        ("--max-grad-norm", "1"),  # the default value: given, it still says DP is wanted
+        "command line: --max-grad-norm needs --epsilon: without DP there is no gradient clipping",
+    ),
+    "privacy-unit without epsilon": Case(
+        ("--privacy-unit", "segment"),
+        "command line: --privacy-unit needs --epsilon: without DP there is no privacy unit",
+    ),
+    "delta without epsilon in a file": Case(
+        ("--config", "{config}"),
+        "{config}: 'dp.delta' needs 'dp.epsilon': without DP there is no delta",
+        "dp: {delta: 1.0e-5}\n",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Outcome:
+    returncode: int
+    stdout: str
+    stderr: str
+    config: Path
+    out: Path
+
+
+def _run(case: Case, where: Path) -> Outcome:
+    config, out = where / "c.yaml", where / "run"
+    if case.config is not None:
+        config.write_text(case.config)
+    args = [arg.format(config=config) for arg in case.args]
+    result = subprocess.run(
+        [sys.executable, "-m", "fedskill.cli", "train", *args, "--no-progress", "--out", str(out)],
+        cwd=where,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=300,  # the old code trained on some of these; a refusal takes seconds
+    )
+    return Outcome(result.returncode, result.stdout, result.stderr, config, out)
+
+
+@pytest.fixture(scope="module")
+def outcomes(request, tmp_path_factory):
+    """The case name -> its Outcome (a Future), for every case of this module the session runs."""
+    here = Path(__file__)
+    names = [item.callspec.params["name"] for item in request.session.items if item.path == here]
+    with ThreadPoolExecutor(max_workers=2) as pool:  # two cores
+        futures: dict[str, Future[Outcome]] = {
+            name: pool.submit(_run, CASES[name], tmp_path_factory.mktemp("cli")) for name in names
+        }
+        yield futures
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_bad_value_is_refused_in_one_line_before_the_run_directory(outcomes, name):
+    outcome = outcomes[name].result()
+    expected = "error: " + CASES[name].error.format(config=outcome.config) + "\n"
+    assert outcome.stderr == expected
+    assert outcome.returncode == 2
+    assert "Traceback" not in outcome.stderr
+    assert outcome.stdout == ""
+    assert not outcome.out.exists()
