@@ -90,6 +90,11 @@ CASES = {
         "{config}: 'dp.delta' needs 'dp.epsilon': without DP there is no delta",
         "dp: {delta: 1.0e-5}\n",
     ),
+    "delta without a dot in a file": Case(  # YAML 1.1 read 1e-5 as a string: "must be float, got '1e-5'"
+        ("--config", "{config}"),
+        "{config}: 'dp.delta' needs 'dp.epsilon': without DP there is no delta",
+        "dp: {delta: 1e-5}\n",
+    ),
 }
 
 
