@@ -92,15 +92,13 @@ MAX_TRIALS = 40  # typically 8 to 12 are used; the cap bounds the time whatever 
 GUARD = 1.5
 
 
-def _excess(
-    log_sigma: float, target_epsilon: float, delta: float, sample_rate: float, steps: int, mechanism: str
-) -> float:
-    """log(epsilon / target) of the plan at sigma = exp(log_sigma); positive above the target.
+def _excess(sigma: float, target_epsilon: float, delta: float, sample_rate: float, steps: int, mechanism: str) -> float:
+    """log(epsilon / target) of the plan at ``sigma``; positive above the target.
 
     Where the RDP bound exceeds the guard it stands in for the costly PRV epsilon: the
     search then takes that sigma for too small, which can only make the result noisier.
     """
-    history = [(math.exp(log_sigma), sample_rate, steps)]
+    history = [(sigma, sample_rate, steps)]
     bound = epsilon_of(history, delta, "rdp")
     if bound > GUARD * max(target_epsilon, 1.0):
         return math.log(bound / target_epsilon)
@@ -140,15 +138,16 @@ def calibrate_noise_multiplier(
     excess = partial(
         _excess, target_epsilon=target_epsilon, delta=delta, sample_rate=sample_rate, steps=steps, mechanism=mechanism
     )
-    # The bracket of log sigma: epsilon above the target at low, within it at high.
-    low, high = math.log(SIGMA_MIN), math.log(SIGMA_MAX)
+    # The bracket of log sigma: epsilon above the target at low, within it at high, where
+    # sigma is the noise to return (exp(log(x)) need not be x).
+    low, high, sigma = math.log(SIGMA_MIN), math.log(SIGMA_MAX), SIGMA_MAX
     f_high = math.log(floor / target_epsilon)
     # The secant aims at the middle of the tolerance window, not at its edge, the target:
     # it then lands inside rather than just above the target as often as just below.
     aim = math.log1p(-TOLERANCE / 2)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Optimal order is the")  # see accountant.epsilon_of
-        f_low = excess(low)
+        f_low = excess(SIGMA_MIN)
         if f_low <= 0:
             return SIGMA_MIN
         # The ends' heights above the aim, as the secant weighs them (Illinois-halved).
@@ -163,7 +162,8 @@ def calibrate_noise_multiplier(
                 trial = (low + high) / 2
             else:
                 trial = high - w_high * (high - low) / (w_high - w_low)
-            f_trial = excess(trial)
+            trial_sigma = math.exp(trial)
+            f_trial = excess(trial_sigma)
             moved = "low" if f_trial > 0 else "high"
             # Illinois: an end kept twice running has its weight halved, so that the secant
             # stops creeping towards the root from one side only.
@@ -171,10 +171,10 @@ def calibrate_noise_multiplier(
                 low, f_low, w_low = trial, f_trial, f_trial - aim
                 w_high = w_high / 2 if last_moved == "low" else f_high - aim
             else:
-                high, f_high, w_high = trial, f_trial, f_trial - aim
+                high, f_high, w_high, sigma = trial, f_trial, f_trial - aim, trial_sigma
                 w_low = w_low / 2 if last_moved == "high" else f_low - aim
             last_moved = moved
-    return math.exp(high)
+    return sigma
 
 
 @dataclass(frozen=True)

@@ -71,6 +71,8 @@ def test_a_target_below_the_accountants_resolution_is_refused_and_one_just_above
     assert 0.005 < floor < 0.011
     with pytest.raises(ValueError, match=f"target epsilon 1e-06 is below {floor:.3g}, the least the prv accountant"):
         calibrate_noise_multiplier(1e-6, DELTA, PLAN.sample_rate, PLAN.total_steps)
+    # At the floor itself, the answer is the very sigma whose epsilon the floor is.
+    assert calibrate_noise_multiplier(floor, DELTA, PLAN.sample_rate, PLAN.total_steps) == SIGMA_MAX
     target = 1.01 * floor
     sigma = calibrate_noise_multiplier(target, DELTA, PLAN.sample_rate, PLAN.total_steps)
     assert sigma <= SIGMA_MAX
