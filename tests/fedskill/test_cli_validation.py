@@ -107,19 +107,22 @@ class Outcome:
     out: Path
 
 
-def _run(case: Case, where: Path) -> Outcome:
-    config, out = where / "c.yaml", where / "run"
-    if case.config is not None:
-        config.write_text(case.config)
-    args = [arg.format(config=config) for arg in case.args]
-    result = subprocess.run(
-        [sys.executable, "-m", "fedskill.cli", "train", *args, "--no-progress", "--out", str(out)],
+def _train(args: list[str], where: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "fedskill.cli", "train", *args, "--no-progress"],
         cwd=where,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
         capture_output=True,
         text=True,
         timeout=300,  # the old code trained on some of these; a refusal takes seconds
     )
+
+
+def _run(case: Case, where: Path) -> Outcome:
+    config, out = where / "c.yaml", where / "run"
+    if case.config is not None:
+        config.write_text(case.config)
+    result = _train([arg.format(config=config) for arg in case.args] + ["--out", str(out)], where)
     return Outcome(result.returncode, result.stdout, result.stderr, config, out)
 
 
@@ -127,7 +130,8 @@ def _run(case: Case, where: Path) -> Outcome:
 def outcomes(request, tmp_path_factory):
     """The case name -> its Outcome (a Future), for every case of this module the session runs."""
     here = Path(__file__)
-    names = [item.callspec.params["name"] for item in request.session.items if item.path == here]
+    cases = [item for item in request.session.items if item.path == here and hasattr(item, "callspec")]
+    names = [item.callspec.params["name"] for item in cases]
     with ThreadPoolExecutor(max_workers=2) as pool:  # two cores
         futures: dict[str, Future[Outcome]] = {
             name: pool.submit(_run, CASES[name], tmp_path_factory.mktemp("cli")) for name in names
@@ -144,3 +148,19 @@ def test_a_bad_value_is_refused_in_one_line_before_the_run_directory(outcomes, n
     assert "Traceback" not in outcome.stderr
     assert outcome.stdout == ""
     assert not outcome.out.exists()
+
+
+def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in_one_line(tmp_path):
+    """Such a run directory holds only its config.yaml (``epsilon: .inf``, as yaml writes
+    inf); resuming it crashed the same way as the run had. Now its config is refused."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(
+        "data: {n_trajectories: 120}\nmodel: {prototypes: 4}\n"
+        "federation: {clients: 3, rounds: 1, local_epochs: 1, batch_size: 64, clusters: 4}\n"
+        "dp: {epsilon: .inf}\n"
+    )
+    result = _train(["--resume", str(run)], tmp_path)
+    assert result.stderr == f"error: {run / 'config.yaml'}: 'dp.epsilon' must be a finite number, got inf\n"
+    assert result.returncode == 2 and result.stdout == ""
+    assert sorted(p.name for p in run.iterdir()) == ["config.yaml"]
