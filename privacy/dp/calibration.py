@@ -81,8 +81,9 @@ class TrainingPlan:
 # rate is below e^-100 = 4e-44. It also bounds the search's cost, which grows with the target.
 MAX_EPSILON = 100.0
 SIGMA_MAX = 1e6  # the most noise calibration adds (Opacus's own ceiling, MAX_SIGMA)
-# The least: one step at 0.05, even without subsampling, is epsilon > 270 at any delta
-# below 1e-3, above MAX_EPSILON, so the search never needs less.
+# The least: at 0.05 a plan's epsilon is in the hundreds, far above MAX_EPSILON (an epoch
+# samples each unit with probability about 1 - 1/e, and one step of a sampled unit is
+# about 1 / (2 x 0.05^2) = 200 already; PRV: 261 for one full-batch step at delta 1e-3).
 SIGMA_MIN = 0.05
 TOLERANCE = 0.005  # the calibrated plan ends with epsilon in [(1 - TOLERANCE) target, target]
 MAX_TRIALS = 40  # typically 8 to 12 are used; the cap bounds the time whatever the accountant does
