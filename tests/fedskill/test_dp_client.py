@@ -1,5 +1,6 @@
 """PrivateTrainer: the DP LocalUpdate over a run, its budget, its record, its resume."""
 
+import dataclasses
 import json
 
 import dp_accounting
@@ -147,9 +148,11 @@ def test_segment_units_are_recorded_as_the_weaker_adjacency(any_noise):
 
 
 def test_dp_needs_a_target_and_mean_reduction(any_noise):
-    config, _, client = _setup(dp={"epsilon": None})
+    config, _, client = _setup()
+    # Not through config_from_dict, which refuses dp settings (RAW's delta) without epsilon.
+    without_target = dataclasses.replace(config, dp=dataclasses.replace(config.dp, epsilon=None))
     with pytest.raises(ValueError, match="epsilon"):
-        PrivateTrainer(client, config)
+        PrivateTrainer(client, without_target)
     config, _, client = _setup(loss={"reduction": "sum"})
     with pytest.raises(ValueError, match="reduction"):
         PrivateTrainer(client, config)
