@@ -10,7 +10,7 @@ import torch
 from dp_accounting import pld, rdp
 from torch import nn
 
-from fedskill.config import config_from_dict
+from fedskill.config import DPConfig, config_from_dict
 from fedskill.dp_client import PrivateTrainer
 from fedskill.train import build_federation
 from privacy.dp import SecureRandom
@@ -168,9 +168,12 @@ def test_the_dp_evidence_weight_is_the_one_the_private_update_uses(any_noise):
 
 def test_the_dp_policy_width_and_activation_apply_to_dp_runs_only():
     policies = {}
+    # Without epsilon a config may keep the DP tuning settings, not RAW's guarantee settings.
+    guarantee = {None: {"delta": None, "expected_batch_units": DPConfig().expected_batch_units}, TARGET: {}}
     for epsilon in (None, TARGET):
         _, federation, _ = _setup(
-            dp={"epsilon": epsilon, "hidden": 16, "activation": "tanh"}, model={"hidden": 24, "activation": "relu"}
+            dp={"epsilon": epsilon, "hidden": 16, "activation": "tanh", **guarantee[epsilon]},
+            model={"hidden": 24, "activation": "relu"},
         )
         layers = federation.model.policy.layers
         policies[epsilon] = (layers[0].out_features, type(layers[1]), type(layers[3]))
