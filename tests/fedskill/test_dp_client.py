@@ -1,5 +1,6 @@
 """PrivateTrainer: the DP LocalUpdate over a run, its budget, its record, its resume."""
 
+import dataclasses
 import json
 
 import dp_accounting
@@ -9,7 +10,7 @@ import torch
 from dp_accounting import pld, rdp
 from torch import nn
 
-from fedskill.config import config_from_dict
+from fedskill.config import DPConfig, config_from_dict
 from fedskill.dp_client import PrivateTrainer
 from fedskill.train import build_federation
 from privacy.dp import SecureRandom
@@ -148,9 +149,11 @@ def test_segment_units_are_recorded_as_the_weaker_adjacency(any_noise):
 
 
 def test_dp_needs_a_target_and_mean_reduction(any_noise):
-    config, _, client = _setup(dp={"epsilon": None})
+    config, _, client = _setup()
+    # Not through config_from_dict, which refuses dp settings (RAW's delta) without epsilon.
+    without_target = dataclasses.replace(config, dp=dataclasses.replace(config.dp, epsilon=None))
     with pytest.raises(ValueError, match="epsilon"):
-        PrivateTrainer(client, config)
+        PrivateTrainer(client, without_target)
     config, _, client = _setup(loss={"reduction": "sum"})
     with pytest.raises(ValueError, match="reduction"):
         PrivateTrainer(client, config)
@@ -166,9 +169,12 @@ def test_the_dp_evidence_weight_is_the_one_the_private_update_uses(any_noise):
 
 def test_the_dp_policy_width_and_activation_apply_to_dp_runs_only():
     policies = {}
+    # Without epsilon a config may keep the DP tuning settings, not RAW's guarantee settings.
+    guarantee = {None: {"delta": None, "expected_batch_units": DPConfig().expected_batch_units}, TARGET: {}}
     for epsilon in (None, TARGET):
         _, federation, _ = _setup(
-            dp={"epsilon": epsilon, "hidden": 16, "activation": "tanh"}, model={"hidden": 24, "activation": "relu"}
+            dp={"epsilon": epsilon, "hidden": 16, "activation": "tanh", **guarantee[epsilon]},
+            model={"hidden": 24, "activation": "relu"},
         )
         layers = federation.model.policy.layers
         policies[epsilon] = (layers[0].out_features, type(layers[1]), type(layers[3]))
