@@ -55,7 +55,7 @@ def document(report: PrivacyReport) -> list[Block]:
         _run_facts(report),
         Heading("Privacy-relevant settings"),
         _settings_facts(report),
-        Heading("Per-client budget"),
+        Heading("Per-client budget" if report.private else "Clients"),
         _client_table(report),
         *(Paragraph(line) for line in report.empirical_audit),
     ]
@@ -63,8 +63,9 @@ def document(report: PrivacyReport) -> list[Block]:
         target = "" if report.target_epsilon is None else f"; the dotted line is the target, {report.target_epsilon}"
         blocks.append(
             Figure(
-                "Cumulative epsilon after each round, one panel per client: as the trainer reported it (solid "
-                f"line) and as the audit recomputed it with PLD (dashed line, x markers){target}"
+                "Cumulative epsilon after each round, one panel per client: as the trainer reported it (wide pale "
+                "solid line) and as the audit recomputed it with PLD (dashed line with x markers, drawn over it)"
+                f"{target}"
             )
         )
     blocks += [Heading("Secure aggregation"), *_secagg_blocks(report.secagg)]
@@ -194,6 +195,11 @@ def _overall(report: PrivacyReport) -> str:
 
 
 def _client_table(report: PrivacyReport) -> Table:
+    if not report.private:  # no budget to show: every DP column would read n/a
+        return Table(
+            ("client", "rounds taken part in"),
+            tuple((str(c.client), round_ranges(c.rounds, report.rounds_run)) for c in report.clients),
+        )
     return Table(
         (
             "client",

@@ -51,6 +51,7 @@ def epsilon_figure(report: PrivacyReport) -> "Figure":
             axes.axhline(report.target_epsilon, color="black", linewidth=1, linestyle=":", label=TARGET)
         axes.set_title(f"client {client.client}", fontsize=10)
         axes.xaxis.set_major_locator(MaxNLocator(integer=True))
+        axes.set_xlim(left=0.5)  # rounds are numbered from 1: no tick at a round 0
         axes.set_ylim(bottom=0)
         axes.grid(alpha=0.3)
     for axes in axes_grid.flat[len(clients) :]:

@@ -25,8 +25,8 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         "What is not protected",
         "The locally projected models and their picture. After the last round each client replaces its "
         "prototypes by representations of real training segments (projection, Algorithm 2 of the paper). "
-        f"Neither file is differentially private: {client_file('<id>', PROJECTION_FILE)} holds the "
-        f"representations and the chosen segments, and {client_file('<id>', PROTOTYPES_PLOT_FILE)} draws "
+        f"Neither file is differentially private: `{client_file('<id>', PROJECTION_FILE)}` holds the "
+        f"representations and the chosen segments, and `{client_file('<id>', PROTOTYPES_PLOT_FILE)}` draws "
         "those real training segments (each one's path, start, end and target). Both stay in the client's "
         "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
         "projected vectors, nor the chosen segments the picture draws, reached the server." + _segments_held(report),
