@@ -148,6 +148,9 @@ def test_ctrl_c_names_the_last_complete_round_and_a_resume_command_that_works(tm
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # As at a terminal: a test run started in the background of a shell (nohup, CI
+        # runners) ignores SIGINT, and a child would inherit that and never see the Ctrl-C.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 600
     while not list(checkpoints.glob("*.pt")):
