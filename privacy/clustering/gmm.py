@@ -34,6 +34,7 @@ from privacy.clustering.protocol import (
     aggregate_round,
     pack,
     run_iterations,
+    split_along_widest_coordinate,
     start_run,
     unpack,
 )
@@ -159,11 +160,7 @@ def split_for_dead_components(
         if not alive.any():
             break
         donor = int(np.argmax(np.where(alive, weights, -np.inf)))
-        axis = int(np.argmax(variances[donor]))
-        step = np.sqrt(variances[donor, axis])
-        means[dead] = means[donor]
-        means[dead, axis] += step
-        means[donor, axis] -= step
+        split_along_widest_coordinate(means, variances, donor, int(dead))
         variances[dead] = variances[donor]
         weights[np.array([donor, dead])] = weights[donor] / 2
         alive[dead] = True

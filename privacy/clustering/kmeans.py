@@ -36,7 +36,15 @@ from typing import Sequence
 import numpy as np
 
 from privacy.aggregation import AggregateResult, SumAggregator
-from privacy.clustering.protocol import ClusteringClient, assign, pack, run_iterations, start_run, unpack
+from privacy.clustering.protocol import (
+    ClusteringClient,
+    assign,
+    pack,
+    run_iterations,
+    split_along_widest_coordinate,
+    start_run,
+    unpack,
+)
 
 
 def squared_distances(points: np.ndarray, centroids: np.ndarray) -> np.ndarray:
@@ -123,11 +131,7 @@ def split_for_empty_clusters(centroids: np.ndarray, sums: np.ndarray, squares: n
         if not np.any(splittable & (within > 0)):
             break
         donor = int(np.argmax(np.where(splittable, within, -np.inf)))
-        axis = int(np.argmax(variances[donor]))
-        step = np.sqrt(variances[donor, axis])
-        centroids[empty] = centroids[donor]
-        centroids[empty, axis] += step
-        centroids[donor, axis] -= step
+        split_along_widest_coordinate(centroids, variances, donor, int(empty))
         # Each half holds about half the members and a quarter of the spread: the next
         # empty cluster splits another cluster unless this one still dominates.
         halves = np.array([donor, empty])

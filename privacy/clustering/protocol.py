@@ -70,6 +70,17 @@ def assign(cost: np.ndarray, rule: MatchRule) -> np.ndarray:
     raise ValueError(f"unknown match rule {rule!r}; expected one of {MATCH_RULES}")
 
 
+def split_along_widest_coordinate(centres: np.ndarray, variances: np.ndarray, donor: int, target: int) -> None:
+    """Put ``target``'s centre (in place) one standard deviation above ``donor``'s along
+    the donor's coordinate of largest variance, and move the donor's one below: the
+    aggregate-only re-placement of an empty cluster or a dead mixture component."""
+    axis = int(np.argmax(variances[donor]))
+    step = np.sqrt(variances[donor, axis])
+    centres[target] = centres[donor]
+    centres[target, axis] += step
+    centres[donor, axis] -= step
+
+
 @dataclass(eq=False)
 class ClusteringClient(ABC, Generic[ModelT]):
     """Client-side state of one clustering run. None of it is ever uploaded.
