@@ -21,7 +21,7 @@ from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type
 import yaml
 
 from privacy.clustering import MatchRule
-from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, TrainingPlan, default_delta, least_epsilon
+from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, default_delta, least_epsilon
 from privacy.secagg import SecAggParams
 
 
@@ -329,9 +329,9 @@ def _check_dp_figures(config: Config, epsilon: float, source: _Source) -> None:
     can calibrate the noise for (``calibrate_noise_multiplier``; ``least_epsilon`` is one
     accountant call at SIGMA_MAX, tenths of a second, cached)."""
     # Imported here: fedskill.dp_client imports this module.
-    from fedskill.dp_client import public_units, run_delta
+    from fedskill.dp_client import public_units, run_delta, training_plan
 
-    dp, fed = config.dp, config.federation
+    dp = config.dp
     units = public_units(config)
     if dp.delta is not None and dp.delta >= 1 / units:
         raise ConfigError(
@@ -341,7 +341,7 @@ def _check_dp_figures(config: Config, epsilon: float, source: _Source) -> None:
             f"{default_delta(units):g}"
         )
     delta = run_delta(config)
-    plan = TrainingPlan(units, dp.expected_batch_units, fed.rounds, fed.local_epochs)
+    plan = training_plan(config)
     floor = least_epsilon(delta, plan.sample_rate, plan.total_steps, dp.accountant)
     if epsilon < floor:
         raise ConfigError(

@@ -78,6 +78,12 @@ def public_units(config: Config) -> int:
     return int(math.ceil(planned / step) * step)
 
 
+def training_plan(config: Config) -> TrainingPlan:
+    """Each client's DP-SGD step plan for the run, from public figures only."""
+    dp, fed = config.dp, config.federation
+    return TrainingPlan(public_units(config), dp.expected_batch_units, fed.rounds, fed.local_epochs)
+
+
 def run_delta(config: Config) -> float:
     """The delta every client of the run is held to: ``dp.delta``, or the default for the
     public size (``default_delta``)."""
@@ -174,7 +180,7 @@ class PrivateTrainer:
     """
 
     def __init__(self, client: Client, config: Config, random: SecureRandom | None = None) -> None:
-        dp, fed = config.dp, config.federation
+        dp = config.dp
         if dp.epsilon is None:
             raise ValueError("PrivateTrainer needs dp.epsilon; without it train non-privately")
         if config.loss.reduction != "mean":
@@ -188,7 +194,7 @@ class PrivateTrainer:
             target_epsilon=dp.epsilon,
             delta=run_delta(config),
             max_grad_norm=dp.max_grad_norm,
-            plan=TrainingPlan(public_units(config), dp.expected_batch_units, fed.rounds, fed.local_epochs),
+            plan=training_plan(config),
             privacy_unit=dp.privacy_unit,
             mechanism=dp.accountant,
             random=random,
