@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -32,5 +35,33 @@ def train_interrupted_after_first_round():
 
         with pytest.raises(Interrupt):
             train(config, run_dir, progress=False, on_round=stop)
+
+    return run
+
+
+@dataclass(frozen=True)
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def run_cli(capsys, monkeypatch):
+    """``fedskill-secure ARGS`` run in this process, from ``cwd``: the same ``main`` the console
+    script calls, without the seconds an interpreter takes to import torch and Opacus. Each
+    behaviour also has one test that starts the real executable in a subprocess."""
+    from fedskill.cli import main
+
+    def run(*args: object, cwd: Path | None = None) -> CliResult:
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        capsys.readouterr()
+        try:
+            code = main([str(arg) for arg in args])
+        except SystemExit as exit:  # argparse's own refusals
+            code = exit.code if isinstance(exit.code, int) else 2
+        out, err = capsys.readouterr()
+        return CliResult(code, out, err)
 
     return run

@@ -167,14 +167,15 @@ def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_en
 
 
 @pytest.mark.slow
-def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resumes(tmp_path):
-    """The real trainer, not a stand-in: kill it mid-run, verify, resume, audit the chain."""
+def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resumes(tmp_path, run_cli):
+    """The real trainer, not a stand-in: kill it mid-run, verify, resume (in this process),
+    audit the chain."""
     from audit import run_checks
 
     config = tmp_path / "small.yaml"
     config.write_text(
-        "data: {n_trajectories: 600}\nmodel: {prototypes: 6}\n"
-        "federation: {clients: 3, rounds: 4, local_epochs: 1, batch_size: 64, clusters: 6}\n"
+        "data: {n_trajectories: 120}\nmodel: {prototypes: 4}\n"
+        "federation: {clients: 3, rounds: 20, local_epochs: 1, batch_size: 64, clusters: 4}\n"  # ~0.5 s a round: the kill comes long before the end
     )
     run = tmp_path / "run"
     command = [
@@ -193,13 +194,7 @@ def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resum
     _sigkill_once_written(child, ledger, lines=6, timeout=120)
     status = verify_chain(scan_ledger(ledger))
     assert status.intact and status.verified >= 6
-    resume = subprocess.run(
-        [sys.executable, "-m", "fedskill.cli", "train", "--resume", str(run), "--no-progress"],
-        cwd=REPO,
-        env=CHILD_ENV,
-        capture_output=True,
-        text=True,
-    )
+    resume = run_cli("train", "--resume", run, "--no-progress")
     assert resume.returncode == 0, resume.stderr
     chain = next(r for r in run_checks(open_run(run)) if r.name == "chain")
     assert chain.passed, chain

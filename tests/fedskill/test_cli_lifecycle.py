@@ -2,8 +2,9 @@
 damaged checkpoints, the budget guard, and --out naming something that already exists.
 
 Every refusal is one ``error: ...`` line on stderr with exit code 2 and leaves every file
-of the run directory byte-identical. The command under test always runs in a subprocess;
-the run directories it is given are prepared in-process, which is faster.
+of the run directory byte-identical. Each behaviour has one test that starts the real
+executable in a subprocess (``_cli``), as a user would; the other cases call the CLI's
+``main`` in this process (``run_cli``), and the run directories are prepared in-process.
 """
 
 from __future__ import annotations
@@ -120,11 +121,11 @@ def test_resume_of_a_finished_run_refuses_and_changes_nothing(finished_run):
     assert _hashes(finished_run) == before
 
 
-def test_resume_onto_a_ledger_with_an_unreadable_line_refuses_and_changes_nothing(tmp_path):
+def test_resume_onto_a_ledger_with_an_unreadable_line_refuses_and_changes_nothing(tmp_path, run_cli):
     run = prepare_run_dir(config_from_dict(_tiny(2)), tmp_path / "run")
     (run / "ledger.jsonl").write_text("{not json\n")
     before = _hashes(run)
-    result = _cli("train", "--resume", run, "--no-progress")
+    result = run_cli("train", "--resume", run, "--no-progress")
     assert (result.returncode, result.stderr) == (
         2,
         f"error: the run's ledger is damaged ({run / 'ledger.jsonl'}:1: not valid JSON); refusing to touch {run}\n",
@@ -175,7 +176,7 @@ def test_ctrl_c_names_the_last_complete_round_and_a_resume_command_that_works(tm
     _assert_audit_passes(run)
 
 
-def test_an_interrupted_projection_resumes_without_projecting_a_client_twice(tmp_path, monkeypatch):
+def test_an_interrupted_projection_resumes_without_projecting_a_client_twice(tmp_path, monkeypatch, run_cli):
     """Ctrl-C after the last round, between two clients' projections: the resume projects the
     rest, and the audit finds one projection per client."""
     config = config_from_dict(_tiny(1))
@@ -191,8 +192,9 @@ def test_an_interrupted_projection_resumes_without_projecting_a_client_twice(tmp
     monkeypatch.setattr("fedskill.train.plot_prototype_segments", plot_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         train(config, run, progress=False)
+    monkeypatch.undo()
 
-    result = _cli("train", "--resume", run, "--no-progress")
+    result = run_cli("train", "--resume", run, "--no-progress")
     assert result.returncode == 0, result.stderr
     projected = [e["client"] for e in read_entries(run / "ledger.jsonl") if e["kind"] == "projection"]
     assert sorted(projected) == [0, 1, 2]
@@ -232,7 +234,7 @@ def test_a_damaged_checkpoint_is_set_aside_and_its_round_redone_from_the_one_bef
     _assert_audit_passes(run)
 
 
-def test_a_dp_fall_back_charges_the_lost_round_again_and_the_budget_guard_says_so(tmp_path, small_dp_raw):
+def test_a_dp_fall_back_charges_the_lost_round_again_and_the_budget_guard_says_so(tmp_path, small_dp_raw, run_cli):
     """The accountant never goes backwards: the round redone from the older checkpoint is
     charged on top of everything spent, so the last round no longer fits the budget; the
     guard's refusal is one line per client even under --no-progress."""
@@ -241,7 +243,7 @@ def test_a_dp_fall_back_charges_the_lost_round_again_and_the_budget_guard_says_s
     per_round = spent[0] // 2
     (run / "checkpoints" / "round_0002.pt").write_bytes(os.urandom(4096))
 
-    result = _cli("train", "--resume", run, "--no-progress")
+    result = run_cli("train", "--resume", run, "--no-progress")
     assert result.returncode == 0, result.stderr
     damaged = re.escape(str(run / "checkpoints" / "round_0002.pt"))
     warning = rf"warning: {damaged} is damaged \(unreadable: [^\n]+\); moved it aside to round_0002\.pt\.damaged\n"
@@ -255,7 +257,7 @@ def test_a_dp_fall_back_charges_the_lost_round_again_and_the_budget_guard_says_s
     _assert_audit_passes(run)
 
 
-def test_a_resume_with_no_intact_checkpoint_after_recorded_rounds_refuses_and_changes_nothing(tmp_path):
+def test_a_resume_with_no_intact_checkpoint_after_recorded_rounds_refuses_and_changes_nothing(tmp_path, run_cli):
     """The only checkpoint loads but its tensors do not fit the federation (one weight short)."""
     run = _train_until(_tiny(3), tmp_path / "run", rounds_done=1)
     checkpoint = run / "checkpoints" / "round_0001.pt"
@@ -263,7 +265,7 @@ def test_a_resume_with_no_intact_checkpoint_after_recorded_rounds_refuses_and_ch
     torch.save({**state, "shared": state["shared"][:-1]}, checkpoint)
     before = _hashes(run)
 
-    result = _cli("train", "--resume", run, "--no-progress")
+    result = run_cli("train", "--resume", run, "--no-progress")
     n = len(state["shared"])
     assert (result.returncode, result.stderr) == (
         2,
@@ -298,7 +300,7 @@ def test_out_naming_an_unfinished_run_suggests_the_resume_command_that_works(tmp
 
 
 @pytest.mark.parametrize("existing", ["finished run", "not a run and not empty", "a file"])
-def test_out_naming_something_else_that_exists_refuses_and_changes_nothing(existing, finished_run, tmp_path):
+def test_out_naming_something_else_that_exists_refuses_and_changes_nothing(existing, finished_run, tmp_path, run_cli):
     if existing == "finished run":
         out, message = finished_run, f"{finished_run} already exists and holds a run that finished at round 2"
     elif existing == "not a run and not empty":
@@ -312,16 +314,16 @@ def test_out_naming_something_else_that_exists_refuses_and_changes_nothing(exist
         message = f"{out} already exists and is not a directory"
     before = _hashes(out)
 
-    result = _cli("train", "--out", out, "--rounds", "1", "--no-progress")
+    result = run_cli("train", "--out", out, "--rounds", "1", "--no-progress")
     assert (result.returncode, result.stdout) == (2, "")
     assert result.stderr.startswith(f"error: {message}; choose a new") and result.stderr.count("\n") == 1
     assert _hashes(out) == before
 
 
-def test_out_naming_an_empty_directory_trains_into_it(tmp_path):
+def test_out_naming_an_empty_directory_trains_into_it(tmp_path, run_cli):
     out = tmp_path / "empty"
     out.mkdir()
-    result = _cli("train", "--config", _yaml(tmp_path / "tiny.yaml", _tiny(1)), "--out", out, "--no-progress")
+    result = run_cli("train", "--config", _yaml(tmp_path / "tiny.yaml", _tiny(1)), "--out", out, "--no-progress")
     assert result.returncode == 0, result.stderr
     assert (out / "config.yaml").is_file()
     _assert_audit_passes(out)

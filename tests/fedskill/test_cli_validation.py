@@ -2,9 +2,9 @@
 stderr naming the flag (or the file and key), exit code 2, no traceback, and no run
 directory, since the configuration is validated before the run directory is made.
 
-Each case runs the CLI as a user would, in its own interpreter. Starting one costs
-seconds (torch and Opacus are imported), so the cases selected for a session start
-together, two at a time, when the first of them is asked for.
+Every case runs through the CLI's ``main`` in this process; a few of them also start the
+real executable in a subprocess, as a user would (each such start imports torch and Opacus,
+which takes seconds).
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,15 +97,6 @@ CASES = {
 }
 
 
-@dataclass(frozen=True)
-class Outcome:
-    returncode: int
-    stdout: str
-    stderr: str
-    config: Path
-    out: Path
-
-
 def _train(args: list[str], where: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "fedskill.cli", "train", *args, "--no-progress"],
@@ -118,36 +108,32 @@ def _train(args: list[str], where: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def _run(case: Case, where: Path) -> Outcome:
-    config, out = where / "c.yaml", where / "run"
+def _assert_refused(case: Case, where: Path, returncode: int, stdout: str, stderr: str) -> None:
+    assert stderr == "error: " + case.error.format(config=where / "c.yaml") + "\n"
+    assert returncode == 2
+    assert "Traceback" not in stderr
+    assert stdout == ""
+    assert not (where / "run").exists()
+
+
+def _args(case: Case, where: Path) -> list[str]:
     if case.config is not None:
-        config.write_text(case.config)
-    result = _train([arg.format(config=config) for arg in case.args] + ["--out", str(out)], where)
-    return Outcome(result.returncode, result.stdout, result.stderr, config, out)
-
-
-@pytest.fixture(scope="module")
-def outcomes(request, tmp_path_factory):
-    """The case name -> its Outcome (a Future), for every case of this module the session runs."""
-    here = Path(__file__)
-    cases = [item for item in request.session.items if item.path == here and hasattr(item, "callspec")]
-    names = [item.callspec.params["name"] for item in cases]
-    with ThreadPoolExecutor(max_workers=2) as pool:  # two cores
-        futures: dict[str, Future[Outcome]] = {
-            name: pool.submit(_run, CASES[name], tmp_path_factory.mktemp("cli")) for name in names
-        }
-        yield futures
+        (where / "c.yaml").write_text(case.config)
+    return [arg.format(config=where / "c.yaml") for arg in case.args] + ["--out", str(where / "run")]
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_a_bad_value_is_refused_in_one_line_before_the_run_directory(outcomes, name):
-    outcome = outcomes[name].result()
-    expected = "error: " + CASES[name].error.format(config=outcome.config) + "\n"
-    assert outcome.stderr == expected
-    assert outcome.returncode == 2
-    assert "Traceback" not in outcome.stderr
-    assert outcome.stdout == ""
-    assert not outcome.out.exists()
+def test_a_bad_value_is_refused_in_one_line_before_the_run_directory(name, tmp_path, run_cli):
+    case = CASES[name]
+    result = run_cli("train", *_args(case, tmp_path), "--no-progress", cwd=tmp_path)
+    _assert_refused(case, tmp_path, result.returncode, result.stdout, result.stderr)
+
+
+@pytest.mark.parametrize("name", ["epsilon inf", "epsilon 1e-6", "rounds 0", "delta without epsilon"])
+def test_the_executable_refuses_the_same_way(name, tmp_path):
+    case = CASES[name]
+    result = _train(_args(case, tmp_path), tmp_path)
+    _assert_refused(case, tmp_path, result.returncode, result.stdout, result.stderr)
 
 
 def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in_one_line(tmp_path):
