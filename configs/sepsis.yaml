@@ -1,7 +1,9 @@
-# FedSkill on the sepsis cohort simulated from the icu-sepsis MDP (docs/sepsis.md).
+# FedSkill on the sepsis cohort simulated from the icu-sepsis MDP (docs/sepsis.md):
+#   fedskill-secure train --config configs/sepsis.yaml
 # Model and loss values are the paper's Table 2 sepsis row; segment length and batch size
-# are its section 4.1.1 and 4.2 values. Needs `pip install --no-deps icu-sepsis==2.0.1`.
-# The data.source and data.sepsis keys are read once the sources are wired into train.py.
+# are its section 4.1.1 and 4.2 values. Trains on survivors and deceased, evaluates on the
+# survivors. Needs the MDP's arrays: pip install --no-deps -r requirements/sepsis.txt
+# Keys not given keep the built-in defaults (configs/gridworld.yaml shows them all).
 seed: 0
 data:
   source: sepsis

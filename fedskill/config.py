@@ -20,6 +20,11 @@ from typing import Any, Callable, Literal, Union, get_args, get_origin, get_type
 
 import yaml
 
+from fedskill.data.sepsis import DEFAULT_MAX_STEPS as SEPSIS_MAX_STEPS
+from fedskill.data.sepsis import DEFAULT_N_TRAJECTORIES as SEPSIS_N_TRAJECTORIES
+from fedskill.data.sepsis import SepsisActions
+from fedskill.data.source import SOURCES
+from fedskill.data.types import SourceUnavailable
 from privacy.clustering import MatchRule
 from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, default_delta, least_epsilon
 from privacy.secagg import SecAggParams
@@ -70,12 +75,52 @@ def checked(default: Any, *rules: Rule) -> Any:
 Activation = Literal["relu", "tanh"]
 
 
+# The names of fedskill.data.source.SOURCES (a test keeps the two equal).
+SourceName = Literal["gridworld", "sepsis"]
+
+
+@dataclass(frozen=True)
+class SepsisDataConfig:
+    """``data.sepsis``: the fields of ``fedskill.data.sepsis.SepsisSource``."""
+
+    n_trajectories: int = checked(SEPSIS_N_TRAJECTORIES, at_least(10))
+    actions: SepsisActions = "iv"  # iv: the 5 IV-fluid levels | joint: 25 fluid x vasopressor levels
+    max_steps: int = checked(SEPSIS_MAX_STEPS, at_least(1))  # actions recorded per stay
+
+
 @dataclass(frozen=True)
 class DataConfig:
-    n_trajectories: int = checked(14195, at_least(10))
+    source: SourceName = "gridworld"
+    sepsis: SepsisDataConfig = field(default_factory=SepsisDataConfig)  # read with source: sepsis
+    n_trajectories: int = checked(14195, at_least(10))  # the grid-world's (SOURCE_KEYS)
     seed: int = checked(0, SEED)
-    exploration: float = checked(0.05, PROBABILITY_BELOW_ONE)  # the expert's chance of a uniformly random action
+    exploration: float = checked(0.05, PROBABILITY_BELOW_ONE)  # the grid-world expert's chance of a random action
     segment_length: int = checked(8, at_least(1))  # m
+
+    def source_settings(self) -> dict[str, Any]:
+        """The selected source's settings: the keyword arguments of ``SOURCES[self.source]``."""
+        settings: dict[str, Any] = {}
+        for key in SOURCE_KEYS[self.source]:
+            value = getattr(self, key)
+            if dataclasses.is_dataclass(value) and not isinstance(value, type):  # a section: its fields
+                settings.update(dataclasses.asdict(value))
+            else:
+                settings[key] = value
+        return settings
+
+    @property
+    def planned_trajectories(self) -> int:
+        """How many trajectories the configuration asks the selected source for."""
+        return int(self.source_settings()["n_trajectories"])
+
+
+# Each source's keys in ``data``: plain keys are settings, a section's fields are settings.
+# The grid-world's keys are data's own (they came first); every other source has a section.
+# The keys of a source that is not selected must keep their defaults (_check_consistency).
+SOURCE_KEYS: dict[SourceName, tuple[str, ...]] = {
+    "gridworld": ("n_trajectories", "exploration"),
+    "sepsis": ("sepsis",),
+}
 
 
 @dataclass(frozen=True)
@@ -278,7 +323,28 @@ def _build(cls: type, raw: dict[str, Any], prefix: str, source: _Source) -> Any:
     return cls(**values)
 
 
+def _check_data_source(data: DataConfig, source: _Source) -> None:
+    """A setting of a source the run does not read is a mistake (``data.sepsis`` with the
+    grid-world, ``data.exploration`` with sepsis): refused unless it keeps its default. The
+    selected source must be readable here (its package installed)."""
+    defaults = DataConfig()
+    read = SOURCE_KEYS[data.source]
+    for name, keys in SOURCE_KEYS.items():
+        for key in set(keys) - set(read):
+            path = f"data.{key}"
+            if path in source.given or getattr(data, key) != getattr(defaults, key):
+                raise ConfigError(
+                    f"{source}: {source.name(path)} is read only with data.source {name}, and data.source is "
+                    f"{data.source}; remove it or select that source"
+                )
+    try:
+        SOURCES[data.source](**data.source_settings()).check_available()
+    except SourceUnavailable as err:
+        raise ConfigError(f"{source}: data.source {data.source}: {err}") from None
+
+
 def _check_consistency(config: Config, source: _Source) -> None:
+    _check_data_source(config.data, source)
     if config.secagg.enabled and config.federation.clients < 2:
         raise ConfigError(
             f"{source}: federation.clients must be at least 2 with secure aggregation "

@@ -66,14 +66,16 @@ def public_units(config: Config) -> int:
     """Each site's size in privacy units, as the run treats it: public.
 
     ``dp.public_units`` when the consortium declares it; otherwise the configuration's
-    planned training trajectories per site, rounded up to two significant figures (2900
-    for the grid-world default's 8517 training trajectories over 3 sites). Either way it
-    is fixed before any data is read, so what it determines (FedAvg weights, the Poisson
-    rate, the step plan, the default delta) reveals nothing about a site's data.
+    planned training trajectories per site (the selected source's trajectory count times
+    the training fraction, over the sites), rounded up to two significant figures: 2900
+    for the grid-world default's 8517 training trajectories over 3 sites, 2300 for the
+    sepsis cohort's 6851. Either way it is fixed before any data is read, so what it
+    determines (FedAvg weights, the Poisson rate, the step plan, the default delta)
+    reveals nothing about a site's data.
     """
     if config.dp.public_units is not None:
         return config.dp.public_units
-    planned = config.data.n_trajectories * SPLIT_FRACTIONS[0] / config.federation.clients
+    planned = config.data.planned_trajectories * SPLIT_FRACTIONS[0] / config.federation.clients
     step = 10 ** max(math.floor(math.log10(planned)) - 1, 0)
     return int(math.ceil(planned / step) * step)
 

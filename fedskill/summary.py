@@ -18,6 +18,7 @@ MAX_LISTED_CLIENTS = 10
 LABEL_WIDTH, COLUMN_WIDTH = 26, 10
 KINDS = ("global", "local")  # before and after projection
 PROTOTYPE_COUNTS = ("distinct", "used")  # fedskill.explain.PrototypeCounts, out of k
+REFERENCE_LABELS = {"window_bayes": "window-Bayes"}  # a reference's label where it is not its name
 
 
 def _header(columns: tuple[str, ...]) -> list[str]:
@@ -30,7 +31,13 @@ def _row(label: str, values: dict[str, float]) -> str:
 
 
 def _references(metrics: dict) -> list[str]:
-    return [_row("oracle", metrics["oracle"]), _row("window-Bayes", metrics["window_bayes"])]
+    """The data source's reference rows: the top-level entries of ``metrics.json`` that are
+    rows of metrics (``train.evaluate`` names each by its reference), in their order."""
+    return [
+        _row(REFERENCE_LABELS.get(name, name), row)
+        for name, row in metrics.items()
+        if isinstance(row, dict) and set(row) == set(METRIC_NAMES)
+    ]
 
 
 def _average(metrics: dict, kind: str) -> str:

@@ -40,13 +40,12 @@ from audit.schema import (
     checkpoint_name,
 )
 from fedskill.client import Client, LocalUpdate, local_update
-from fedskill.config import Config, config_to_dict, dp_model_settings, load_config, save_config
-from fedskill.data.gridworld import N_ACTIONS, Expert, generate_gridworld
-from fedskill.data.references import WindowBayesPredictor, oracle_action_probs
+from fedskill.config import Config, ConfigError, config_to_dict, dp_model_settings, load_config, save_config
 from fedskill.data.segments import segment_trajectories
+from fedskill.data.source import SOURCES
 from fedskill.data.splits import partition, split_trajectories
-from fedskill.data.types import Trajectory
-from fedskill.data.windows import step_windows
+from fedskill.data.types import SourceData, Trajectory
+from fedskill.data.windows import stacked_windows
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.dropout import DropoutInjector
@@ -89,21 +88,60 @@ class Federation:
     model: FedSkillModel  # a workspace module: weights are loaded into it per client
     clients: list[Client]
     server: ServerState
+    source: SourceData  # the data drawn: its names, evaluation subset, exact references, notes
+
+
+def load_source(config: Config) -> SourceData:
+    """The configured data source's draw for ``data.seed``."""
+    data = config.data
+    return SOURCES[data.source](**data.source_settings()).load(data.seed)
+
+
+def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[Trajectory], list[Trajectory]]]:
+    """Each client's training and test trajectories (the validation part is not used).
+
+    A source that assigns its trajectories to sites gives client i site i's, split into
+    training, validation and test within the site, as that hospital would split its own.
+    Otherwise all trajectories are split, and the training and the test part are each
+    partitioned at random among the clients.
+    """
+    n = config.federation.clients
+    if source.n_sites is None:
+        train, _validation, test = split_trajectories(source.trajectories, seed=config.data.seed)
+        if len(test) < n:  # the test part is the smaller one
+            raise ConfigError(
+                f"federation.clients {n}: {len(source.trajectories)} trajectories give {len(test)} test "
+                f"trajectories, fewer than one per client; ask the source for more"
+            )
+        return list(zip(partition(train, n, seed=config.seed), partition(test, n, seed=config.seed)))
+    if source.n_sites != n:
+        raise ConfigError(
+            f"federation.clients {n}: data.source {config.data.source} assigns its trajectories to "
+            f"{source.n_sites} sites, and each site is one client"
+        )
+    parts = []
+    for site in range(n):
+        held = [t for t in source.trajectories if t.site == site]
+        train, _validation, test = split_trajectories(held, seed=config.data.seed)
+        if not train or not test:
+            raise ConfigError(f"site {site} holds {len(held)} trajectories, too few for a training and a test part")
+        parts.append((train, test))
+    return parts
 
 
 def build_federation(config: Config) -> Federation:
-    trajectories = generate_gridworld(
-        config.data.n_trajectories, seed=config.data.seed, exploration=config.data.exploration
-    )
-    train, _validation, test = split_trajectories(trajectories, seed=config.data.seed)
-    n = config.federation.clients
-    train_parts = partition(train, n, seed=config.seed)
-    test_parts = partition(test, n, seed=config.seed)
-    if min(len(part) for part in train_parts) == 0 or min(len(part) for part in test_parts) == 0:
-        raise RunDirError(f"{len(train)} training trajectories cannot be shared by {n} clients")
+    source = load_source(config)
+    parts = client_trajectories(source, config)
+    meta = source.metadata
+    for i, (_train, test) in enumerate(parts):
+        if not meta.evaluated(test):
+            raise ConfigError(
+                f"client {i}'s {len(test)} test trajectories include none of those the metrics are "
+                f"computed on ({meta.evaluation_subset}); ask the source for more trajectories"
+            )
     m = config.data.segment_length
     torch.manual_seed(config.seed)
-    model = FedSkillModel(dp_model_settings(config), m, trajectories[0].states.shape[1], N_ACTIONS)
+    model = FedSkillModel(dp_model_settings(config), m, meta.n_features, meta.n_actions)
     # Round 0 starts every client, and the clustering, from the server's initial P^g.
     initial = model.prototypes.detach().double().numpy()
     # A DP run weights every site by its public size: the true count is not DP.
@@ -111,19 +149,19 @@ def build_federation(config: Config) -> Federation:
     clients = [
         Client(
             id=i,
-            train_trajectories=train_parts[i],
-            test_trajectories=test_parts[i],
-            train_segments=segment_trajectories(train_parts[i], m),
+            train_trajectories=train,
+            test_trajectories=test,
+            train_segments=segment_trajectories(train, m),
             prototypes=initial.copy(),
-            fedavg_weight=public_weight or float(len(train_parts[i])),
+            fedavg_weight=public_weight or float(len(train)),
         )
-        for i in range(n)
+        for i, (train, test) in enumerate(parts)
     ]
     # The server's P^g: K centroids to align k prototypes per client, or k averaged ones.
     averaged = config.federation.prototype_aggregation == "average"
     centroids = initial.copy() if averaged else initial[: config.federation.clusters].copy()
     server = ServerState(rounds_done=0, shared=get_shared_vector(model), centroids=centroids)
-    return Federation(config, model, clients, server)
+    return Federation(config, model, clients, server, source)
 
 
 # --- checkpoints -------------------------------------------------------------------------
@@ -251,13 +289,9 @@ def _restore_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Pat
 # --- evaluation --------------------------------------------------------------------------
 
 
-def _test_steps(trajectories: list[Trajectory], m: int, expert: Expert) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    windows = np.concatenate([step_windows(t.states, m) for t in trajectories])
-    actions = np.concatenate([t.actions for t in trajectories])
-    if any(t.style is None for t in trajectories):
-        raise ValueError("the oracle reference needs every test trajectory's latent style")
-    oracle = np.concatenate([oracle_action_probs(t.states, t.style or 0, expert) for t in trajectories])
-    return windows, actions, oracle
+def _test_steps(trajectories: list[Trajectory], m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The model's input windows and the true actions of every step, in order."""
+    return stacked_windows(trajectories, m), np.concatenate([t.actions for t in trajectories])
 
 
 def _model_metrics(
@@ -271,23 +305,27 @@ def _model_metrics(
 
 
 def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict:
-    """Table 3's Global and Local rows per client, their average, and the two references.
+    """Table 3's Global and Local rows per client, their average, and the source's references.
 
     Global: the federated model before projection (W^g with the client's aligned prototypes,
     or the averaged prototypes). Local: the same after the client's local projection.
-    The references are scored on exactly the same test steps as the models. Each client
-    also gets its prototype counts (``fedskill.explain.prototype_counts``): how many of its
-    k prototypes are distinct, and how many are used after projection.
+    Every row is scored on the steps of the client's test trajectories the source evaluates
+    on (``SourceMetadata.evaluated``: all of them, or the survivors), the references on
+    exactly the same steps as the models; each reference is a row of its own name
+    (grid-world: ``oracle`` and ``window_bayes``). Each client also gets its prototype
+    counts (``fedskill.explain.prototype_counts``): how many of its k prototypes are
+    distinct, and how many are used after projection.
     """
     config, model, server = federation.config, federation.model, federation.server
     m = config.data.segment_length
-    expert = Expert(config.data.exploration)
-    bayes = WindowBayesPredictor(expert, m)
     clients: dict[str, dict[str, dict[str, float] | dict[str, int]]] = {}
-    # The rows scored alike: the models' Global and Local, and the two references.
-    scores: dict[str, list[dict[str, float]]] = {"global": [], "local": [], "oracle": [], "window_bayes": []}
+    # The rows scored alike: the models' Global and Local, and the references.
+    references = federation.source.references
+    rows = ("global", "local", *(reference.name for reference in references))
+    scores: dict[str, list[dict[str, float]]] = {row: [] for row in rows}
     for client in federation.clients:
-        windows, actions, oracle = _test_steps(client.test_trajectories, m, expert)
+        evaluated = federation.source.metadata.evaluated(client.test_trajectories)
+        windows, actions = _test_steps(evaluated, m)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
         local_metrics = _model_metrics(model, server.shared, projections[client.id].prototypes, windows, actions)
         clients[str(client.id)] = {
@@ -297,13 +335,12 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
         }
         scores["global"].append(global_metrics)
         scores["local"].append(local_metrics)
-        scores["oracle"].append(action_metrics(actions, oracle))
-        scores["window_bayes"].append(action_metrics(actions, bayes.predict(windows)))
+        for reference in references:
+            scores[reference.name].append(action_metrics(actions, reference.predict(evaluated, m)))
     return {
         "average": {kind: mean_metrics(scores[kind]) for kind in ("global", "local")},
         "clients": clients,
-        "oracle": mean_metrics(scores["oracle"]),
-        "window_bayes": mean_metrics(scores["window_bayes"]),
+        **{reference.name: mean_metrics(scores[reference.name]) for reference in references},
     }
 
 
@@ -516,6 +553,8 @@ def _train(
     config: Config, run_dir: Path, progress: bool, on_round: Callable[[RoundReport], None], on_disk: _OnDisk
 ) -> dict:
     federation = build_federation(config)
+    for note in federation.source.notes:
+        tqdm.write(f"data: {note}")
     damaged = _restore_checkpoint(run_dir, federation)
     resuming = any(read_entries(run_dir / LEDGER_FILE))
     recorder = RunRecorder(run_dir)
@@ -638,6 +677,7 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
         plot_prototype_segments(
             windows,
             projection,
+            federation.source.metadata,
             recorder.client_dir(client.id) / PROTOTYPES_PLOT_FILE,
             f"client {client.id}: projected prototypes (share of its training segments)",
         )

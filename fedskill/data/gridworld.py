@@ -70,6 +70,7 @@ METADATA = SourceMetadata(
     ordinal_actions=False,
     segment_length=8,  # the paper's m for the grid-world (section 4.1.1)
     evaluation_subset="all",  # no negative trajectories (paper section 4.3)
+    segment_drawing="four_rooms",
 )
 
 

@@ -32,7 +32,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
+from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, SourceUnavailable, Trajectory
 
 PACKAGE = "icu_sepsis"
 RELEASE = "2.0.1"  # the release requirements/sepsis.txt pins
@@ -119,7 +119,7 @@ def dynamics_path() -> Path:
         path = Path(location, *DYNAMICS_FILE)
         if path.is_file():
             return path
-    raise FileNotFoundError(f"the icu-sepsis MDP is not installed: {INSTALL}")
+    raise SourceUnavailable(f"the icu-sepsis MDP is not installed: {INSTALL}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -371,6 +371,9 @@ class SepsisSource:
             raise ValueError("n_trajectories and max_steps must be at least 1")
         if self.actions not in get_args(SepsisActions):
             raise ValueError(f"actions must be one of {get_args(SepsisActions)}, got {self.actions!r}")
+
+    def check_available(self) -> None:
+        dynamics_path()
 
     @property
     def metadata(self) -> SourceMetadata:

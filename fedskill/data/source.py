@@ -2,9 +2,11 @@
 
 A source is a frozen dataclass of its settings with ``load(seed)``, deterministic in both.
 ``SOURCES`` maps the name a configuration gives (``data.source``) to the class, whose
-fields are that source's configuration keys::
+fields are that source's configuration keys (``fedskill.config.DataConfig.source_settings``)::
 
-    data = SOURCES[name](**settings).load(seed)
+    source = SOURCES[name](**settings)
+    source.check_available()  # when the configuration is checked, before anything is written
+    data = source.load(seed)
     evaluated = data.metadata.evaluated(test_trajectories)
     rows = {r.name: r.predict(evaluated, m) for r in data.references}
 
@@ -28,6 +30,11 @@ class DataSource(Protocol):
 
     def __init__(self, **settings: Any) -> None: ...
 
+    def check_available(self) -> None:
+        """Raise ``SourceUnavailable`` if ``load`` cannot read the source here (a package is
+        not installed); cheap: it reads no data."""
+        ...
+
     def load(self, seed: int) -> SourceData:
         """The source's data for ``seed``: the same settings and seed give the same data."""
         ...
@@ -39,6 +46,9 @@ class GridworldSource:
 
     n_trajectories: int = DEFAULT_N_TRAJECTORIES
     exploration: float = DEFAULT_EXPLORATION
+
+    def check_available(self) -> None:
+        """Embedded: always available."""
 
     def load(self, seed: int) -> SourceData:
         expert = Expert(self.exploration)

@@ -13,6 +13,11 @@ SURVIVED = 1
 DIED = 0
 
 
+class SourceUnavailable(Exception):
+    """A source cannot be read here for a reason outside its settings (a package that is
+    not installed); the message says what is missing and how to get it, in one line."""
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """One expert demonstration (one patient stay in the clinical setting; the DP privacy unit).
@@ -24,6 +29,8 @@ class Trajectory:
     ``outcome`` is the patient's outcome where the source has one: ``SURVIVED`` (1), ``DIED``
     (0), or None (unknown, or a source without outcomes). It is never given to a model; it
     selects the evaluation subset (``SourceMetadata.evaluated``).
+    ``site`` is the site (client) that holds the trajectory where the source says so (one
+    file per hospital); None: the run partitions the trajectories among its clients.
     """
 
     id: int
@@ -31,6 +38,7 @@ class Trajectory:
     actions: np.ndarray  # (T,) int64
     style: int | None = None
     outcome: int | None = None
+    site: int | None = None
 
     def __post_init__(self) -> None:
         if self.states.ndim != 2 or self.actions.ndim != 1:
@@ -39,6 +47,8 @@ class Trajectory:
             raise ValueError(f"trajectory {self.id}: {len(self.states)} states but {len(self.actions)} actions")
         if self.outcome not in (None, SURVIVED, DIED):
             raise ValueError(f"trajectory {self.id}: outcome must be {SURVIVED}, {DIED} or None, got {self.outcome!r}")
+        if self.site is not None and self.site < 0:
+            raise ValueError(f"trajectory {self.id}: site must be non-negative, got {self.site}")
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -53,6 +63,11 @@ EVALUATION_SUBSETS: dict[EvaluationSubset, Callable[[Trajectory], bool]] = {
 }
 
 
+# How an explanation draws a state segment (fedskill.explain): "four_rooms", the states are
+# grid-world positions, drawn as a path on the map; "heatmap", any features, steps by features.
+SegmentDrawing = Literal["four_rooms", "heatmap"]
+
+
 @dataclass(frozen=True)
 class SourceMetadata:
     """What a source says about its data; the same for every seed."""
@@ -62,6 +77,7 @@ class SourceMetadata:
     ordinal_actions: bool  # action ids are ordered levels (doses), not unordered choices
     segment_length: int  # the suggested m (the paper's per-dataset choice)
     evaluation_subset: EvaluationSubset
+    segment_drawing: SegmentDrawing = "heatmap"
 
     def __post_init__(self) -> None:
         if not self.feature_names or not self.action_names:
@@ -70,6 +86,8 @@ class SourceMetadata:
             raise ValueError(f"segment_length must be at least 1, got {self.segment_length}")
         if self.evaluation_subset not in get_args(EvaluationSubset):
             raise ValueError(f"evaluation_subset must be one of {get_args(EvaluationSubset)}")
+        if self.segment_drawing not in get_args(SegmentDrawing):
+            raise ValueError(f"segment_drawing must be one of {get_args(SegmentDrawing)}")
 
     @property
     def n_features(self) -> int:
@@ -100,7 +118,10 @@ class ReferencePredictor(Protocol):
 @dataclass(frozen=True)
 class SourceData:
     """One draw of a source: its trajectories (ids 0..n-1), metadata, exact references,
-    and facts about the draw worth reporting (e.g. how many records hit a length cap)."""
+    and facts about the draw worth reporting (e.g. how many records hit a length cap).
+
+    Either no trajectory has a site, or every one has, and the sites are 0..S-1, none empty.
+    """
 
     trajectories: tuple[Trajectory, ...]
     metadata: SourceMetadata
@@ -115,3 +136,17 @@ class SourceData:
         for t in self.trajectories:
             if t.states.shape[1] != meta.n_features or t.actions.min() < 0 or t.actions.max() >= meta.n_actions:
                 raise ValueError(f"trajectory {t.id} does not fit the metadata's features or actions")
+        sites = {t.site for t in self.trajectories if t.site is not None}
+        if sites:
+            without = [t.id for t in self.trajectories if t.site is None]
+            if without:
+                raise ValueError(f"some trajectories have a site and some do not: trajectory {without[0]} has none")
+            missing = set(range(max(sites) + 1)) - sites
+            if missing:
+                raise ValueError(f"sites must be 0..S-1, each with a trajectory; site {min(missing)} has none")
+
+    @property
+    def n_sites(self) -> int | None:
+        """How many sites the source assigns its trajectories to; None: it assigns none."""
+        sites = {t.site for t in self.trajectories if t.site is not None}
+        return len(sites) or None

@@ -1,12 +1,32 @@
 """Config validation and the CLI's handling of user mistakes: one line, exit code 2."""
 
+import dataclasses
+import importlib.util
 from pathlib import Path
+from typing import get_args
 
 import pytest
 
 from fedskill.cli import main
-from fedskill.config import Config, ConfigError, config_from_dict, config_to_dict, load_config
+from fedskill.config import (
+    SOURCE_KEYS,
+    Config,
+    ConfigError,
+    DataConfig,
+    SepsisDataConfig,
+    SourceName,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+)
+from fedskill.data import sepsis
+from fedskill.data.source import SOURCES
 from fedskill.model import ACTIVATIONS
+
+needs_mdp = pytest.mark.skipif(
+    importlib.util.find_spec("icu_sepsis") is None,
+    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -39,6 +59,27 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("secagg:\n  bits: 64.0\n", "'secagg.bits' must be one of 32, 64, got 64.0"),
         ("dp:\n  delta: 1.5\n", "'dp.delta' must be in (0, 1), got 1.5"),
         ("secagg:\n  degree: 1\n", "'secagg.degree' must be at least 2, got 1"),
+        ("data:\n  source: mimic\n", "'data.source' must be one of gridworld, sepsis, got 'mimic'"),
+        ("data:\n  source: sepsis\n  sepsis: {actions: both}\n", "'data.sepsis.actions' must be one of iv, joint"),
+        (
+            "data:\n  source: sepsis\n  sepsis: {n_trajectories: 5}\n",
+            "'data.sepsis.n_trajectories' must be at least 10",
+        ),
+        ("data:\n  source: sepsis\n  sepsis: {max_steps: 0}\n", "'data.sepsis.max_steps' must be at least 1, got 0"),
+        ("data:\n  source: sepsis\n  sepsis: {stays: 9}\n", "unknown key 'data.sepsis.stays'"),
+        ("data:\n  sepsis: 100\n", "'data.sepsis' must be a mapping"),
+        (
+            "data:\n  sepsis: {n_trajectories: 100}\n",
+            "'data.sepsis' is read only with data.source sepsis, and data.source is gridworld; remove it",
+        ),
+        (
+            "data:\n  source: sepsis\n  exploration: 0.2\n",
+            "'data.exploration' is read only with data.source gridworld, and data.source is sepsis; remove it",
+        ),
+        (
+            "data:\n  source: sepsis\n  n_trajectories: 500\n",
+            "'data.n_trajectories' is read only with data.source gridworld, and data.source is sepsis",
+        ),
         ("data: [1, 2\n", "malformed YAML at line"),
         ("- 1\n- 2\n", "the top level must be a mapping"),
     ],
@@ -94,3 +135,46 @@ def test_the_config_accepts_exactly_the_models_activations():
         assert (config.model.activation, config.dp.activation) == (name, name)
     with pytest.raises(ConfigError, match=f"must be one of {', '.join(ACTIVATIONS)}, got 'gelu'"):
         config_from_dict({"model": {"activation": "gelu"}})
+
+
+# --- data sources -----------------------------------------------------------------------
+
+
+def test_the_config_names_exactly_the_registered_sources_and_their_settings():
+    """data.source's choices are SOURCES' names, and each source's keys give exactly the
+    keyword arguments of its class: the settings a source is built from."""
+    assert set(get_args(SourceName)) == set(SOURCES) == set(SOURCE_KEYS)
+    for name, source in SOURCES.items():
+        settings = DataConfig(source=name).source_settings()
+        assert set(settings) == {f.name for f in dataclasses.fields(source)}
+        assert source(**settings) == source()  # the config's defaults are the source's
+
+
+def test_the_selected_sources_settings_are_what_the_config_says():
+    gridworld = config_from_dict({"data": {"n_trajectories": 500, "exploration": 0.2}}).data
+    assert gridworld.source_settings() == {"n_trajectories": 500, "exploration": 0.2}
+    assert gridworld.planned_trajectories == 500
+    sepsis = DataConfig(source="sepsis", sepsis=SepsisDataConfig(n_trajectories=300, actions="joint", max_steps=7))
+    assert sepsis.source_settings() == {"n_trajectories": 300, "actions": "joint", "max_steps": 7}
+    assert sepsis.planned_trajectories == 300
+
+
+@needs_mdp
+def test_the_shipped_sepsis_config_selects_the_sepsis_source():
+    config = load_config(ROOT / "configs" / "sepsis.yaml")
+    assert config.data.source == "sepsis" and config.data.segment_length == 4
+    assert config.data.source_settings() == {"n_trajectories": 11419, "actions": "iv", "max_steps": 20}
+    # The grid-world's keys keep their defaults: they are not read.
+    assert (config.data.n_trajectories, config.data.exploration) == (DataConfig().n_trajectories, 0.05)
+
+
+def test_a_source_that_is_not_installed_is_refused_before_anything_is_written(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sepsis, "PACKAGE", "no_such_package_here")
+    path = _write(tmp_path, "data:\n  source: sepsis\n")
+    assert main(["train", "--config", str(path), "--out", str(tmp_path / "run")]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line == (
+        f"error: {path}: data.source sepsis: the icu-sepsis MDP is not installed: "
+        "pip install --no-deps -r requirements/sepsis.txt"
+    )
+    assert not (tmp_path / "run").exists()

@@ -10,8 +10,10 @@ import torch
 from dp_accounting import pld, rdp
 from torch import nn
 
-from fedskill.config import DPConfig, config_from_dict
-from fedskill.dp_client import PrivateTrainer
+from fedskill.config import Config, DataConfig, DPConfig, SepsisDataConfig, config_from_dict
+from fedskill.data.splits import partition, split_trajectories
+from fedskill.data.types import Trajectory
+from fedskill.dp_client import PrivateTrainer, public_units
 from fedskill.train import build_federation
 from privacy.dp import SecureRandom
 
@@ -185,3 +187,24 @@ def test_dp_settings_left_unset_keep_the_model_settings():
     _, federation, _ = _setup(dp={"hidden": None, "activation": None}, model={"hidden": 24, "activation": "relu"})
     layers = federation.model.policy.layers
     assert (layers[0].out_features, type(layers[1])) == (24, nn.ReLU)
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        (DataConfig(), 2900),  # 14195 x 0.6 = 8517 over 3 sites: 2839, up to 2900
+        (DataConfig(source="sepsis"), 2300),  # 11419 x 0.6 = 6851.4 over 3: 2283.8, up to 2300
+        (DataConfig(source="sepsis", sepsis=SepsisDataConfig(n_trajectories=1000)), 200),
+    ],
+)
+def test_the_public_size_comes_from_the_selected_sources_planned_count(data, expected):
+    """Not through config_from_dict, which checks that the sepsis MDP is installed: this
+    test reads no data."""
+    config = Config(data=data)
+    assert public_units(config) == expected
+    # At least each site's true training count under the run's split and partition.
+    placeholders = [
+        Trajectory(i, np.zeros((1, 1), np.float32), np.zeros(1, np.int64)) for i in range(data.planned_trajectories)
+    ]
+    train, _, _ = split_trajectories(placeholders)
+    assert max(len(part) for part in partition(train, config.federation.clients)) <= expected

@@ -37,7 +37,7 @@ from fedskill.data.sepsis import (
     simulate_cohort,
 )
 from fedskill.data.source import SOURCES
-from fedskill.data.types import DIED, SURVIVED
+from fedskill.data.types import DIED, SURVIVED, SourceUnavailable
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "sepsis.yaml"
@@ -95,8 +95,10 @@ def test_the_arrays_are_found_without_importing_the_package():
 
 def test_a_missing_package_says_how_to_install_it(monkeypatch):
     monkeypatch.setattr(sepsis, "PACKAGE", "no_such_package_here")
-    with pytest.raises(FileNotFoundError, match="--no-deps -r requirements/sepsis.txt"):
+    with pytest.raises(SourceUnavailable, match="--no-deps -r requirements/sepsis.txt"):
         dynamics_path()
+    with pytest.raises(SourceUnavailable, match="--no-deps -r requirements/sepsis.txt"):
+        SepsisSource().check_available()
 
 
 @needs_mdp

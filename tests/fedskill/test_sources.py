@@ -105,3 +105,24 @@ def test_source_data_refuses_duplicate_references_and_misfit_trajectories():
     out_of_range = dataclasses.replace(trajectory(0), actions=np.full(3, 2, dtype=np.int64))
     with pytest.raises(ValueError, match="trajectory 0"):
         SourceData((out_of_range,), metadata(), ())
+
+
+def test_sites_are_all_or_none_and_numbered_from_zero():
+    def sited(i: int, site: int | None) -> Trajectory:
+        return dataclasses.replace(trajectory(i), site=site)
+
+    assert SourceData((trajectory(0), trajectory(1)), metadata(), ()).n_sites is None
+    assert SourceData((sited(0, 1), sited(1, 0), sited(2, 1)), metadata(), ()).n_sites == 2
+    with pytest.raises(ValueError, match="trajectory 1 has none"):
+        SourceData((sited(0, 0), sited(1, None)), metadata(), ())
+    with pytest.raises(ValueError, match="site 1 has none"):
+        SourceData((sited(0, 0), sited(1, 2)), metadata(), ())
+    with pytest.raises(ValueError, match="site must be non-negative"):
+        sited(0, -1)
+
+
+def test_the_gridworld_is_drawn_on_its_map_and_other_sources_as_heatmaps():
+    assert GridworldSource(n_trajectories=5).load(0).metadata.segment_drawing == "four_rooms"
+    assert SepsisSource().metadata.segment_drawing == "heatmap"
+    with pytest.raises(ValueError, match="segment_drawing"):
+        dataclasses.replace(metadata(), segment_drawing="sketch")

@@ -77,3 +77,28 @@ def test_the_threshold_is_more_than_ten_clients(tmp_path):
     assert MAX_LISTED_CLIENTS == 10
     assert "client 9 (local)" in format_table(_metrics(10), tmp_path)
     assert "client 10 (local)" not in format_table(_metrics(11), tmp_path)
+
+
+def _reference_rows(text: str) -> list[str]:
+    """The labels of the rows after the averages, up to the prototype counts."""
+    lines = text.split("\n\n")[0].splitlines()
+    after = next(i for i, line in enumerate(lines) if line.startswith("average (local)")) + 1
+    return [line[:26].strip() for line in lines[after:]]
+
+
+def test_the_reference_rows_are_those_of_the_source_in_metrics_order(tmp_path):
+    """The grid-world's two rows keep their labels; any other source's rows are named after
+    its references; the privacy block of a DP run is no reference row."""
+    metrics = _metrics(3)
+    assert _reference_rows(format_table(metrics, tmp_path)) == ["oracle", "window-Bayes"]
+    del metrics["oracle"], metrics["window_bayes"]
+    metrics["clinician_rule"] = {name: 0.5 for name in METRIC_NAMES}
+    metrics["privacy"] = {"0": {"epsilon": 8.0, "delta": 1e-5}}
+    assert _reference_rows(format_table(metrics, tmp_path)) == ["clinician_rule"]
+    del metrics["clinician_rule"]
+    assert _reference_rows(format_table(metrics, tmp_path)) == []
+    summary = format_table(_metrics(11), tmp_path)
+    assert [line.split()[0] for line in summary.splitlines() if line.startswith(("oracle", "window-"))] == [
+        "oracle",
+        "window-Bayes",
+    ]

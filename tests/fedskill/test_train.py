@@ -1,6 +1,8 @@
 """End-to-end plaintext federation on a small grid-world: learning, resume, run directory."""
 
+import dataclasses
 import importlib.metadata
+import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -8,12 +10,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import fedskill
 from audit.ledger import read_entries
 from fedskill.cli import main
-from fedskill.config import config_from_dict
-from fedskill.train import prepare_run_dir, train
+from fedskill.config import SOURCE_KEYS, ConfigError, config_from_dict
+from fedskill.data.sepsis import ACTION_SPACES, SurvivorPolicyReference, shipped_mdp
+from fedskill.data.source import SOURCES
+from fedskill.data.splits import split_trajectories
+from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
+from fedskill.metrics import action_metrics, mean_metrics
+from fedskill.summary import format_table
+from fedskill.train import build_federation, prepare_run_dir, train
+
+needs_mdp = pytest.mark.skipif(
+    importlib.util.find_spec("icu_sepsis") is None,
+    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
+)
 
 SMALL = {
     "data": {"n_trajectories": 600},
@@ -90,3 +104,195 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, aggregation,
     a, b = _final_checkpoint(tmp_path / "a"), _final_checkpoint(interrupted)
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+# --- data sources ----------------------------------------------------------------------
+
+# A tiny plaintext grid-world run with every data setting off its default, so that each
+# must reach the source. GRIDWORLD_METRICS is its metrics.json as trained by the code
+# before the data sources were wired in (commit a75d9c9), in one torch thread.
+TINY_GRIDWORLD = {
+    "seed": 1,
+    "data": {"n_trajectories": 150, "seed": 5, "exploration": 0.1, "segment_length": 6},
+    "model": {"prototypes": 4},
+    "federation": {"clients": 3, "rounds": 2, "local_epochs": 1, "batch_size": 64, "clusters": 4},
+    "secagg": {"enabled": False},
+}
+GRIDWORLD_METRICS = {
+    "average": {
+        "global": {"jaccard": 0.43623236331569665, "mi_auc": 0.7524836861766194, "ma_auc": 0.6948085537548567},
+        "local": {"jaccard": 0.4191477756492124, "mi_auc": 0.7527787617118457, "ma_auc": 0.6942232759796826},
+    },
+    "clients": {
+        "0": {
+            "global": {"jaccard": 0.42328042328042326, "mi_auc": 0.7460364118212444, "ma_auc": 0.7452153311396766},
+            "local": {"jaccard": 0.4074074074074074, "mi_auc": 0.7481126881479614, "ma_auc": 0.7427376107970548},
+            "prototypes": {"k": 4, "distinct": 4, "used": 4},
+        },
+        "1": {
+            "global": {"jaccard": 0.5, "mi_auc": 0.7927731536530584, "ma_auc": 0.785194137805664},
+            "local": {"jaccard": 0.5114942528735632, "mi_auc": 0.796076099881094, "ma_auc": 0.7847859893631309},
+            "prototypes": {"k": 4, "distinct": 4, "used": 4},
+        },
+        "2": {
+            "global": {"jaccard": 0.3854166666666667, "mi_auc": 0.7186414930555557, "ma_auc": 0.5540161923192294},
+            "local": {"jaccard": 0.3385416666666667, "mi_auc": 0.7141474971064815, "ma_auc": 0.5551462277788618},
+            "prototypes": {"k": 4, "distinct": 4, "used": 4},
+        },
+    },
+    "oracle": {"jaccard": 0.9212915450343612, "mi_auc": 0.947527696689574, "ma_auc": 0.9355297307089203},
+    "window_bayes": {"jaccard": 0.8835351669403394, "mi_auc": 0.9417817733173441, "ma_auc": 0.9300486705402231},
+}
+
+
+def test_the_grid_world_trains_bit_for_bit_as_before_the_sources(tmp_path, one_thread):
+    config = config_from_dict(TINY_GRIDWORLD)
+    metrics = train(config, prepare_run_dir(config, tmp_path / "run"), progress=False)
+    assert metrics == GRIDWORLD_METRICS
+    assert (tmp_path / "run" / "metrics.json").read_text() == json.dumps(GRIDWORLD_METRICS, indent=2)
+
+
+TWO_SITES = SourceMetadata(
+    feature_names=("a", "b", "c"),
+    action_names=("first", "second", "third"),
+    ordinal_actions=False,
+    segment_length=3,
+    evaluation_subset="all",
+)
+
+
+class LargestFeature:
+    """The exact reference of ``TwoSites``: its action is the index of the step's largest feature."""
+
+    name = "largest_feature"
+
+    def predict(self, trajectories, window_length):
+        return np.eye(3)[np.concatenate([t.states for t in trajectories]).argmax(1)]
+
+
+@dataclasses.dataclass(frozen=True)
+class TwoSites:
+    """Trajectories that two hospitals hold (as one file each would give): site 0 has every
+    third one, site 1 the rest."""
+
+    n_trajectories: int = 90
+
+    def check_available(self) -> None:
+        pass
+
+    def load(self, seed: int) -> SourceData:
+        rng = np.random.default_rng(seed)
+        trajectories = []
+        for i in range(self.n_trajectories):
+            states = rng.normal(size=(int(rng.integers(2, 9)), 3)).astype(np.float32)
+            trajectories.append(Trajectory(i, states, states.argmax(1), site=int(i % 3 != 0)))
+        return SourceData(tuple(trajectories), TWO_SITES, (LargestFeature(),))
+
+
+@pytest.fixture
+def two_sites(monkeypatch):
+    """A config whose data.source is TwoSites, registered for this test only; ``clients``
+    and ``federation`` settings as keywords."""
+    monkeypatch.setitem(SOURCES, "two_sites", TwoSites)
+    monkeypatch.setitem(SOURCE_KEYS, "two_sites", ("n_trajectories",))
+
+    def config(**federation):
+        raw = {
+            "data": {"n_trajectories": 90, "segment_length": 3},
+            "model": {"prototypes": 4},
+            "federation": {"clients": 2, "rounds": 1, "local_epochs": 1, "batch_size": 64, "clusters": 4, **federation},
+            "secagg": {"enabled": False},
+        }
+        base = config_from_dict(raw)
+        return dataclasses.replace(base, data=dataclasses.replace(base.data, source="two_sites"))
+
+    return config
+
+
+def test_a_source_that_assigns_sites_gives_each_client_its_sites_trajectories(two_sites):
+    config = two_sites()
+    source = TwoSites().load(config.data.seed)
+    federation = build_federation(config)
+    for site, client in enumerate(federation.clients):
+        held = [t for t in source.trajectories if t.site == site]
+        train_part, _, test_part = split_trajectories(held, seed=config.data.seed)
+        assert [t.id for t in client.train_trajectories] == [t.id for t in train_part]
+        assert [t.id for t in client.test_trajectories] == [t.id for t in test_part]
+    assert [len(c.train_trajectories) for c in federation.clients] == [18, 36]  # 60% of 30 and of 60
+
+
+def test_a_source_with_sites_needs_one_client_per_site(two_sites):
+    with pytest.raises(
+        ConfigError, match="^federation.clients 3: data.source two_sites assigns its trajectories to 2 "
+    ):
+        build_federation(two_sites(clients=3))
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_any_sources_references_are_rows_of_the_metrics_under_their_names(two_sites, tmp_path):
+    config = two_sites()
+    metrics = train(config, prepare_run_dir(config, tmp_path / "run"), progress=False)
+    assert set(metrics) == {"average", "clients", "largest_feature"}
+    assert metrics["largest_feature"] == {"jaccard": 1.0, "mi_auc": 1.0, "ma_auc": 1.0}
+    assert "largest_feature" in format_table(metrics, tmp_path)
+
+
+def test_too_few_trajectories_for_the_clients_is_a_one_line_config_error(run_cli, tmp_path):
+    config = tmp_path / "c.yaml"
+    config.write_text("data: {n_trajectories: 10}\nmodel: {prototypes: 4}\nfederation: {clusters: 4}\n")
+    result = run_cli("train", "--config", config, "--out", tmp_path / "run", "--no-progress")
+    assert result.returncode == 2
+    assert result.stderr == (
+        "error: federation.clients 3: 10 trajectories give 2 test trajectories, fewer than one per client; "
+        "ask the source for more\n"
+    )
+
+
+# A sepsis federation small enough for a test: 90 stays, 18 test stays for 3 clients.
+TINY_SEPSIS = {
+    "data": {"source": "sepsis", "segment_length": 4, "sepsis": {"n_trajectories": 90}},
+    "model": {"prototypes": 4, "dim": 8},
+    "federation": {"clients": 3, "rounds": 2, "local_epochs": 1, "batch_size": 64, "clusters": 4},
+}
+
+
+@needs_mdp
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
+def test_a_tiny_sepsis_run_is_scored_on_survivors_against_the_exact_references(run_cli, tmp_path):
+    path = tmp_path / "sepsis.yaml"
+    path.write_text(yaml.safe_dump(TINY_SEPSIS))
+    result = run_cli("train", "--config", path, "--out", tmp_path / "run", "--no-progress")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert set(metrics) == {"average", "clients", "oracle", "window_bayes"}
+    # The two references coincide for sepsis, and are scored on the survivors only: the
+    # survivor-conditioned policy refuses any other stay.
+    assert metrics["oracle"] == metrics["window_bayes"]
+    federation = build_federation(config_from_dict(TINY_SEPSIS))
+    exact = SurvivorPolicyReference("exact", shipped_mdp(), ACTION_SPACES["iv"])
+    per_client = []
+    for client in federation.clients:
+        survivors = [t for t in client.test_trajectories if t.outcome == SURVIVED]
+        per_client.append(action_metrics(np.concatenate([t.actions for t in survivors]), exact.predict(survivors, 4)))
+    assert metrics["oracle"] == mean_metrics(per_client)
+    assert any(t.outcome == DIED for c in federation.clients for t in c.test_trajectories)
+    assert any(t.outcome == DIED for c in federation.clients for t in c.train_trajectories)  # trained on
+    # 47 features in, 5 IV-fluid levels out.
+    assert federation.model.action_probabilities(torch.zeros(1, 4, 47)).shape == (1, 5)
+    lines = result.stdout.splitlines()
+    assert any(line.startswith("data: ") and "of 90 stays outlasted their record" in line for line in lines)
+    assert [line.split()[0] for line in lines if line.startswith(("oracle ", "window-Bayes "))] == [
+        "oracle",
+        "window-Bayes",
+    ]
+    for client in range(3):
+        assert (tmp_path / "run" / "clients" / str(client) / "prototypes.png").is_file()
+
+
+@needs_mdp
+def test_the_joint_sepsis_actions_give_a_model_of_25_actions():
+    raw = {**TINY_SEPSIS, "data": {**TINY_SEPSIS["data"], "sepsis": {"n_trajectories": 90, "actions": "joint"}}}
+    federation = build_federation(config_from_dict(raw))
+    assert federation.model.action_probabilities(torch.zeros(1, 4, 47)).shape == (1, 25)
+    assert federation.source.metadata.action_names[6] == "IV fluid level 1, vasopressor level 1"
