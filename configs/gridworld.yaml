@@ -2,6 +2,7 @@
 # Model and loss values are the paper's Table 2 grid-world row.
 seed: 0
 data:
+  source: gridworld      # gridworld | sepsis (configs/sepsis.yaml)
   n_trajectories: 14195
   seed: 0
   exploration: 0.05      # expert takes a uniformly random action with this probability
