@@ -116,7 +116,7 @@ class DataConfig:
 
 # Each source's keys in ``data``: plain keys are settings, a section's fields are settings.
 # The grid-world's keys are data's own (they came first); every other source has a section.
-# The keys of a source that is not selected must keep their defaults (_check_consistency).
+# The keys of a source that is not selected must keep their defaults (_check_data_source).
 SOURCE_KEYS: dict[SourceName, tuple[str, ...]] = {
     "gridworld": ("n_trajectories", "exploration"),
     "sepsis": ("sepsis",),
@@ -330,7 +330,7 @@ def _check_data_source(data: DataConfig, source: _Source) -> None:
     defaults = DataConfig()
     read = SOURCE_KEYS[data.source]
     for name, keys in SOURCE_KEYS.items():
-        for key in set(keys) - set(read):
+        for key in (key for key in keys if key not in read):
             path = f"data.{key}"
             if path in source.given or getattr(data, key) != getattr(defaults, key):
                 raise ConfigError(
