@@ -15,6 +15,8 @@ from pathlib import Path
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
+from fedskill.data.files import file_format, random_sites, trajectory_table, write_table
+from fedskill.data.source import SOURCES
 from fedskill.dp_client import public_units
 from fedskill.summary import format_table
 from fedskill.train import (
@@ -30,6 +32,8 @@ from privacy.dp.record import adjacency_statement, public_statement
 EXIT_USAGE = 2
 EXIT_AUDIT_FAILED = 1  # `audit`: some check failed
 EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports a process it interrupted
+# The sources `data export` writes: every source but the files themselves.
+EXPORTABLE_SOURCES = tuple(sorted(name for name in SOURCES if name != "files"))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -37,6 +41,13 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     run = commands.add_parser("train", help="train FedSkill across simulated clients")
     run.add_argument("--config", type=Path, help="YAML config (default: built-in grid-world defaults)")
+    run.add_argument(
+        "--data",
+        type=Path,
+        action="append",
+        metavar="PATH",
+        help="a site's data file (.parquet or .csv; repeat once per site), or one file for all (docs/data_files.md)",
+    )
     run.add_argument("--rounds", type=int, help="federated rounds")
     run.add_argument("--clients", type=int, help="number of clients")
     run.add_argument("--seed", type=int, help="seed for model init and training order")
@@ -67,6 +78,16 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     report.add_argument("--format", choices=FORMATS, default="md", help="md (default), html or json")
     report.add_argument("--out", type=Path, help="file to write (default: print); md also writes OUT.png")
+    data = commands.add_parser("data", help="data files in the format `train --data` reads")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    export = data_commands.add_parser("export", help="write a built-in source's trajectories as a data file")
+    export.add_argument("--source", choices=EXPORTABLE_SOURCES, required=True)
+    export.add_argument("--out", type=Path, required=True, metavar="PATH", help="PATH.parquet or PATH.csv (a new file)")
+    export.add_argument(
+        "--sites", type=int, metavar="N", help="add a site column: the trajectories split at random into N sites"
+    )
+    export.add_argument("--trajectories", type=int, metavar="N", help="how many (default: the source's own number)")
+    export.add_argument("--seed", type=int, default=0, help="the source's seed (default 0, as data.seed)")
     return parser
 
 
@@ -74,6 +95,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         given = [
             args.config,
+            args.data,
             args.rounds,
             args.clients,
             args.seed,
@@ -92,6 +114,9 @@ def _train(args: argparse.Namespace) -> int:
         config = override(
             load_config(args.config),
             {
+                "data.source": "files" if args.data else None,
+                # Absolute: the run's config.yaml then reads the same files from anywhere (--resume).
+                "data.paths": [str(path.absolute()) for path in args.data] if args.data else None,
                 "federation.rounds": args.rounds,
                 "federation.clients": args.clients,
                 "federation.dropout_rate": args.dropout_rate,
@@ -174,10 +199,47 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    """Write a source's trajectories in the long format, as ``FilesSource`` reads them."""
+    file_format(args.out)  # an unsupported suffix is refused before anything is generated
+    settings = {}
+    if args.trajectories is not None:
+        if args.trajectories < 1:
+            raise ConfigError(f"--trajectories must be at least 1, got {args.trajectories}")
+        settings["n_trajectories"] = args.trajectories
+    if not 0 <= args.seed < 2**64:
+        raise ConfigError(f"--seed must be in [0, 2^64), got {args.seed}")
+    try:
+        data = SOURCES[args.source](**settings).load(args.seed)
+    except FileNotFoundError as err:  # the sepsis MDP is not installed: the message says how to
+        raise ConfigError(f"--source {args.source}: {err}") from None
+    trajectories = data.trajectories
+    if args.sites is not None and not 1 <= args.sites <= len(trajectories):
+        raise ConfigError(f"--sites must be in 1..{len(trajectories)} (one trajectory each), got {args.sites}")
+    sites = None if args.sites is None else random_sites(trajectories, args.sites, args.seed)
+    table = trajectory_table(trajectories, data.metadata, sites)
+    write_table(table, args.out)
+    in_sites = f", in {args.sites} sites (column 'site')" if sites is not None else ""
+    print(
+        f"wrote {len(trajectories)} trajectories of {args.source} (seed {args.seed}), "
+        f"{table.num_rows} rows{in_sites}, to {args.out}"
+    )
+    print(f"action ids: {', '.join(f'{i} = {name}' for i, name in enumerate(data.metadata.action_names))}")
+    print(f"train on it: {self_command()} train --data {shlex.quote(str(args.out))}")
+    return 0
+
+
+DATA_COMMANDS = {"export": _export}
+
+
+def _data(args: argparse.Namespace) -> int:
+    return DATA_COMMANDS[args.data_command](args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"train": _train, "audit": _audit, "report": _report}[args.command](args)
+        return {"train": _train, "audit": _audit, "report": _report, "data": _data}[args.command](args)
     except (ConfigError, RunDirError, NotARunDir) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE

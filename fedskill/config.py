@@ -59,6 +59,22 @@ MEANINGFUL_EPSILON = Rule(
 )
 
 
+def _distinct_strings(values: list) -> bool:
+    return bool(values) and all(isinstance(v, str) and v for v in values) and len(set(values)) == len(values)
+
+
+def _scaling_constants(scaling: dict) -> bool:
+    """{name: [mean, std]}: finite numbers, std positive (a bool is no number here either)."""
+
+    def number(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+    return all(
+        isinstance(name, str) and isinstance(pair, list) and len(pair) == 2 and all(map(number, pair)) and pair[1] > 0
+        for name, pair in scaling.items()
+    )
+
+
 def checked(default: Any, *rules: Rule) -> Any:
     """A field whose value, when set in a config, must satisfy ``rules`` (None always may,
     for the optional fields); the first one it breaks is the error."""
@@ -76,6 +92,24 @@ class DataConfig:
     seed: int = checked(0, SEED)
     exploration: float = checked(0.05, PROBABILITY_BELOW_ONE)  # the expert's chance of a uniformly random action
     segment_length: int = checked(8, at_least(1))  # m
+
+    # --- data.source files: each site's own files (fedskill/data/files.py, docs/data_files.md) ---
+    # Plain list and dict types: the loader checks their type, the rules their contents.
+    paths: list | None = checked(  # one file per site, or one for all
+        None, Rule(_distinct_strings, "a non-empty list of distinct file paths")
+    )
+    features: list | None = checked(  # None: every numeric column but the reserved ones
+        None, Rule(_distinct_strings, "a non-empty list of distinct column names")
+    )
+    # {feature: [mean, std]}: used as (x - mean) / std. None: no scaling. Never computed from
+    # the data: a site's statistics would leave it, and DP-SGD does not cover them.
+    scaling: dict | None = checked(
+        None, Rule(_scaling_constants, "a mapping of feature names to [mean, std] with std positive")
+    )
+    actions: list | None = checked(  # the action labels in id order (None: the files' labels, sorted)
+        None, Rule(_distinct_strings, "a non-empty list of distinct action labels")
+    )
+    # --- end of data.source files ---
 
 
 @dataclass(frozen=True)

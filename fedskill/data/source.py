@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from fedskill.data.files import FilesSource
 from fedskill.data.gridworld import DEFAULT_EXPLORATION, DEFAULT_N_TRAJECTORIES, Expert, generate_gridworld
 from fedskill.data.gridworld import METADATA as GRIDWORLD_METADATA
 from fedskill.data.references import OracleReference, WindowBayesReference
@@ -49,4 +50,4 @@ class GridworldSource:
         )
 
 
-SOURCES: dict[str, type[DataSource]] = {"gridworld": GridworldSource, "sepsis": SepsisSource}
+SOURCES: dict[str, type[DataSource]] = {"gridworld": GridworldSource, "sepsis": SepsisSource, "files": FilesSource}
