@@ -15,7 +15,7 @@ from pathlib import Path
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
-from fedskill.data.files import file_format, random_sites, trajectory_table, write_table
+from fedskill.data.files import new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.dp_client import public_units
 from fedskill.summary import format_table
@@ -79,9 +79,9 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--format", choices=FORMATS, default="md", help="md (default), html or json")
     report.add_argument("--out", type=Path, help="file to write (default: print); md also writes OUT.png")
     data = commands.add_parser("data", help="data files in the format `train --data` reads")
-    data_commands = data.add_subparsers(dest="data_command", required=True)
+    data_commands = data.add_subparsers(dest="data_command", metavar="{export}", required=True)
     export = data_commands.add_parser("export", help="write a built-in source's trajectories as a data file")
-    export.add_argument("--source", choices=EXPORTABLE_SOURCES, required=True)
+    export.add_argument("--source", choices=EXPORTABLE_SOURCES, required=True, help="the built-in source to write")
     export.add_argument("--out", type=Path, required=True, metavar="PATH", help="PATH.parquet or PATH.csv (a new file)")
     export.add_argument(
         "--sites", type=int, metavar="N", help="add a site column: the trajectories split at random into N sites"
@@ -201,7 +201,7 @@ def _report(args: argparse.Namespace) -> int:
 
 def _export(args: argparse.Namespace) -> int:
     """Write a source's trajectories in the long format, as ``FilesSource`` reads them."""
-    file_format(args.out)  # an unsupported suffix is refused before anything is generated
+    new_file_format(args.out)  # refused before anything is generated: an existing file, a bad suffix
     settings = {}
     if args.trajectories is not None:
         if args.trajectories < 1:

@@ -139,9 +139,10 @@ class _File:
         if not path.is_file():
             raise DataFileError(f"{path}: no such file")
         try:
-            schema_names = _column_names(path, form)
-            wanted = None if columns is None else [c for c in columns if c in schema_names]
-            table = form.read(path, wanted)
+            names = _column_names(path, form)
+            if repeated := sorted({name for name in names if names.count(name) > 1}):
+                raise DataFileError(f"{path}: column {repeated[0]!r}: appears twice; column names must be unique")
+            table = form.read(path, None if columns is None else [c for c in columns if c in names])
         except (pa.ArrowException, OSError) as err:
             first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise DataFileError(f"{path}: cannot be read as {path.suffix.lower()[1:]}: {first_line}") from None
@@ -487,9 +488,22 @@ def _sites(parts: Sequence[_Part]) -> tuple[np.ndarray | None, tuple[str, ...]]:
         names = tuple(str(part.file.path) for part in parts)
         return np.repeat(np.arange(len(parts)), [len(part.outcomes) for part in parts]), names
     (part,) = parts
-    if part.site_labels is None:
+    labels = part.site_labels
+    if labels is None:
         return None, ()
-    names_in_order, index = np.unique(part.site_labels, return_inverse=True)
+    if labels.dtype.kind in "iu":  # integer labels are the clients' numbers, 0..S-1
+        present = np.unique(labels)
+        missing = np.setdiff1d(np.arange(present[-1] + 1), present)
+        if present[0] < 0 or missing.size:
+            problem = f"site {present[0]} is no client number" if present[0] < 0 else f"site {missing[0]} is empty"
+            raise part.file.error(
+                None,
+                SITE,
+                f"{problem}: integer sites are the clients 0, 1, 2, ..., each with trajectories "
+                "(text labels name sites freely)",
+            )
+        return labels.astype(np.int64), tuple(str(site) for site in present)
+    names_in_order, index = np.unique(labels, return_inverse=True)
     return index.astype(np.int64), tuple(str(name) for name in names_in_order)
 
 
@@ -538,12 +552,18 @@ def random_sites(trajectories: Sequence[Trajectory], n_sites: int, seed: int) ->
     return np.array([site_of[t.id] for t in trajectories], dtype=np.int64)
 
 
-def write_table(table: pa.Table, path: Path) -> None:
-    """Write ``table`` to a new file at ``path`` in the format its suffix names; the file
-    appears complete or not at all (written beside it, then renamed)."""
+def new_file_format(path: Path) -> FileFormat:
+    """The format of a file to be written at ``path``, which must not exist yet."""
     form = file_format(path)
     if path.exists():
         raise DataFileError(f"{path} already exists; choose another --out or remove it")
+    return form
+
+
+def write_table(table: pa.Table, path: Path) -> None:
+    """Write ``table`` to a new file at ``path`` in the format its suffix names; the file
+    appears complete or not at all (written beside it, then renamed)."""
+    form = new_file_format(path)
     partial = path.with_name(path.name + ".partial")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -255,6 +255,23 @@ MALFORMED = {
         {},
         "{path}: line 3, column 'site': empty",
     ),
+    "integer sites with one empty": (
+        [HEADER + ",site", "1,0,0,5,1,0", "2,0,0,5,1,2"],
+        {},
+        "{path}: column 'site': site 1 is empty: integer sites are the clients 0, 1, 2, ..., each with trajectories "
+        "(text labels name sites freely)",
+    ),
+    "negative integer site": (
+        [HEADER + ",site", "1,0,0,5,1,-1", "2,0,0,5,1,0"],
+        {},
+        "{path}: column 'site': site -1 is no client number: integer sites are the clients 0, 1, 2, ..., each with "
+        "trajectories (text labels name sites freely)",
+    ),
+    "a column twice": (
+        [HEADER + ",hr", "1,0,0,5,1,6"],
+        {},
+        "{path}: column 'hr': appears twice; column names must be unique",
+    ),
     "no feature columns": (
         ["trajectory_id,step,action,ward", "1,0,0,icu"],
         {},
