@@ -7,7 +7,8 @@ Writes a Parquet file of ``--rows`` rows in a temporary directory: trajectories 
 an outcome, rows shuffled so that the reader has to sort them; ``--text-labels`` makes the
 trajectory ids and action labels text ("stay-000123", "dose-3") instead of integers. Then
 reads it with ``FilesSource`` in a fresh process, which reports its wall time (reading and
-checking the file and building the trajectories) and its peak resident memory
+checking the file and building the trajectories), its CPU time (arrow's threads included) and
+its peak resident memory
 (``getrusage``'s ``ru_maxrss``: the whole process, interpreter and imports included; also
 given as measured just before reading).
 
@@ -65,11 +66,12 @@ def load(path: Path) -> dict:
     from fedskill.data.files import FilesSource
 
     before = peak_mb()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     data = FilesSource(paths=[str(path)]).load(seed=0)
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     return {
         "wall_seconds": round(seconds, 2),
+        "cpu_seconds": round(cpu_seconds, 2),  # arrow's threads included
         "peak_rss_mb": round(peak_mb(), 1),
         "peak_rss_mb_before_reading": round(before, 1),
         "trajectories": len(data.trajectories),
