@@ -134,18 +134,13 @@ class _File:
     @classmethod
     def read(cls, path: Path, columns: Sequence[str] | None) -> _File:
         """``columns``: those to read (the rest of the file is not loaded), or None for all.
-        Reading checks nothing but that the file can be read: the columns are checked after."""
-        form = file_format(path)
-        if not path.is_file():
-            raise DataFileError(f"{path}: no such file")
+        Reading checks only that the file can be read and names each column once: the
+        columns' contents are checked after."""
+        form, names = _header(path)
         try:
-            names = _column_names(path, form)
-            if repeated := sorted({name for name in names if names.count(name) > 1}):
-                raise DataFileError(f"{path}: column {repeated[0]!r}: appears twice; column names must be unique")
             table = form.read(path, None if columns is None else [c for c in columns if c in names])
         except (pa.ArrowException, OSError) as err:
-            first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise DataFileError(f"{path}: cannot be read as {path.suffix.lower()[1:]}: {first_line}") from None
+            raise _unreadable(path, err) from None
         return cls(path, table, form)
 
     def error(self, row: int | None, column: str, problem: str) -> DataFileError:
@@ -220,11 +215,23 @@ class _File:
         return features, ignored
 
 
-def _column_names(path: Path, form: FileFormat) -> list[str]:
-    """The file's column names, read from its header (CSV) or footer (Parquet) alone."""
-    if form is FORMATS[".parquet"]:
-        return list(pq.read_schema(path).names)
-    return list(pa_csv.open_csv(path).schema.names)
+def _header(path: Path) -> tuple[FileFormat, list[str]]:
+    """The file's format and column names, read from its header (CSV) or footer (Parquet)."""
+    form = file_format(path)
+    if not path.is_file():
+        raise DataFileError(f"{path}: no such file")
+    try:
+        names = list(pq.read_schema(path).names if form is FORMATS[".parquet"] else pa_csv.open_csv(path).schema.names)
+    except (pa.ArrowException, OSError) as err:
+        raise _unreadable(path, err) from None
+    if repeated := sorted({name for name in names if names.count(name) > 1}):
+        raise DataFileError(f"{path}: column {repeated[0]!r}: appears twice; column names must be unique")
+    return form, names
+
+
+def _unreadable(path: Path, err: Exception) -> DataFileError:
+    first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return DataFileError(f"{path}: cannot be read as {path.suffix.lower()[1:]}: {first_line}")
 
 
 def _is_text(kind: pa.DataType) -> bool:
@@ -370,6 +377,15 @@ class FilesSource:
             raise DataFileError(f"data.features: {sorted(clash)[0]!r} is a reserved column, not a feature")
         if self.features is not None and (unknown := sorted(set(self.scaling or {}) - set(self.features))):
             raise DataFileError(f"data.scaling: {unknown[0]!r} is not one of data.features")
+
+    def check_available(self) -> None:
+        """Refuse, before anything is written, what a file's name and header already show:
+        a missing or unsupported file, or a missing required or listed column. Reads no rows."""
+        for path in map(Path, self.paths or ()):
+            _, names = _header(path)
+            for column in (*REQUIRED_COLUMNS, *(self.features or ())):
+                if column not in names:
+                    raise DataFileError(f"{path}: column {column!r}: missing")
 
     def load(self, seed: int) -> SourceData:
         """The files' trajectories, ids 0..n-1 in file order, then trajectory_id order. The

@@ -365,6 +365,27 @@ def test_an_unsupported_missing_or_unreadable_file_is_refused(name, content, err
     assert message.startswith(error.format(path=path)) and "\n" not in message
 
 
+def test_the_availability_check_reads_headers_only(tmp_path):
+    """What a file's name and header show is refused before a run starts; rows are read later."""
+    good = csv(tmp_path, HEADER, "1,0,0,5,1", "1,2,0,5,1", name="good.csv")  # a gap, seen only by load
+    no_action = csv(tmp_path, "trajectory_id,step,hr", "1,0,5", name="no_action.csv")
+    load(good).check_available()
+    for source, error in [
+        (load(good, no_action), f"{no_action}: column 'action': missing"),
+        (load(good, features=["hr", "spo2"]), f"{good}: column 'spo2': missing"),
+        (load(tmp_path / "absent.parquet"), f"{tmp_path / 'absent.parquet'}: no such file"),
+        (
+            load(tmp_path / "site.json"),
+            f"{tmp_path / 'site.json'}: unsupported file type '.json'; use .parquet or .csv",
+        ),
+    ]:
+        with pytest.raises(DataFileError) as refused:
+            source.check_available()
+        assert str(refused.value) == error
+    with pytest.raises(DataFileError, match="step 1 is missing"):
+        load(good).load(0)
+
+
 @pytest.mark.parametrize(
     ("settings", "error"),
     [
