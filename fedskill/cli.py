@@ -15,7 +15,7 @@ from pathlib import Path
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
-from fedskill.data.files import new_file_format, random_sites, trajectory_table, write_table
+from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.dp_client import public_units
 from fedskill.summary import format_table
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"train": _train, "audit": _audit, "report": _report, "data": _data}[args.command](args)
-    except (ConfigError, RunDirError, NotARunDir) as err:
+    except (ConfigError, DataFileError, RunDirError, NotARunDir) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:  # `train` says where it stopped; `audit` and `report` have nothing to resume

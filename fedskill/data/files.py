@@ -35,7 +35,6 @@ import pyarrow.compute as pc
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 
-from fedskill.config import ConfigError
 from fedskill.data.splits import partition
 from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
 
@@ -49,8 +48,10 @@ SEGMENT_LENGTH = 8
 _NUMBER = r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$"
 
 
-class DataFileError(ConfigError):
-    """A data file the user can fix: the CLI prints the one line and exits with code 2."""
+class DataFileError(ValueError):
+    """A data file (or a data.* setting) the user can fix: the CLI prints the one line and
+    exits with code 2, as for a ``ConfigError``. Not a subclass of it: the sources must not
+    import ``fedskill.config``, which reads their settings."""
 
 
 # --- file formats --------------------------------------------------------------------------
