@@ -18,6 +18,7 @@ import pytest
 
 from fedskill.config import ConfigError, DataConfig, config_from_dict
 from fedskill.data.files import DataFileError, FilesSource, random_sites, trajectory_table, write_table
+from fedskill.data.sepsis import SepsisSource
 from fedskill.data.source import SOURCES, GridworldSource
 from fedskill.data.types import DIED, SURVIVED
 
@@ -81,7 +82,7 @@ def test_one_file_per_site_numbers_the_trajectories_in_file_order(tmp_path):
     assert read.site_names == tuple(str(p) for p in paths)
 
 
-def test_an_export_without_sites_is_one_pool_with_the_outcomes_and_csv_works_too(tmp_path, run_cli):
+def test_an_export_without_sites_is_one_pool_and_csv_holds_it_too(tmp_path, run_cli):
     out = tmp_path / "pool.csv"
     assert run_cli("data", "export", "--source", "gridworld", "--out", out, "--trajectories", 20).returncode == 0
     read = load(out).read()
@@ -89,6 +90,17 @@ def test_an_export_without_sites_is_one_pool_with_the_outcomes_and_csv_works_too
     want = GridworldSource(n_trajectories=20).load(0).trajectories
     for got, w in zip(read.data.trajectories, want):  # CSV holds decimal text: equal as float32 here
         assert np.array_equal(got.actions, w.actions) and np.allclose(got.states, w.states, rtol=0, atol=1e-7)
+
+
+def test_a_sepsis_export_keeps_the_outcomes_and_evaluates_the_survivors(tmp_path, run_cli):
+    out = tmp_path / "sepsis.parquet"
+    assert run_cli("data", "export", "--source", "sepsis", "--out", out, "--trajectories", 200).returncode == 0
+    source = SepsisSource(n_trajectories=200).load(0)
+    data = load(out).load(0)
+    assert_same_trajectories(data.trajectories, source.trajectories)  # outcomes included
+    assert {t.outcome for t in data.trajectories} == {SURVIVED, DIED}
+    assert data.metadata.evaluation_subset == "survivors"
+    assert data.metadata.feature_names == source.metadata.feature_names
 
 
 def test_a_csv_with_string_actions_outcomes_and_ids(tmp_path):
@@ -429,10 +441,13 @@ def test_the_files_keys_are_checked_in_the_configuration(data, error):
     assert str(refused.value).startswith(error)
 
 
-def test_the_files_keys_reach_the_source():
-    data = config_from_dict({"data": {"paths": ["a.csv"], "features": ["hr"], "scaling": {"hr": [80, 10]}}}).data
+def test_the_files_keys_reach_the_source(tmp_path):
+    path = str(csv(tmp_path, HEADER, "1,0,0,5,1"))
+    selected = {"source": "files"} if WIRED else {}
+    raw = {"data": {**selected, "paths": [path], "features": ["hr"], "scaling": {"hr": [80, 10]}}}
+    data = config_from_dict(raw).data
     source = SOURCES["files"](paths=data.paths, features=data.features, scaling=data.scaling, actions=data.actions)
-    assert source == FilesSource(paths=["a.csv"], features=["hr"], scaling={"hr": [80, 10]})
+    assert source == FilesSource(paths=[path], features=["hr"], scaling={"hr": [80, 10]})
 
 
 # --- the command line -------------------------------------------------------------------------
@@ -482,9 +497,11 @@ def test_train_data_sets_the_files_source_with_absolute_paths(tmp_path, run_cli,
         raise fedskill.cli.RunDirError("stop here")
 
     monkeypatch.setattr(fedskill.cli, "prepare_run_dir", prepare)
-    run_cli("train", "--data", "a.parquet", "--data", "b.parquet", cwd=tmp_path)
+    for name in ("a.csv", "b.csv"):
+        csv(tmp_path, HEADER, "1,0,0,5,1", name=name)
+    run_cli("train", "--data", "a.csv", "--data", "b.csv", cwd=tmp_path)
     assert seen["data"].source == "files"
-    assert seen["data"].paths == [str(tmp_path / "a.parquet"), str(tmp_path / "b.parquet")]
+    assert seen["data"].paths == [str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]
 
 
 @needs_wiring
