@@ -52,11 +52,15 @@ $(STAMP): pyproject.toml requirements/sepsis.txt | $(BIN)/pip
 train: $(STAMP)
 	$(BIN)/fedskill-secure train --epsilon 8
 
+# One test worker per core (pytest-xdist); a file's tests stay on one worker, so that its
+# module fixtures (trained runs) are built once.
+PYTEST := $(BIN)/python -m pytest -n auto --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(PYTEST)
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow"
+	$(PYTEST) -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

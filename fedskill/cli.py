@@ -17,12 +17,14 @@ from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
+from fedskill.data.types import SourceUnavailable
 from fedskill.dp_client import public_units
 from fedskill.summary import format_table
 from fedskill.train import (
     ResumableRunDir,
     RunDirError,
     TrainingInterrupted,
+    build_federation,
     prepare_run_dir,
     resume_run_dir,
     train,
@@ -110,6 +112,7 @@ def _train(args: argparse.Namespace) -> int:
             raise ConfigError("--resume takes the run's own config; drop the other options")
         run_dir = args.resume
         config = resume_run_dir(run_dir)
+        federation = None  # train builds it once it has checked the run directory
     else:
         config = override(
             load_config(args.config),
@@ -128,13 +131,15 @@ def _train(args: argparse.Namespace) -> int:
                 "dp.privacy_unit": args.privacy_unit,
             },
         )
+        # The data is read and checked before the run directory exists: a bad file writes nothing.
+        federation = build_federation(config)
         try:
             run_dir = prepare_run_dir(config, args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
         except ResumableRunDir as err:
             raise RunDirError(f"{err}; resume it with: {resume_command(err.run_dir)}, or choose a new --out") from None
     print(f"run directory: {run_dir}")
     try:
-        metrics = train(config, run_dir, progress=not args.no_progress)
+        metrics = train(config, run_dir, progress=not args.no_progress, federation=federation)
     except TrainingInterrupted as stop:
         done, rounds = stop.rounds_done, stop.rounds
         if done is None:
@@ -211,7 +216,7 @@ def _export(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seed must be in [0, 2^64), got {args.seed}")
     try:
         data = SOURCES[args.source](**settings).load(args.seed)
-    except FileNotFoundError as err:  # the sepsis MDP is not installed: the message says how to
+    except SourceUnavailable as err:  # the sepsis MDP is not installed: the message says how to
         raise ConfigError(f"--source {args.source}: {err}") from None
     trajectories = data.trajectories
     if args.sites is not None and not 1 <= args.sites <= len(trajectories):

@@ -405,6 +405,11 @@ def _check_consistency(config: Config, source: _Source) -> None:
             f"{source}: dp.privacy_unit segment needs dp.public_units (the number of segments "
             "each site declares public); it cannot be derived from the configuration"
         )
+    if dp.epsilon is not None and config.data.source == "files" and dp.public_units is None:
+        raise ConfigError(
+            f"{source}: data.source files with dp.epsilon needs dp.public_units (the number of training "
+            "trajectories each site declares public): the files' own counts are not public"
+        )
     if config.federation.dropout_rate > 0 and not config.secagg.enabled:
         raise ConfigError(
             f"{source}: federation.dropout_rate simulates secure-aggregation dropouts; it needs secagg.enabled"

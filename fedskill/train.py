@@ -537,22 +537,30 @@ def train(
     run_dir: Path,
     progress: bool = True,
     on_round: Callable[[RoundReport], None] = lambda report: None,
+    federation: Federation | None = None,
 ) -> dict:
     """Train into ``run_dir``, continuing from its newest intact checkpoint if it has one.
+
+    ``federation``, if given, is ``build_federation(config)`` made beforehand (the CLI
+    builds it before the run directory, so that bad data writes nothing).
 
     Ctrl-C raises :class:`TrainingInterrupted` (a ``KeyboardInterrupt``) with the rounds
     checkpointed so far; the ledger then verifies up to its last complete entry."""
     on_disk = _OnDisk()
     try:
-        return _train(config, run_dir, progress, on_round, on_disk)
+        return _train(config, run_dir, progress, on_round, on_disk, federation or build_federation(config))
     except KeyboardInterrupt:
         raise TrainingInterrupted(on_disk.rounds_done, config.federation.rounds) from None
 
 
 def _train(
-    config: Config, run_dir: Path, progress: bool, on_round: Callable[[RoundReport], None], on_disk: _OnDisk
+    config: Config,
+    run_dir: Path,
+    progress: bool,
+    on_round: Callable[[RoundReport], None],
+    on_disk: _OnDisk,
+    federation: Federation,
 ) -> dict:
-    federation = build_federation(config)
     for note in federation.source.notes:
         tqdm.write(f"data: {note}")
     damaged = _restore_checkpoint(run_dir, federation)

@@ -419,7 +419,8 @@ class FilesSource:
             for states, acts, outcome in zip(
                 np.split(part.states, cut), np.split(part_actions, cut), part.outcomes, strict=True
             ):
-                trajectories.append(Trajectory(len(trajectories), states, acts, outcome=outcome))
+                site = None if sites is None else int(sites[len(trajectories)])
+                trajectories.append(Trajectory(len(trajectories), states, acts, outcome=outcome, site=site))
         has_outcomes = any(t.outcome is not None for t in trajectories)
         if site_names:
             notes.append("sites: " + ", ".join(f"{i} = {name}" for i, name in enumerate(site_names)))

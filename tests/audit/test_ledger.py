@@ -155,7 +155,8 @@ def _sigkill_once_written(child: subprocess.Popen, ledger: Path, lines: int, tim
 @pytest.mark.slow
 def test_a_process_killed_mid_run_leaves_a_chain_that_verifies_up_to_its_last_entry(tmp_path):
     path = tmp_path / LEDGER_FILE
-    _sigkill_once_written(_child([sys.executable, "-c", CHILD, str(path)]), path, lines=20, timeout=20)
+    # The child imports torch before its first write: tens of seconds on a busy machine.
+    _sigkill_once_written(_child([sys.executable, "-c", CHILD, str(path)]), path, lines=20, timeout=300)
     scan = scan_ledger(path)
     status = verify_chain(scan)
     assert status.intact, status.broken
@@ -175,7 +176,8 @@ def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resum
     config = tmp_path / "small.yaml"
     config.write_text(
         "data: {n_trajectories: 120}\nmodel: {prototypes: 4}\n"
-        "federation: {clients: 3, rounds: 20, local_epochs: 1, batch_size: 64, clusters: 4}\n"  # ~0.5 s a round: the kill comes long before the end
+        # ~0.5 s a round: the kill comes long before the end
+        "federation: {clients: 3, rounds: 20, local_epochs: 1, batch_size: 64, clusters: 4}\n"
     )
     run = tmp_path / "run"
     command = [

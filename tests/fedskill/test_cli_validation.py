@@ -129,14 +129,14 @@ def test_a_bad_value_is_refused_in_one_line_before_the_run_directory(name, tmp_p
     _assert_refused(case, tmp_path, result.returncode, result.stdout, result.stderr)
 
 
-@pytest.mark.parametrize("name", ["epsilon inf", "epsilon 1e-6", "rounds 0", "delta without epsilon"])
+@pytest.mark.parametrize("name", ["epsilon inf", "delta without epsilon"])
 def test_the_executable_refuses_the_same_way(name, tmp_path):
     case = CASES[name]
     result = _train(_args(case, tmp_path), tmp_path)
     _assert_refused(case, tmp_path, result.returncode, result.stdout, result.stderr)
 
 
-def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in_one_line(tmp_path):
+def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in_one_line(tmp_path, run_cli):
     """Such a run directory holds only its config.yaml (``epsilon: .inf``, as yaml writes
     inf); resuming it crashed the same way as the run had. Now its config is refused."""
     run = tmp_path / "run"
@@ -146,7 +146,7 @@ def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in
         "federation: {clients: 3, rounds: 1, local_epochs: 1, batch_size: 64, clusters: 4}\n"
         "dp: {epsilon: .inf}\n"
     )
-    result = _train(["--resume", str(run)], tmp_path)
+    result = run_cli("train", "--resume", run, "--no-progress", cwd=tmp_path)
     assert result.stderr == f"error: {run / 'config.yaml'}: 'dp.epsilon' must be a finite number, got inf\n"
     assert result.returncode == 2 and result.stdout == ""
     assert sorted(p.name for p in run.iterdir()) == ["config.yaml"]

@@ -59,7 +59,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("secagg:\n  bits: 64.0\n", "'secagg.bits' must be one of 32, 64, got 64.0"),
         ("dp:\n  delta: 1.5\n", "'dp.delta' must be in (0, 1), got 1.5"),
         ("secagg:\n  degree: 1\n", "'secagg.degree' must be at least 2, got 1"),
-        ("data:\n  source: mimic\n", "'data.source' must be one of gridworld, sepsis, got 'mimic'"),
+        ("data:\n  source: mimic\n", "'data.source' must be one of gridworld, sepsis, files, got 'mimic'"),
         ("data:\n  source: sepsis\n  sepsis: {actions: both}\n", "'data.sepsis.actions' must be one of iv, joint"),
         (
             "data:\n  source: sepsis\n  sepsis: {n_trajectories: 5}\n",
@@ -146,8 +146,7 @@ def test_the_config_names_exactly_the_registered_sources_and_their_settings():
     assert set(get_args(SourceName)) == set(SOURCES) == set(SOURCE_KEYS)
     for name, source in SOURCES.items():
         settings = DataConfig(source=name).source_settings()
-        assert set(settings) == {f.name for f in dataclasses.fields(source)}
-        assert source(**settings) == source()  # the config's defaults are the source's
+        assert settings == {f.name: f.default for f in dataclasses.fields(source)}  # and its defaults
 
 
 def test_the_selected_sources_settings_are_what_the_config_says():

@@ -7,7 +7,6 @@ column; `data export` and `train --data` refuse bad input with exit code 2, writ
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -16,16 +15,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from fedskill.config import ConfigError, DataConfig, config_from_dict
+from fedskill.config import ConfigError, config_from_dict
 from fedskill.data.files import DataFileError, FilesSource, random_sites, trajectory_table, write_table
 from fedskill.data.sepsis import SepsisSource
 from fedskill.data.source import SOURCES, GridworldSource
 from fedskill.data.types import DIED, SURVIVED
-
-# What `train` needs before it reads its data from a source: data.source, and build_federation
-# loading SOURCES[data.source]. Until both are in, the tests that train from files are skipped.
-WIRED = "source" in {f.name for f in dataclasses.fields(DataConfig)}
-needs_wiring = pytest.mark.skipif(not WIRED, reason="train does not read data.source yet (the sources' wiring)")
 
 HEADER = "trajectory_id,step,action,hr,lactate"
 
@@ -443,7 +437,7 @@ def test_the_files_keys_are_checked_in_the_configuration(data, error):
 
 def test_the_files_keys_reach_the_source(tmp_path):
     path = str(csv(tmp_path, HEADER, "1,0,0,5,1"))
-    selected = {"source": "files"} if WIRED else {}
+    selected = {"source": "files"}
     raw = {"data": {**selected, "paths": [path], "features": ["hr"], "scaling": {"hr": [80, 10]}}}
     data = config_from_dict(raw).data
     source = SOURCES["files"](paths=data.paths, features=data.features, scaling=data.scaling, actions=data.actions)
@@ -486,17 +480,16 @@ def test_data_export_never_overwrites_a_file(tmp_path, run_cli):
     assert out.read_text() == "precious\n" and sorted(tmp_path.iterdir()) == [out]
 
 
-@needs_wiring
 def test_train_data_sets_the_files_source_with_absolute_paths(tmp_path, run_cli, monkeypatch):
     import fedskill.cli
 
     seen = {}
 
-    def prepare(config, out):
+    def build(config):
         seen["data"] = config.data
         raise fedskill.cli.RunDirError("stop here")
 
-    monkeypatch.setattr(fedskill.cli, "prepare_run_dir", prepare)
+    monkeypatch.setattr(fedskill.cli, "build_federation", build)
     for name in ("a.csv", "b.csv"):
         csv(tmp_path, HEADER, "1,0,0,5,1", name=name)
     run_cli("train", "--data", "a.csv", "--data", "b.csv", cwd=tmp_path)
@@ -504,7 +497,6 @@ def test_train_data_sets_the_files_source_with_absolute_paths(tmp_path, run_cli,
     assert seen["data"].paths == [str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]
 
 
-@needs_wiring
 def test_train_on_a_malformed_file_exits_2_in_one_line_and_writes_nothing(tmp_path, run_cli):
     bad = csv(tmp_path, HEADER, "1,0,0,5,1", "1,2,0,5,1")
     result = run_cli("train", "--data", bad, "--out", tmp_path / "run", "--no-progress")
@@ -523,7 +515,6 @@ TINY = {
 }
 
 
-@needs_wiring
 @pytest.mark.slow
 def test_training_on_an_export_gives_the_metrics_of_training_on_the_source(tmp_path, run_cli, one_thread):
     out = tmp_path / "gridworld.parquet"

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fedskill.data.files import FilesSource
 from fedskill.data.gridworld import ACTIONS, STATE_DIM, Expert, generate_gridworld
 from fedskill.data.references import WindowBayesPredictor, oracle_action_probs
 from fedskill.data.sepsis import SepsisSource
@@ -27,7 +28,7 @@ def metadata(subset: str = "all") -> SourceMetadata:
 
 
 def test_the_registry_names_each_source_by_its_class_of_settings():
-    assert SOURCES == {"gridworld": GridworldSource, "sepsis": SepsisSource}
+    assert SOURCES == {"gridworld": GridworldSource, "sepsis": SepsisSource, "files": FilesSource}
     for source in SOURCES.values():
         assert dataclasses.is_dataclass(source) and source.__dataclass_params__.frozen
 
