@@ -29,12 +29,14 @@ from privacy.dp.record import PrivacyUnit as PrivacyUnit
 
 CONFIG_FILE = "config.yaml"  # the resolved configuration, written before anything else
 METRICS_FILE = "metrics.json"  # final metrics (shape in README.md)
+DATA_FILE = "data.json"  # the data's names: features, and action ids to their labels (fedskill.train)
 METRICS_TABLE_FILE = "metrics_table.txt"  # every client's rows of the end-of-run table, above 10 clients
 LEDGER_FILE = "ledger.jsonl"  # the hash-chained privacy ledger (audit.ledger)
 SERVER_VIEW_DIR = "server_view"  # everything the server received, one JSON file per aggregation
 SERVER_VIEW_GLOB = "*.json"
 CHECKPOINTS_DIR = "checkpoints"  # server and client state after each completed round (tensors only)
 CHECKPOINT_GLOB = "round_*.pt"
+DAMAGED_SUFFIX = ".damaged"  # a damaged checkpoint moved aside on resume; CHECKPOINT_GLOB no longer matches it
 DP_AUDIT_FILE = "dp_audit.json"  # the empirical DP audit's result (benchmarks/dp_audit.py)
 CLIENTS_DIR = "clients"  # clients/<id>/: client-private files, never sent to the server
 

@@ -29,6 +29,8 @@ from audit.schema import (
     CHECKPOINT_GLOB,
     CHECKPOINTS_DIR,
     CONFIG_FILE,
+    DAMAGED_SUFFIX,
+    DATA_FILE,
     LEDGER_FILE,
     METRICS_FILE,
     PROTOTYPES_PLOT_FILE,
@@ -44,7 +46,7 @@ from fedskill.config import Config, ConfigError, config_to_dict, dp_model_settin
 from fedskill.data.segments import segment_trajectories
 from fedskill.data.source import SOURCES
 from fedskill.data.splits import partition, split_trajectories
-from fedskill.data.types import SourceData, Trajectory
+from fedskill.data.types import SourceData, SourceMetadata, Trajectory
 from fedskill.data.windows import stacked_windows
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
@@ -164,6 +166,18 @@ def build_federation(config: Config) -> Federation:
     return Federation(config, model, clients, server, source)
 
 
+def write_data_names(run_dir: Path, metadata: SourceMetadata) -> None:
+    """``data.json``: what the run's action ids and feature columns stand for, so that every
+    output can name them (a files source's text labels are sorted into ids)."""
+    names = {
+        "features": list(metadata.feature_names),
+        "actions": dict(enumerate(metadata.action_names)),
+        "ordinal_actions": metadata.ordinal_actions,
+        "evaluated_on": metadata.evaluation_subset,
+    }
+    (run_dir / DATA_FILE).write_text(json.dumps(names, indent=2))
+
+
 # --- checkpoints -------------------------------------------------------------------------
 
 
@@ -181,8 +195,6 @@ def save_checkpoint(run_dir: Path, federation: Federation) -> None:
     torch.save(state, partial)
     os.replace(partial, final)  # a crash mid-write never leaves a truncated checkpoint
 
-
-DAMAGED_SUFFIX = ".damaged"  # a damaged checkpoint moved aside; CHECKPOINT_GLOB no longer matches it
 
 # What torch.load raises on a truncated, overwritten or foreign file (weights_only=True).
 _CHECKPOINT_READ_ERRORS = (
@@ -563,6 +575,7 @@ def _train(
 ) -> dict:
     for note in federation.source.notes:
         tqdm.write(f"data: {note}")
+    write_data_names(run_dir, federation.source.metadata)
     damaged = _restore_checkpoint(run_dir, federation)
     resuming = any(read_entries(run_dir / LEDGER_FILE))
     recorder = RunRecorder(run_dir)

@@ -529,3 +529,23 @@ def test_training_on_an_export_gives_the_metrics_of_training_on_the_source(tmp_p
     # The files have no exact references (oracle, window-Bayes): the models' rows must agree.
     assert runs["files"]["average"] == runs["source"]["average"]
     assert runs["files"]["clients"] == runs["source"]["clients"]
+
+
+@pytest.mark.slow
+def test_a_run_on_text_action_labels_names_each_action_id_in_its_directory(tmp_path, run_cli, one_thread):
+    out = tmp_path / "gridworld.csv"
+    assert run_cli("data", "export", "--source", "gridworld", "--out", out, "--trajectories", 120).returncode == 0
+    header, *rows = out.read_text().splitlines()
+    columns = [name.strip('"') for name in header.split(",")]
+    column = columns.index("action")
+    moves = ["north", "east", "south", "west"]
+    relabelled = [",".join(moves[int(v)] if i == column else v for i, v in enumerate(row.split(","))) for row in rows]
+    out.write_text("\n".join([header, *relabelled]) + "\n")
+    (tmp_path / "run.yaml").write_text(json.dumps({**TINY, "federation": {**TINY["federation"], "rounds": 1}}))
+    result = run_cli(
+        "train", "--config", tmp_path / "run.yaml", "--data", out, "--out", tmp_path / "run", "--no-progress"
+    )
+    assert result.returncode == 0, result.stderr
+    names = json.loads((tmp_path / "run" / "data.json").read_text())
+    assert names["actions"] == {"0": "east", "1": "north", "2": "south", "3": "west"}  # sorted labels
+    assert names["features"] == columns[column + 1 :]
