@@ -3,7 +3,8 @@
     python benchmarks/gridworld.py [--config PATH] [--rounds N] [--no-secagg]
 
 Goals: local-model Jaccard, MI-AUC and MA-AUC each at least 0.97 of the
-window-Bayes predictor's; the whole run under 10 minutes on a 2-core machine.
+window-Bayes predictor's; the whole run under 10 minutes on a 2-core machine; the data's
+generation (also printed) a few seconds.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from fedskill.config import load_config, override
 from fedskill.metrics import METRIC_NAMES
-from fedskill.train import prepare_run_dir, train
+from fedskill.train import load_source, prepare_run_dir, train
 
 
 def main() -> None:
@@ -31,6 +32,9 @@ def main() -> None:
         {"federation.rounds": args.rounds, "secagg.enabled": False if args.no_secagg else None},
     )
     run_dir = Path(tempfile.mkdtemp(prefix="bench-gridworld-")) / "run"
+    start = time.perf_counter()
+    load_source(config)  # the data alone (the default: 14,195 grid-world trajectories)
+    load_seconds = time.perf_counter() - start
     start = time.perf_counter()
     metrics = train(config, prepare_run_dir(config, run_dir), progress=False)
     seconds = time.perf_counter() - start
@@ -51,6 +55,7 @@ def main() -> None:
             "local_over_window_bayes": ratio,
             "target_ratio": 0.97,
             "meets_target": all(value >= 0.97 for value in ratio.values()),
+            "data_load_seconds": load_seconds,
             "wall_seconds": seconds,
             "run_dir": str(run_dir),
         },

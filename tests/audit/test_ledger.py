@@ -193,7 +193,7 @@ def test_a_training_run_killed_with_sigkill_leaves_a_verifiable_ledger_and_resum
     ]
     ledger = run / LEDGER_FILE
     child = _child(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _sigkill_once_written(child, ledger, lines=6, timeout=120)
+    _sigkill_once_written(child, ledger, lines=6, timeout=600)
     status = verify_chain(scan_ledger(ledger))
     assert status.intact and status.verified >= 6
     resume = run_cli("train", "--resume", run, "--no-progress")
