@@ -137,9 +137,9 @@ def test_resume_onto_a_ledger_with_an_unreadable_line_refuses_and_changes_nothin
 
 
 def test_ctrl_c_names_the_last_complete_round_and_a_resume_command_that_works(tmp_path):
-    # 40 rounds of ~0.5 s: enough that the run cannot end before the signal on a busy machine
-    # (with 6, a starved test process once saw the first checkpoint only after the last round).
-    config = _yaml(tmp_path / "tiny.yaml", _tiny(40))
+    # 12 rounds of ~0.5 s (minutes on a busy machine): the signal, sent once the first
+    # checkpoint appears, arrives long before the last round; the resume trains the rest.
+    config = _yaml(tmp_path / "tiny.yaml", _tiny(12))
     run = tmp_path / "a run"  # a space: the printed command must quote it
     checkpoints = run / "checkpoints"
     child = subprocess.Popen(
@@ -164,7 +164,7 @@ def test_ctrl_c_names_the_last_complete_round_and_a_resume_command_that_works(tm
     assert child.returncode == 130
     assert len(stderr.splitlines()) == 1, stderr
     match = re.fullmatch(
-        rf"interrupted after round {done} of 40 \(the last complete one\); resume with: (.+)\n", stderr
+        rf"interrupted after round {done} of 12 \(the last complete one\); resume with: (.+)\n", stderr
     )
     assert match, stderr
     status = verify_chain(scan_ledger(run / "ledger.jsonl"))
@@ -172,7 +172,7 @@ def test_ctrl_c_names_the_last_complete_round_and_a_resume_command_that_works(tm
 
     resumed = subprocess.run(match[1], shell=True, env=_env(), cwd=tmp_path, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {run} after round {done} of 40" in resumed.stdout.splitlines()
+    assert f"resuming {run} after round {done} of 12" in resumed.stdout.splitlines()
     _assert_audit_passes(run)
 
 
