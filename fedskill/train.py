@@ -60,7 +60,7 @@ from fedskill.recording import RunRecorder, git_commit, software_version
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp.record import adjacency
-from privacy.secagg import ParticipationLog, SecureAggregator, ThresholdError
+from privacy.secagg import ParticipationLog, ParticipationLogError, SecureAggregator, ThresholdError
 
 
 class RunDirError(ValueError):
@@ -411,12 +411,17 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
     if not config.secagg.enabled:
         return PlaintextAggregator(on_instance=recorder.plaintext_instance)
     roster = range(config.federation.clients)
+    try:
+        participation = {c: ParticipationLog(recorder.client_dir(c) / SECAGG_PARTICIPATION_FILE) for c in roster}
+    except ParticipationLogError as err:
+        # Starting it afresh would let a server have a re-run round unmasked for a second survivor set.
+        raise RunDirError(f"{err}; refusing to go on without it: restore the file from a backup") from None
     return SecureAggregator(
         roster=roster,
         params=config.secagg.params(),
         dropouts=dropouts,
         on_instance=recorder.secure_instance,
-        participation={c: ParticipationLog(recorder.client_dir(c) / SECAGG_PARTICIPATION_FILE) for c in roster},
+        participation=participation,
     )
 
 
@@ -582,6 +587,9 @@ def _train(
     fed = config.federation
     # It may refuse (a DP client's accountant state is missing): damaged checkpoints stay put until it has not.
     local = build_local_training(federation, config, recorder)
+    # It may refuse too (a client's participation log is damaged), before anything is written.
+    dropouts = DropoutInjector(fed.dropout_rate, config.seed)
+    aggregator = build_aggregator(config, recorder, dropouts)
     set_aside(damaged)
     on_disk.rounds_done = federation.server.rounds_done
     if resuming:
@@ -607,8 +615,6 @@ def _train(
             if not selftest.passed:
                 raise RunDirError(f"DP self-test failed, refusing to train: {selftest.summary()}")
     _account_interrupted_attempt(local.private, recorder, federation.server.rounds_done)
-    dropouts = DropoutInjector(fed.dropout_rate, config.seed)
-    aggregator = build_aggregator(config, recorder, dropouts)
     for round_index in range(federation.server.rounds_done, fed.rounds):
         recorder.round = round_index
         dropouts.start_round(round_index, [c.id for c in federation.clients])

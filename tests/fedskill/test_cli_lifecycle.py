@@ -327,3 +327,19 @@ def test_out_naming_an_empty_directory_trains_into_it(tmp_path, run_cli):
     assert result.returncode == 0, result.stderr
     assert (out / "config.yaml").is_file()
     _assert_audit_passes(out)
+
+
+def test_a_resume_with_a_damaged_participation_log_refuses_and_changes_nothing(tmp_path, run_cli):
+    """The log is what stops a re-run round being unmasked for a second survivor set: a
+    resume without it could leak an upload, so it is refused, not started afresh."""
+    run = _train_until(_tiny(3), tmp_path / "run", rounds_done=1)
+    log = run / "clients" / "1" / "secagg_participation.json"
+    log.write_text(log.read_text()[:-7])  # a torn write
+    before = _hashes(run)
+
+    result = run_cli("train", "--resume", run, "--no-progress")
+    assert result.returncode == 2
+    assert result.stderr.startswith(f"error: {log}: unreadable participation log (")
+    assert result.stderr.endswith("; refusing to go on without it: restore the file from a backup\n")
+    assert result.stderr.count("\n") == 1
+    assert _hashes(run) == before
