@@ -150,3 +150,13 @@ def test_resuming_a_run_the_old_code_left_half_made_by_epsilon_inf_is_refused_in
     assert result.stderr == f"error: {run / 'config.yaml'}: 'dp.epsilon' must be a finite number, got inf\n"
     assert result.returncode == 2 and result.stdout == ""
     assert sorted(p.name for p in run.iterdir()) == ["config.yaml"]
+
+
+def test_more_clients_than_the_data_can_share_is_refused_before_the_run_directory(tmp_path, run_cli):
+    result = run_cli("train", "--clients", "5000", "--out", tmp_path / "run", "--no-progress", cwd=tmp_path)
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr == (
+        "error: federation.clients 5000: 14195 trajectories give 2839 test trajectories, fewer than one "
+        "per client; ask the source for more\n"
+    )
+    assert list(tmp_path.iterdir()) == []
