@@ -10,6 +10,7 @@ is the honest answer for a run whose claims cannot be read. The layout: ``docs/a
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,14 +83,20 @@ def included(round_line: LedgerEntry) -> list[int]:
     return [] if round_line.entry.get("skipped") else list(round_line.entry.get("included") or [])
 
 
-def load_projection(path: Path, where: str) -> dict[str, np.ndarray]:
-    """A client's projection outputs; pickle is refused because the file is data, not code."""
+def load_arrays(path: Path, where: str, names: Sequence[str], kind: str) -> dict[str, np.ndarray]:
+    """A client's ``kind`` outputs (an .npz holding ``names``); pickle is refused because the
+    file is data, not code."""
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: np.asarray(archive[name]) for name in archive.files}
     except (OSError, ValueError, zipfile.BadZipFile) as err:
-        raise AuditDataError(Finding(where, f"cannot read projection outputs ({err})")) from None
-    missing = [name for name in PROJECTION_ARRAYS if name not in arrays]
+        raise AuditDataError(Finding(where, f"cannot read {kind} outputs ({err})")) from None
+    missing = [name for name in names if name not in arrays]
     if missing:
-        raise AuditDataError(Finding(where, f"projection file lacks {', '.join(missing)}"))
+        raise AuditDataError(Finding(where, f"{kind} file lacks {', '.join(missing)}"))
     return arrays
+
+
+def load_projection(path: Path, where: str) -> dict[str, np.ndarray]:
+    """A client's projection outputs (``PROJECTION_ARRAYS``)."""
+    return load_arrays(path, where, PROJECTION_ARRAYS, "projection")

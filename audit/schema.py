@@ -43,12 +43,21 @@ PROJECTION_FILE = "projection.npz"  # the projection outputs (audit.run_dir.PROJ
 PROTOTYPES_PLOT_FILE = "prototypes.png"  # the projected prototypes, drawn
 ACCOUNTANT_FILE = "accountant.json"  # a DP client's accountant state, for resuming
 SECAGG_PARTICIPATION_FILE = "secagg_participation.json"  # privacy.secagg.ParticipationLog
+TRAINING_CURVES_FILE = "training_curves.jsonl"  # the site's loss terms and validation metrics, per round
+EXPLANATIONS_DIR = "explanations"  # what `explain` writes: the data shown (.npz) and, by default, the page
+EXPLANATION_ARRAYS = ("segment_windows", "representations")  # every segment and representation a page shows
 
 
 def client_file(client: int | str, name: str) -> str:
     """``clients/<id>/<name>``: a client's file, relative to the run directory (``client`` may
     be a placeholder such as "<id>", for prose)."""
     return f"{CLIENTS_DIR}/{client}/{name}"
+
+
+def explanation_file(client: int | str, number: int, suffix: str) -> str:
+    """``clients/<id>/explanations/NNNN<suffix>``: the client's explanation ``number`` (from 1),
+    its data (".npz"), its page (".html") or its folder of PNGs ("")."""
+    return client_file(client, f"{EXPLANATIONS_DIR}/{number:04d}{suffix}")
 
 
 def server_view_name(instance: int) -> str:
@@ -80,6 +89,11 @@ class LedgerKind(StrEnum):
     ROUND = "round"
     PROJECTION = "projection"
     RUN_END = "run_end"
+    EXPLANATION = "explanation"
+
+
+# Entries a site may append after run_end: reading the finished run, never training.
+AFTER_RUN_KINDS = (LedgerKind.EXPLANATION,)
 
 
 @dataclass(frozen=True)
@@ -165,6 +179,20 @@ class RunEndRecord:
     rounds_done: int
 
 
+@dataclass(frozen=True)
+class ExplanationRecord:
+    """``fedskill-secure explain`` ran at a site: what it produced, never what it shows. The
+    data file holds every segment and representation the output shows (``EXPLANATION_ARRAYS``),
+    so that check 3 can search the server's view for them."""
+
+    client: int
+    trajectory: int  # the id of the trajectory explained step by step (the site's own numbering)
+    parts: list[str]  # the parts of the output, in order
+    format: str  # "html" (one page) or "png" (a folder of figures)
+    file: str  # explanation_file(client, n, ".npz"), relative to the run directory
+    output: str  # where the page or the figures were written, as given
+
+
 LedgerRecord = (
     RunStartRecord
     | DecomposabilitySelftestRecord
@@ -174,6 +202,7 @@ LedgerRecord = (
     | RoundRecord
     | ProjectionRecord
     | RunEndRecord
+    | ExplanationRecord
 )
 
 RECORDS: dict[LedgerKind, type[LedgerRecord]] = {
@@ -185,6 +214,7 @@ RECORDS: dict[LedgerKind, type[LedgerRecord]] = {
     LedgerKind.ROUND: RoundRecord,
     LedgerKind.PROJECTION: ProjectionRecord,
     LedgerKind.RUN_END: RunEndRecord,
+    LedgerKind.EXPLANATION: ExplanationRecord,
 }
 _KIND_OF: dict[type[LedgerRecord], LedgerKind] = {record: kind for kind, record in RECORDS.items()}
 

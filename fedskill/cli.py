@@ -16,6 +16,7 @@ from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
 from fedskill.config import ConfigError, load_config, override
 from fedskill.dp_client import public_units
+from fedskill.explain import FORMATS as EXPLAIN_FORMATS
 from fedskill.summary import format_table
 from fedskill.train import (
     ResumableRunDir,
@@ -67,6 +68,18 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     report.add_argument("--format", choices=FORMATS, default="md", help="md (default), html or json")
     report.add_argument("--out", type=Path, help="file to write (default: print); md also writes OUT.png")
+    explain = commands.add_parser(
+        "explain", help="explain a site's model from its own files: one HTML page, or a folder of PNGs"
+    )
+    explain.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    explain.add_argument("--client", type=int, required=True, help="the site to explain (its client id)")
+    explain.add_argument(
+        "--trajectory", type=int, metavar="ID", help="the trajectory to follow step by step (default: docs/explain.md)"
+    )
+    explain.add_argument("--format", choices=EXPLAIN_FORMATS, default="html", help="html (default) or png")
+    explain.add_argument(
+        "--out", type=Path, help="the page or the folder to write (default: numbered, in the client's directory)"
+    )
     return parser
 
 
@@ -174,10 +187,18 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _explain(args: argparse.Namespace) -> int:
+    from fedskill.explain.page import write_explanation  # scikit-learn's t-SNE: imported only to explain
+
+    written = write_explanation(args.run_dir, args.client, args.trajectory, args.format, args.out)
+    print(f"explanation of client {args.client} written to {written.output} (the data it shows: {written.data})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"train": _train, "audit": _audit, "report": _report}[args.command](args)
+        return {"train": _train, "audit": _audit, "report": _report, "explain": _explain}[args.command](args)
     except (ConfigError, RunDirError, NotARunDir) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE

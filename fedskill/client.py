@@ -8,7 +8,7 @@ which is what makes ``--resume`` give the same result as an uninterrupted run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -32,6 +32,8 @@ class Client:
     # FedAvg weight n_c, uploaded (masked) with the weights: the number of training
     # trajectories, or in a DP run the site's public size (the count itself is not DP).
     fedavg_weight: float
+    # Scored after every round for the site's training curves (fedskill.training_curves), never trained on.
+    validation_trajectories: list[Trajectory] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

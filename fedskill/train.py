@@ -56,6 +56,7 @@ from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel
 from fedskill.projection import Projection, project_prototypes
 from fedskill.recording import RunRecorder, git_commit, software_version
+from fedskill.training_curves import record_training_curves
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp.record import adjacency
@@ -95,10 +96,11 @@ def build_federation(config: Config) -> Federation:
     trajectories = generate_gridworld(
         config.data.n_trajectories, seed=config.data.seed, exploration=config.data.exploration
     )
-    train, _validation, test = split_trajectories(trajectories, seed=config.data.seed)
+    train, validation, test = split_trajectories(trajectories, seed=config.data.seed)
     n = config.federation.clients
     train_parts = partition(train, n, seed=config.seed)
     test_parts = partition(test, n, seed=config.seed)
+    validation_parts = partition(validation, n, seed=config.seed) if len(validation) >= n else [[]] * n
     if min(len(part) for part in train_parts) == 0 or min(len(part) for part in test_parts) == 0:
         raise RunDirError(f"{len(train)} training trajectories cannot be shared by {n} clients")
     m = config.data.segment_length
@@ -116,6 +118,7 @@ def build_federation(config: Config) -> Federation:
             train_segments=segment_trajectories(train_parts[i], m),
             prototypes=initial.copy(),
             fedavg_weight=public_weight or float(len(train_parts[i])),
+            validation_trajectories=validation_parts[i],
         )
         for i in range(n)
     ]
@@ -555,6 +558,10 @@ def _train(
         report = _run_round(round_index, federation, local, config, aggregator, recorder, progress)
         for client_id, trainer in local.private.items():
             recorder.ledger.append(LedgerKind.DP_ROUND, **trainer.ledger_fields(round_index))
+        # Before the checkpoint: a crash between the two re-runs the round, whose line then wins.
+        record_training_curves(
+            federation.model, federation.server.shared, federation.clients, config, round_index, run_dir
+        )
         save_checkpoint(run_dir, federation)
         on_disk.rounds_done = federation.server.rounds_done
         if report is not None:

@@ -1,7 +1,8 @@
 """Check 1: the ledger's hash chain is intact and complete, and every entry is a record of its kind.
 
 Intact: :func:`~audit.ledger.verify_chain` finds no break. Complete: the chain opens with
-run_start and closes with run_end, since a ledger cut short keeps a valid chain. Well-formed:
+run_start and closes with run_end, since a ledger cut short keeps a valid chain; after
+run_end come only entries that read the finished run (``AFTER_RUN_KINDS``: explanations). Well-formed:
 every entry has exactly the fields of its kind's record in ``audit.schema``, and its round
 numbers count from 1 and never go back (``ROUND_NUMBER_FIELDS``).
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 from ..findings import Finding, Verdict
 from ..ledger import LedgerEntry, verify_chain
 from ..run_dir import Run
-from ..schema import LEDGER_FILE, ROUND_NUMBER_FIELDS, LedgerKind
+from ..schema import AFTER_RUN_KINDS, LEDGER_FILE, ROUND_NUMBER_FIELDS, LedgerKind
 
 
 def check_chain(run: Run) -> Verdict:
@@ -61,7 +62,9 @@ def _completeness(entries: tuple[LedgerEntry, ...]) -> list[Finding]:
     """An intact chain can still be a cut-short one: it must open and close the run."""
     if not entries:
         return [Finding(LEDGER_FILE, "empty: no entry was ever written")]
-    first, last = entries[0], entries[-1]
+    first = entries[0]
+    # Entries that read the finished run (explanations) may follow run_end; the run itself ends there.
+    last = next((line for line in reversed(entries) if line.kind not in AFTER_RUN_KINDS), entries[-1])
     findings = []
     if first.kind != LedgerKind.RUN_START:
         findings.append(Finding(first.where, f"first entry is {first.kind!r}, not {LedgerKind.RUN_START}"))

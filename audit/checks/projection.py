@@ -1,5 +1,7 @@
 """Check 3: projection ran once per client after the last round, and none of its outputs
-(projected prototypes, chosen segments' windows, representations) reached the server."""
+(projected prototypes, chosen segments' windows, representations) reached the server; nor
+did any segment or representation an explanation shows (``explain`` runs at a site after
+the run and records each explanation's data in the ledger's ``explanation`` entries)."""
 
 from __future__ import annotations
 
@@ -11,9 +13,9 @@ import numpy as np
 
 from ..findings import AuditDataError, Finding, Verdict
 from ..ledger import LedgerEntry
-from ..matching import find_bytes, find_run
-from ..run_dir import Run, included, load_projection
-from ..schema import LEDGER_FILE, LedgerKind
+from ..matching import Needles
+from ..run_dir import Run, included, load_arrays, load_projection
+from ..schema import EXPLANATION_ARRAYS, LEDGER_FILE, LedgerKind
 from ..server_view import InstanceView
 
 
@@ -27,22 +29,33 @@ class Secret:
 
 def check_projection(run: Run) -> Verdict:
     projections = run.entries(LedgerKind.PROJECTION)
+    explanations = run.entries(LedgerKind.EXPLANATION)
     rounds = [line.field("round", int) for line in run.entries(LedgerKind.ROUND)]
     last_round = max(rounds, default=None)
-    findings = _projection_schedule(run, projections, last_round)
+    findings = _projection_schedule(run, projections, last_round) + _explanation_schedule(run, projections)
     secrets = []
     for line in projections:
         try:
             secrets += _projection_secrets(run, line)
         except AuditDataError as err:
             findings.append(err.finding)
+    explained = 0
+    for line in explanations:
+        try:
+            shown = _explanation_secrets(run, line)
+        except AuditDataError as err:
+            findings.append(err.finding)
+            continue
+        secrets += shown
+        explained += len(shown)
     findings += run.server_view.problems  # a file that cannot be read cannot be cleared
     leaks, searched = _search_server_view(run.server_view.instances, secrets)
     findings += leaks
+    shown_vectors = f" and {explained} vectors of {len(explanations)} explanations" if explanations else ""
     return Verdict.from_findings(
         findings,
         f"{len(projections)} clients projected once each after the last round ({last_round}), "
-        f"nothing ran after; {len(secrets)} projected vectors absent from {searched}",
+        f"nothing ran after; {len(secrets) - explained} projected vectors{shown_vectors} absent from {searched}",
     )
 
 
@@ -85,6 +98,20 @@ def _projection_schedule(run: Run, projections: list[LedgerEntry], last_round: i
     return findings
 
 
+def _explanation_schedule(run: Run, projections: list[LedgerEntry]) -> list[Finding]:
+    """An explanation reads a finished run: it follows run_end and its client's projection."""
+    findings = []
+    ends = run.entries(LedgerKind.RUN_END)
+    projected = {line.field("client", int): line for line in projections}
+    for line in run.entries(LedgerKind.EXPLANATION):
+        client = line.field("client", int)
+        if not ends or line.number < ends[0].number:
+            findings.append(Finding(line.where, f"explanation of client {client} before {LedgerKind.RUN_END}"))
+        if client not in projected:
+            findings.append(Finding(line.where, f"explanation of client {client}, which has no projection"))
+    return findings
+
+
 def _projection_secrets(run: Run, line: LedgerEntry) -> list[Secret]:
     """The projected prototypes, the chosen segments' windows and their representations."""
     client, relative = line.field("client", int), line.field("file", str)
@@ -94,14 +121,27 @@ def _projection_secrets(run: Run, line: LedgerEntry) -> list[Secret]:
         "segment window": "segment_windows",
         "representation": "representations",
     }
+    return _secrets(arrays, named, f"client {client}'s", relative)
+
+
+def _explanation_secrets(run: Run, line: LedgerEntry) -> list[Secret]:
+    """Every segment window and representation the explanation shows."""
+    client, relative = line.field("client", int), line.field("file", str)
+    arrays = load_arrays(run.client_file(relative, line.where), relative, EXPLANATION_ARRAYS, "explanation")
+    named = {"segment window": "segment_windows", "representation": "representations"}
+    return _secrets(arrays, named, f"client {client}'s explanation", relative)
+
+
+def _secrets(arrays: dict[str, np.ndarray], named: dict[str, str], owner: str, relative: str) -> list[Secret]:
     return [
-        Secret(f"client {client}'s {label} {i} ({relative})", np.asarray(row, dtype=np.float64).reshape(-1))
+        Secret(f"{owner} {label} {i} ({relative})", np.asarray(row, dtype=np.float64).reshape(-1))
         for label, array in named.items()
         for i, row in enumerate(arrays[array])
     ]
 
 
 def _search_server_view(instances: Iterable[InstanceView], secrets: list[Secret]) -> tuple[list[Finding], str]:
+    needles = Needles([secret.vector for secret in secrets])
     findings, files, messages, vectors = [], 0, 0, 0
     for view in instances:
         files += 1
@@ -109,16 +149,18 @@ def _search_server_view(instances: Iterable[InstanceView], secrets: list[Secret]
         floats += [(f"uploads[{upload.index}].vector", upload.vector) for upload in view.uploads]
         vectors += len(floats)
         messages += len(view.messages)
-        for secret in secrets:
-            for name, values in floats:
-                start = find_run(values, secret.vector)
-                if start is not None:
-                    stop = start + secret.vector.size
-                    findings.append(Finding(f"{view.file}: {name}[{start}:{stop}]", f"equals {secret.label}"))
-            for message in view.messages:
-                hit = find_bytes(message.raw, secret.vector)
-                if hit is not None:
-                    offset, dtype = hit
+        runs = [(name, needles.find_runs(values)) for name, values in floats]
+        in_bytes = [(message, needles.find_bytes(message.raw)) for message in view.messages]
+        for i, secret in enumerate(secrets):  # each secret's findings together, as a reader follows one
+            for name, found in runs:
+                if i in found:
+                    start = found[i]
+                    findings.append(
+                        Finding(f"{view.file}: {name}[{start}:{start + secret.vector.size}]", f"equals {secret.label}")
+                    )
+            for message, hits in in_bytes:
+                if i in hits:
+                    offset, dtype = hits[i]
                     findings.append(
                         Finding(
                             view.item("messages", message.index),

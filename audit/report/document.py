@@ -41,6 +41,7 @@ class Facts:
 @dataclass(frozen=True)
 class Figure:
     caption: str
+    png: bytes | None = None  # the figure's own image; None: the one plot given to the renderer
 
 
 Block = Union[Heading, Paragraph, Table, Facts, Figure]

@@ -70,9 +70,10 @@ def _html_block(block: Block, png: bytes | None) -> str | None:
         )
         return f"<table><tbody>{rows}</tbody></table>"
     assert isinstance(block, Figure)
-    if png is None:
+    image = block.png if block.png is not None else png
+    if image is None:
         return None
-    data = base64.b64encode(png).decode("ascii")
+    data = base64.b64encode(image).decode("ascii")
     return (
         f'<figure><img alt="{esc(block.caption)}" src="data:image/png;base64,{data}">'
         f"<figcaption>{esc(block.caption)}</figcaption></figure>"

@@ -1,0 +1,148 @@
+"""Part 2, the prototypes (the paper's Figure 5 a-b): each projected prototype's segment as a
+heat map, beside the training segments nearest to it in representation space.
+
+Each heat map has the source's features on the vertical axis (by name) and the segment's m
+steps on the horizontal one (the last is the step the representation stands for), each
+feature min-max scaled over the site's training states, so that one colour is one value on
+every panel. Under each map, a strip gives the action taken at each step (its id and
+colour; padding before a trajectory's start is blank). The prototype's panel comes first
+in its block, titled with its share of training segments (those nearest to it) and its
+action summary; then its ``N_NEIGHBOURS`` nearest other training segments, nearest first
+(squared distance in representation space, ties by segment order). A prototype whose
+neighbours look like it and share its actions stands for a skill the site really has.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+
+from fedskill.explain.actions import action_label, action_legend_text, action_statistic, colour_of
+from fedskill.explain.site import PADDING, Site
+
+N_NEIGHBOURS = 4
+FEATURE_COLOURS = "magma"
+
+
+@dataclass(frozen=True, eq=False)
+class PrototypeNeighbours:
+    prototype: int
+    segment: int  # the training segment the prototype is
+    neighbours: np.ndarray  # (n,) the nearest other training segments, nearest first
+    distances: np.ndarray  # (n,) their squared distances to the prototype
+
+
+def nearest_segments(site: Site, n: int = N_NEIGHBOURS) -> list[PrototypeNeighbours]:
+    """Each prototype's ``n`` nearest training segments other than its own."""
+    squared = ((site.prototypes[:, None, :] - site.train_representations[None, :, :]) ** 2).sum(-1)
+    blocks = []
+    for i, segment in enumerate(site.prototype_segments.tolist()):
+        order = np.argsort(squared[i], kind="stable")  # stable: equal distances in segment order
+        order = order[order != segment][:n]
+        blocks.append(PrototypeNeighbours(i, segment, order, squared[i, order]))
+    return blocks
+
+
+# The layout, in inches: a panel is m cells wide (at least MIN_PANEL_WIDTH) and one cell per
+# feature tall; blocks go side by side up to MAX_WIDTH, the width a page shows unscaled.
+CELL_WIDTH = 0.16
+MIN_PANEL_WIDTH = 0.95
+MAX_WIDTH = 14.5
+LABELS_WIDTH = 1.5  # room for the feature names left of each block
+TITLE_HEIGHT = 0.5
+STRIP_HEIGHT = 0.17
+ROW_GAP = 0.3
+HEADER_HEIGHT = 0.75
+FOOTER_HEIGHT = 0.75
+
+
+def _cell_height(n_features: int) -> float:
+    return 0.17 if n_features <= 10 else 0.095
+
+
+def _stacked(label: str) -> str:
+    """An action summary over two lines, to fit a narrow panel."""
+    return label.replace(" (", "\n(").replace(", ", ",\n", 1)
+
+
+def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> Figure:
+    metadata = site.metadata
+    m, d = site.m, metadata.n_features
+    share = site.training_share
+    cell_h = _cell_height(d)
+    panels = 1 + max((len(b.neighbours) for b in blocks), default=0)
+    panel_w = max(m * CELL_WIDTH, MIN_PANEL_WIDTH)
+    block_w = LABELS_WIDTH + panels * panel_w + (panels - 1) * CELL_WIDTH
+    row_h = TITLE_HEIGHT + d * cell_h + STRIP_HEIGHT + ROW_GAP
+    columns = max(1, min(len(blocks), int(MAX_WIDTH // block_w)))
+    rows = -(-len(blocks) // columns)
+    width, height = columns * block_w + 0.3, HEADER_HEIGHT + rows * row_h + FOOTER_HEIGHT
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    features = colormaps[FEATURE_COLOURS]
+    label_size = 7.5 if d <= 10 else 6
+
+    def axes(left: float, top: float, w: float, h: float):
+        """An axes placed in inches from the figure's top left corner."""
+        return fig.add_axes((left / width, 1 - (top + h) / height, w / width, h / height))
+
+    for number, block in enumerate(blocks):
+        row, column = divmod(number, columns)
+        top = HEADER_HEIGHT + row * row_h
+        segments = [block.segment, *block.neighbours.tolist()]
+        for p, segment in enumerate(segments):
+            left = column * block_w + LABELS_WIDTH + p * (panel_w + CELL_WIDTH)
+            actions = site.train_window_actions[segment]
+            real = actions != PADDING
+            values = np.where(real[:, None], site.scaled(site.train_windows[segment]), np.nan)
+            heat = axes(left, top + TITLE_HEIGHT, panel_w, d * cell_h)
+            heat.imshow(values.T, cmap=features, vmin=0, vmax=1, aspect="auto", interpolation="nearest")
+            heat.set_xticks([])
+            heat.set_yticks(range(d), metadata.feature_names if p == 0 else [], fontsize=label_size)
+            statistic = float(action_statistic(actions[None], metadata.ordinal_actions)[0])
+            summary = _stacked(action_label(statistic, metadata))
+            if p == 0:
+                i = block.prototype
+                used = share[i] > 0
+                title = f"p{i} · {share[i]:.0%}{'' if used else ' UNUSED'}\n{summary}"
+                heat.set_title(title, fontsize=8, loc="left", fontweight="bold", color="black" if used else "0.45")
+                for spine in heat.spines.values():
+                    spine.set_linewidth(2.5)
+            else:
+                heat.set_title(f"d² {block.distances[p - 1]:.2g}\n{summary}", fontsize=7, loc="left", color="0.25")
+            strip = axes(left, top + TITLE_HEIGHT + d * cell_h, panel_w, STRIP_HEIGHT)
+            colours = np.array([colour_of(a, metadata) if a != PADDING else (1, 1, 1, 1) for a in actions])
+            strip.imshow(colours[None], aspect="auto", interpolation="nearest")
+            for step, action in enumerate(actions.tolist()):
+                if action != PADDING:
+                    strip.text(step, 0, str(action), ha="center", va="center", fontsize=6.5, color="white")
+            strip.set_xticks([])
+            strip.set_yticks([])
+    fig.text(
+        0.01,
+        1 - 0.15 / height,
+        f"Client {site.client.id}: each projected prototype (bold frame; pN · share of the training segments nearest "
+        f"to it) and its {panels - 1} nearest training segments in representation space (d²: squared distance)",
+        fontsize=10,
+        va="top",
+    )
+    fig.text(
+        0.01,
+        1 - 0.42 / height,
+        f"rows: features, min-max scaled over the site's training states; columns: the {m} steps of each segment, "
+        f"the last on the right; strip: the action at each step ({action_legend_text(metadata)})",
+        fontsize=8,
+        va="top",
+        wrap=True,
+    )
+    bar = fig.add_axes((0.3, 0.35 / height, 0.4, 0.12 / height))
+    fig.colorbar(ScalarMappable(Normalize(0, 1), features), cax=bar, orientation="horizontal")
+    bar.set_xlabel("scaled feature value: 0 = the site's minimum, 1 = its maximum", fontsize=8)
+    bar.tick_params(labelsize=7)
+    return fig
