@@ -14,6 +14,7 @@ neighbours look like it and share its actions stands for a skill the site really
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,7 +59,7 @@ LABELS_WIDTH = 1.5  # room for the feature names left of each block
 TITLE_HEIGHT = 0.5
 STRIP_HEIGHT = 0.17
 ROW_GAP = 0.3
-HEADER_HEIGHT = 0.75
+HEADER_LINE = 0.19  # a line of the header, at its font size
 FOOTER_HEIGHT = 0.75
 
 
@@ -69,6 +70,17 @@ def _cell_height(n_features: int) -> float:
 def _stacked(label: str) -> str:
     """An action summary over two lines, to fit a narrow panel."""
     return label.replace(" (", "\n(").replace(", ", ",\n", 1)
+
+
+def _header(site: Site, neighbours: int, width: float) -> str:
+    """What the figure shows, wrapped to its width (about 14 characters an inch at 8.5 pt)."""
+    text = (
+        f"Client {site.client.id}: each projected prototype (bold frame; pN · share of the training segments nearest "
+        f"to it) and its {neighbours} nearest training segments in representation space (d²: squared distance). "
+        f"Rows: features, min-max scaled over the site's training states; columns: the {site.m} steps of each "
+        f"segment, the last on the right; strip: the action at each step ({action_legend_text(site.metadata)})."
+    )
+    return textwrap.fill(text, width=int(width * 14))
 
 
 def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> Figure:
@@ -82,7 +94,9 @@ def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> F
     row_h = TITLE_HEIGHT + d * cell_h + STRIP_HEIGHT + ROW_GAP
     columns = max(1, min(len(blocks), int(MAX_WIDTH // block_w)))
     rows = -(-len(blocks) // columns)
-    width, height = columns * block_w + 0.3, HEADER_HEIGHT + rows * row_h + FOOTER_HEIGHT
+    width = columns * block_w + 0.3
+    header = _header(site, panels - 1, width)
+    height = HEADER_LINE * (header.count("\n") + 1) + 0.3 + rows * row_h + FOOTER_HEIGHT
     fig = Figure(figsize=(width, height))
     FigureCanvasAgg(fig)
     features = colormaps[FEATURE_COLOURS]
@@ -94,7 +108,7 @@ def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> F
 
     for number, block in enumerate(blocks):
         row, column = divmod(number, columns)
-        top = HEADER_HEIGHT + row * row_h
+        top = height - FOOTER_HEIGHT - (rows - row) * row_h
         segments = [block.segment, *block.neighbours.tolist()]
         for p, segment in enumerate(segments):
             left = column * block_w + LABELS_WIDTH + p * (panel_w + CELL_WIDTH)
@@ -124,23 +138,7 @@ def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> F
                     strip.text(step, 0, str(action), ha="center", va="center", fontsize=6.5, color="white")
             strip.set_xticks([])
             strip.set_yticks([])
-    fig.text(
-        0.01,
-        1 - 0.15 / height,
-        f"Client {site.client.id}: each projected prototype (bold frame; pN · share of the training segments nearest "
-        f"to it) and its {panels - 1} nearest training segments in representation space (d²: squared distance)",
-        fontsize=10,
-        va="top",
-    )
-    fig.text(
-        0.01,
-        1 - 0.42 / height,
-        f"rows: features, min-max scaled over the site's training states; columns: the {m} steps of each segment, "
-        f"the last on the right; strip: the action at each step ({action_legend_text(metadata)})",
-        fontsize=8,
-        va="top",
-        wrap=True,
-    )
+    fig.text(0.01, 1 - 0.1 / height, header, fontsize=8.5, va="top", linespacing=1.4)
     bar = fig.add_axes((0.3, 0.35 / height, 0.4, 0.12 / height))
     fig.colorbar(ScalarMappable(Normalize(0, 1), features), cax=bar, orientation="horizontal")
     bar.set_xlabel("scaled feature value: 0 = the site's minimum, 1 = its maximum", fontsize=8)

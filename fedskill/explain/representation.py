@@ -11,6 +11,8 @@ t-SNE's cost grows with the number of points, so above ``MAX_POINTS`` segments a
 subsample of that many (fixed seed ``SUBSAMPLE_SEED``) is drawn, and the page says so;
 the prototypes' own segments are always included. t-SNE (perplexity ``PERPLEXITY``, PCA
 initialisation) and PCA are scikit-learn's, with the same seed, so a page is reproducible.
+t-SNE runs on one thread: on a 2-core machine busy with other work, its OpenMP threads
+contend with each other: 2000 points took 42 s on one thread and 104 s on two.
 """
 
 from __future__ import annotations
@@ -25,12 +27,13 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from sklearn.decomposition import PCA
 from sklearn.manifold import TSNE
+from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # scikit-learn's dependency, no stubs
 
 from fedskill.data.types import SourceMetadata
 from fedskill.explain.actions import action_colours, action_statistic, colour_of
 from fedskill.explain.site import Site
 
-MAX_POINTS = 2000
+MAX_POINTS = 1000
 SUBSAMPLE_SEED = 0
 PERPLEXITY = 30.0
 
@@ -79,11 +82,13 @@ def representation_space(site: Site, max_points: int = MAX_POINTS, seed: int = S
     perplexity = min(PERPLEXITY, max((len(segments) - 1) / 3, 1.0))
     tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", learning_rate="auto", random_state=seed)
     pca, variance = _pca(representations, seed)
+    with threadpool_limits(1):
+        embedded = tsne.fit_transform(representations)
     return RepresentationSpace(
         segments=segments,
         statistic=action_statistic(site.train_window_actions[segments], site.metadata.ordinal_actions),
         representations=representations,
-        tsne=tsne.fit_transform(representations),
+        tsne=embedded,
         pca=pca,
         pca_variance=variance,
         prototype_rows=np.searchsorted(segments, site.prototype_segments),

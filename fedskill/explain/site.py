@@ -30,7 +30,7 @@ from fedskill.data.segments import SegmentSet
 from fedskill.data.types import SourceMetadata, Trajectory
 from fedskill.model import FedSkillModel
 from fedskill.projection import segment_representations
-from fedskill.train import RunDirError, build_federation, finished_rounds, load_latest_checkpoint
+from fedskill.train import Federation, RunDirError, build_federation, finished_rounds, load_latest_checkpoint
 from fedskill.weights import set_shared_vector
 
 PADDING = -1  # the action "taken" at a window row before the trajectory's start
@@ -185,11 +185,27 @@ def load_site(run_dir: Path, client_id: int) -> Site:
     if damaged or federation.server.rounds_done != rounds:
         raise ExplainError(f"the run's final checkpoint (after round {rounds}) is missing or damaged")
     client = federation.clients[client_id]
+    set_shared_vector(federation.model, federation.server.shared)
+    representations = segment_representations(federation.model, client.train_segments)
+    segments = _projected_segments(run_dir / relative, relative, representations)
+    return make_site(run_dir, federation, client_id, segments, representations, rounds)
+
+
+def make_site(
+    run_dir: Path,
+    federation: Federation,
+    client_id: int,
+    prototype_segments: np.ndarray,
+    representations: np.ndarray,
+    rounds: int,
+) -> Site:
+    """A site from a federation holding W^g: its model gets the prototypes ``prototype_segments``
+    (training segments of ``client_id``, whose ``representations`` under W^g are given)."""
     model = federation.model
     set_shared_vector(model, federation.server.shared)
-    representations = segment_representations(model, client.train_segments)
-    segments = _projected_segments(run_dir / relative, relative, representations)
     with torch.no_grad():
-        model.prototypes.copy_(torch.from_numpy(representations[segments]))
+        model.prototypes.copy_(torch.from_numpy(representations[prototype_segments]))
     model.eval()
-    return Site(run_dir, config, source_metadata(config), client, model, segments, representations, rounds)
+    config = federation.config
+    client = federation.clients[client_id]
+    return Site(run_dir, config, source_metadata(config), client, model, prototype_segments, representations, rounds)
