@@ -34,11 +34,11 @@ def action_statistic(actions: np.ndarray, ordinal: bool) -> np.ndarray:
 
 
 def action_label(statistic: float, metadata: SourceMetadata) -> str:
-    """A segment's action summary in words: "IV fluid level 3 (mean 2.8)", "right"."""
+    """A segment's action summary in words: "IV fluid level 3, mean 2.8", "right"."""
     if np.isnan(statistic):
         return "no action"
     if metadata.ordinal_actions:
-        return f"{metadata.action_names[int(round(statistic))]} (mean {statistic:.1f})"
+        return f"{metadata.action_names[int(round(statistic))]}, mean {statistic:.1f}"
     return metadata.action_names[int(statistic)]
 
 

@@ -23,6 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 from fedskill.explain.actions import action_label, action_legend_text, action_statistic, colour_of
 from fedskill.explain.site import PADDING, Site
@@ -50,9 +51,10 @@ def nearest_segments(site: Site, n: int = N_NEIGHBOURS) -> list[PrototypeNeighbo
     return blocks
 
 
-# The layout, in inches: a panel is m cells wide (at least MIN_PANEL_WIDTH) and one cell per
-# feature tall; blocks go side by side up to MAX_WIDTH, the width a page shows unscaled.
-CELL_WIDTH = 0.16
+# The layout, in inches. A block is one prototype and its neighbours, drawn as one image: m
+# columns per panel and a blank column between panels, one row per feature; a panel is at
+# least MIN_PANEL_WIDTH wide. Blocks go side by side up to MAX_WIDTH, what a page shows unscaled.
+COLUMN_WIDTH = 0.16
 MIN_PANEL_WIDTH = 0.95
 MAX_WIDTH = 14.5
 LABELS_WIDTH = 1.5  # room for the feature names left of each block
@@ -61,6 +63,7 @@ STRIP_HEIGHT = 0.17
 ROW_GAP = 0.3
 HEADER_LINE = 0.19  # a line of the header, at its font size
 FOOTER_HEIGHT = 0.75
+WHITE = (1.0, 1.0, 1.0, 1.0)
 
 
 def _cell_height(n_features: int) -> float:
@@ -69,7 +72,7 @@ def _cell_height(n_features: int) -> float:
 
 def _stacked(label: str) -> str:
     """An action summary over two lines, to fit a narrow panel."""
-    return label.replace(" (", "\n(").replace(", ", ",\n", 1)
+    return label.replace(", ", ",\n", 1)
 
 
 def _header(site: Site, neighbours: int, width: float) -> str:
@@ -83,14 +86,37 @@ def _header(site: Site, neighbours: int, width: float) -> str:
     return textwrap.fill(text, width=int(width * 14))
 
 
+def _ink(background: tuple[float, float, float, float]) -> str:
+    """Black on a light colour, white on a dark one (relative luminance, ITU-R BT.709)."""
+    red, green, blue, _ = background
+    return "black" if 0.2126 * red + 0.7152 * green + 0.0722 * blue > 0.5 else "white"
+
+
+def _block_images(site: Site, segments: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The heat map (d, columns) and the action strip (1, columns, RGBA) of one block: each
+    segment's m steps, a blank column between segments; padding steps are blank (NaN, white)."""
+    m, d = site.m, site.metadata.n_features
+    width = len(segments) * (m + 1) - 1
+    heat = np.full((d, width), np.nan)
+    strip = np.ones((1, width, 4))
+    for p, segment in enumerate(segments):
+        actions = site.train_window_actions[segment]
+        real = actions != PADDING
+        columns = slice(p * (m + 1), p * (m + 1) + m)
+        heat[:, columns] = np.where(real[None, :], site.scaled(site.train_windows[segment]).T, np.nan)
+        strip[0, columns] = [colour_of(a, site.metadata) if a != PADDING else WHITE for a in actions.tolist()]
+    return heat, strip
+
+
 def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> Figure:
     metadata = site.metadata
     m, d = site.m, metadata.n_features
     share = site.training_share
     cell_h = _cell_height(d)
     panels = 1 + max((len(b.neighbours) for b in blocks), default=0)
-    panel_w = max(m * CELL_WIDTH, MIN_PANEL_WIDTH)
-    block_w = LABELS_WIDTH + panels * panel_w + (panels - 1) * CELL_WIDTH
+    column_w = max(COLUMN_WIDTH, MIN_PANEL_WIDTH / m)
+    image_w = (panels * (m + 1) - 1) * column_w
+    block_w = LABELS_WIDTH + image_w
     row_h = TITLE_HEIGHT + d * cell_h + STRIP_HEIGHT + ROW_GAP
     columns = max(1, min(len(blocks), int(MAX_WIDTH // block_w)))
     rows = -(-len(blocks) // columns)
@@ -109,35 +135,39 @@ def prototype_heatmap_figure(site: Site, blocks: list[PrototypeNeighbours]) -> F
     for number, block in enumerate(blocks):
         row, column = divmod(number, columns)
         top = height - FOOTER_HEIGHT - (rows - row) * row_h
+        left = column * block_w + LABELS_WIDTH
         segments = [block.segment, *block.neighbours.tolist()]
+        heat_image, strip_image = _block_images(site, segments)
+        heat = axes(left, top + TITLE_HEIGHT, image_w, d * cell_h)
+        heat.imshow(heat_image, cmap=features, vmin=0, vmax=1, aspect="auto", interpolation="nearest")
+        heat.set_xticks([])
+        heat.set_yticks(range(d), metadata.feature_names, fontsize=label_size)
+        for spine in heat.spines.values():
+            spine.set_visible(False)
+        strip = axes(left, top + TITLE_HEIGHT + d * cell_h, image_w, STRIP_HEIGHT)
+        strip.imshow(strip_image, aspect="auto", interpolation="nearest")
+        strip.set_axis_off()
         for p, segment in enumerate(segments):
-            left = column * block_w + LABELS_WIDTH + p * (panel_w + CELL_WIDTH)
+            x = p * (m + 1) - 0.5  # the panel's left edge, in image columns
+            frame = Rectangle((x, -0.5), m, d, fill=False, edgecolor="black", linewidth=2.5 if p == 0 else 0.6)
+            frame.set_clip_on(False)  # the frame of the last panel lies on the axes' edge
+            heat.add_patch(frame)
             actions = site.train_window_actions[segment]
-            real = actions != PADDING
-            values = np.where(real[:, None], site.scaled(site.train_windows[segment]), np.nan)
-            heat = axes(left, top + TITLE_HEIGHT, panel_w, d * cell_h)
-            heat.imshow(values.T, cmap=features, vmin=0, vmax=1, aspect="auto", interpolation="nearest")
-            heat.set_xticks([])
-            heat.set_yticks(range(d), metadata.feature_names if p == 0 else [], fontsize=label_size)
+            for step, action in enumerate(actions.tolist()):
+                if action != PADDING:
+                    ink = _ink(colour_of(action, metadata))
+                    strip.text(x + 0.5 + step, 0, str(action), ha="center", va="center", fontsize=6.5, color=ink)
             statistic = float(action_statistic(actions[None], metadata.ordinal_actions)[0])
             summary = _stacked(action_label(statistic, metadata))
             if p == 0:
                 i = block.prototype
                 used = share[i] > 0
                 title = f"p{i} · {share[i]:.0%}{'' if used else ' UNUSED'}\n{summary}"
-                heat.set_title(title, fontsize=8, loc="left", fontweight="bold", color="black" if used else "0.45")
-                for spine in heat.spines.values():
-                    spine.set_linewidth(2.5)
+                style = {"fontsize": 8, "fontweight": "bold", "color": "black" if used else "0.45"}
             else:
-                heat.set_title(f"d² {block.distances[p - 1]:.2g}\n{summary}", fontsize=7, loc="left", color="0.25")
-            strip = axes(left, top + TITLE_HEIGHT + d * cell_h, panel_w, STRIP_HEIGHT)
-            colours = np.array([colour_of(a, metadata) if a != PADDING else (1, 1, 1, 1) for a in actions])
-            strip.imshow(colours[None], aspect="auto", interpolation="nearest")
-            for step, action in enumerate(actions.tolist()):
-                if action != PADDING:
-                    strip.text(step, 0, str(action), ha="center", va="center", fontsize=6.5, color="white")
-            strip.set_xticks([])
-            strip.set_yticks([])
+                title = f"d² {block.distances[p - 1]:.2g}\n{summary}"
+                style = {"fontsize": 7, "color": "0.25"}
+            heat.text(x, -0.9, title, ha="left", va="bottom", **style)
     fig.text(0.01, 1 - 0.1 / height, header, fontsize=8.5, va="top", linespacing=1.4)
     bar = fig.add_axes((0.3, 0.35 / height, 0.4, 0.12 / height))
     fig.colorbar(ScalarMappable(Normalize(0, 1), features), cax=bar, orientation="horizontal")

@@ -73,7 +73,8 @@ def _segment_origin(site: Site, segment: int) -> str:
     j = int(np.searchsorted(segments.unit_offsets, segment, side="right") - 1)
     trajectory = site.client.train_trajectories[j]
     stop = min((segment - segments.unit_offsets[j] + 1) * site.m, len(trajectory))
-    return f"trajectory {trajectory.id}, steps {max(stop - site.m, 0) + 1}-{stop}"
+    start = max(stop - site.m, 0) + 1
+    return f"trajectory {trajectory.id}, " + (f"steps {start}-{stop}" if start < stop else f"step {stop}")
 
 
 # -- the parts ----------------------------------------------------------------------------

@@ -25,6 +25,7 @@ import torch
 from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import step_windows
@@ -212,6 +213,7 @@ def trajectory_figure(site: Site, explanation: TrajectoryExplanation, labels: li
         "skill weights of each segment: similarity shares over the prototypes (sum to 1)", fontsize=9, loc="left"
     )
     weights_ax.set_xlim(0.5, len(trajectory) + 0.5)
+    weights_ax.xaxis.set_major_locator(MaxNLocator(integer=True))
 
     text_ax.text(0, 1, "\n".join(lines), va="top", ha="left", fontsize=7.5, family="monospace")
     return fig

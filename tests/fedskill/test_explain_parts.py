@@ -135,7 +135,7 @@ def test_a_segments_action_statistic_is_the_mean_level_or_the_mode_without_paddi
     modes = action_statistic(actions, ordinal=False)
     assert modes[0] == 3 and modes[1] == 0 and modes[3] == 4  # the tie 0/2 goes to the lower id
     assert np.isnan(modes[2])
-    assert action_label(7 / 3, LEVELS) == "level 2 (mean 2.3)"
+    assert action_label(7 / 3, LEVELS) == "level 2, mean 2.3"
     assert action_label(3.0, METADATA) == "right"
 
 
