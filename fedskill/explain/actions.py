@@ -17,7 +17,9 @@ from fedskill.data.types import SourceMetadata
 from fedskill.explain.site import PADDING
 
 ORDINAL_COLOURS = "viridis"
-CATEGORICAL_COLOURS = "tab10"  # distinct colours for up to 10 actions; more cycle through tab20
+# Distinct colours for categorical actions: tab10's for up to 10, else tab20's and tab20b's
+# (40; beyond that they repeat).
+FEW_ACTIONS, FEW_COLOURS, MANY_COLOURS = 10, ("tab10",), ("tab20", "tab20b")
 
 
 def action_statistic(actions: np.ndarray, ordinal: bool) -> np.ndarray:
@@ -46,8 +48,9 @@ def action_colours(metadata: SourceMetadata) -> Colormap:
     """The colour map actions (or their mean level) are drawn with, over 0 .. n_actions - 1."""
     if metadata.ordinal_actions:
         return colormaps[ORDINAL_COLOURS]
-    palette = colormaps[CATEGORICAL_COLOURS if metadata.n_actions <= 10 else "tab20"]
-    return ListedColormap([palette(a % palette.N) for a in range(metadata.n_actions)])
+    palettes = FEW_COLOURS if metadata.n_actions <= FEW_ACTIONS else MANY_COLOURS
+    colours = [palette(i) for palette in map(colormaps.get_cmap, palettes) for i in range(palette.N)]
+    return ListedColormap([colours[a % len(colours)] for a in range(metadata.n_actions)])
 
 
 def colour_of(statistic: float, metadata: SourceMetadata) -> tuple[float, float, float, float]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure as MatplotlibFigure
 
 from audit.ledger import PrivacyLedger
 from audit.report.document import Block, Facts, Figure, Heading, Paragraph, Table
@@ -61,14 +62,14 @@ class Part:
     trajectory: int | None = None  # the id of the trajectory it explains step by step, if any
 
 
-def png(figure) -> bytes:
+def png(figure: MatplotlibFigure) -> bytes:
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=DPI)
     return buffer.getvalue()
 
 
 def _segment_origin(site: Site, segment: int) -> str:
-    """ "trajectory 12, steps 9-16": where a training segment comes from (steps from 1)."""
+    """Where a training segment comes from, e.g. "trajectory 12, steps 9-16" (steps from 1)."""
     segments = site.client.train_segments
     j = int(np.searchsorted(segments.unit_offsets, segment, side="right") - 1)
     trajectory = site.client.train_trajectories[j]
