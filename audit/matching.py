@@ -7,11 +7,13 @@ Two forms are searched, because a leak could take either:
 - as bytes: the needle's little-endian float64 or float32 encoding anywhere inside a raw
   protocol message, at any offset.
 
-:class:`Needles` searches for all needles at once: an explanation adds thousands of
-representations to the projection's few dozen vectors, and one pass per needle over every
-file of the server's view would take minutes. A haystack is indexed once (its values
-sorted, or its bytes keyed by the 8 or 4 bytes at every offset) and only the positions
-where a needle's first value or first bytes occur are compared in full.
+:class:`Needles` searches for all needles at once: an explanation adds more than a thousand
+vectors to the projection's few dozen per client, and one pass per needle over every file
+of the server's view grows with their number (on a default grid-world run, 22 s instead of
+1.6 s for the projections and one explanation). A haystack is read once per search (its
+values sorted; its bytes read as 8- or 4-byte integers at each alignment and looked up
+among the needles' first bytes), and only the positions where a needle's first value or
+first bytes occur are compared in full.
 """
 
 from __future__ import annotations
@@ -36,9 +38,17 @@ class Needles:
         self._searchable = np.array(searchable, dtype=np.int64)
         self._firsts = np.array([self.vectors[i][0] for i in searchable])
         self._encodings = [{i: self.vectors[i].astype(dtype).tobytes() for i in searchable} for dtype in BYTE_ORDERS]
-
-    def __len__(self) -> int:
-        return len(self.vectors)
+        # Per byte order: each needle's first bytes as an integer -> the needles that start so.
+        self._by_key: list[dict[int, list[int]]] = []
+        for dtype, encodings in zip(BYTE_ORDERS, self._encodings):
+            by_key: dict[int, list[int]] = {}
+            for i, raw in encodings.items():
+                by_key.setdefault(_first_key(raw, dtype.itemsize), []).append(i)
+            self._by_key.append(by_key)
+        self._keys = [
+            np.array(sorted(by_key), dtype=_KEY_TYPES[dtype.itemsize])
+            for dtype, by_key in zip(BYTE_ORDERS, self._by_key)
+        ]
 
     def find_runs(self, haystack: np.ndarray) -> dict[int, int]:
         """Needle index -> start of its first run in ``haystack`` equal to it within tolerance."""
@@ -67,19 +77,28 @@ class Needles:
         """Needle index -> (offset, dtype name) of its first float64 encoding in ``payload``,
         or else of its first float32 encoding."""
         found: dict[int, tuple[int, str]] = {}
-        data = np.frombuffer(payload, dtype=np.uint8)
-        for dtype, encodings in zip(BYTE_ORDERS, self._encodings):
-            width = dtype.itemsize
-            pending = {i: raw for i, raw in encodings.items() if i not in found and len(raw) <= len(payload)}
-            if not pending or len(data) < width:
+        for dtype, encodings, by_key, keys in zip(BYTE_ORDERS, self._encodings, self._by_key, self._keys):
+            if not keys.size:
                 continue
-            keys = np.lib.stride_tricks.sliding_window_view(data, width).copy().view(_KEY_TYPES[width]).reshape(-1)
-            by_key: dict[int, list[int]] = {}
-            for i, raw in pending.items():
-                by_key.setdefault(int(np.frombuffer(raw[:width], dtype=_KEY_TYPES[width])[0]), []).append(i)
-            wanted = np.fromiter(by_key, dtype=_KEY_TYPES[width], count=len(by_key))
-            for offset in np.flatnonzero(np.isin(keys, wanted)).tolist():
-                for i in by_key[int(keys[offset])]:
-                    if i not in found and payload.startswith(pending[i], offset):
+            for offset in _offsets_of(payload, keys).tolist():
+                for i in by_key[_first_key(payload[offset : offset + dtype.itemsize], dtype.itemsize)]:
+                    if i not in found and payload.startswith(encodings[i], offset):
                         found[i] = (offset, dtype.name)
         return found
+
+
+def _first_key(raw: bytes, width: int) -> int:
+    """The first ``width`` bytes of ``raw`` as a little-endian integer."""
+    return int.from_bytes(raw[:width], "little")
+
+
+def _offsets_of(payload: bytes, keys: np.ndarray) -> np.ndarray:
+    """Ascending offsets at which ``payload`` holds one of ``keys`` (sorted integers of one
+    width), read as that many little-endian bytes: one read of the payload per alignment."""
+    width = keys.dtype.itemsize
+    hits = []
+    for shift in range(min(width, len(payload))):
+        words = np.frombuffer(payload, dtype=keys.dtype, count=(len(payload) - shift) // width, offset=shift)
+        place = np.minimum(np.searchsorted(keys, words), len(keys) - 1)
+        hits.append(np.flatnonzero(keys[place] == words) * width + shift)
+    return np.sort(np.concatenate(hits)) if hits else np.zeros(0, dtype=np.int64)

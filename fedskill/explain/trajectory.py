@@ -33,6 +33,7 @@ from fedskill.explain.actions import action_label, action_statistic, colour_of
 from fedskill.explain.site import Site
 
 MAX_FEATURES = 4
+LINE_STYLES = ("-", "--", "-.", ":")  # one per feature drawn
 TOP_WEIGHTS = 3
 DEFAULT_RULE = (
     "the site's test trajectory whose segments have the most distinct top prototypes, then the shortest, "
@@ -74,22 +75,19 @@ def _run_model(site: Site, windows: np.ndarray):
         return site.model(torch.from_numpy(windows))
 
 
-def skill_weights(site: Site, trajectory: Trajectory) -> np.ndarray:
-    """(S, k): the similarity shares over the prototypes at each segment's last step."""
-    bounds = segment_bounds(len(trajectory), site.m)
-    output = _run_model(site, step_windows(trajectory.states, site.m)[bounds[:, 1] - 1])
-    return output.similarity.double().numpy()
+def segment_top_prototypes(site: Site, trajectories: list[Trajectory]) -> list[np.ndarray]:
+    """Each trajectory's top prototype per segment (at its last step), in one pass of the model."""
+    ends = [step_windows(t.states, site.m)[segment_bounds(len(t), site.m)[:, 1] - 1] for t in trajectories]
+    top = _run_model(site, np.concatenate(ends)).similarity.argmax(-1).numpy()
+    return np.split(top, np.cumsum([len(e) for e in ends])[:-1])
 
 
 def default_trajectory(site: Site) -> Trajectory:
     """``DEFAULT_RULE``."""
     candidates = site.evaluated_test_trajectories or site.client.test_trajectories
-
-    def key(trajectory: Trajectory) -> tuple[int, int, int]:
-        distinct = len(set(skill_weights(site, trajectory).argmax(1).tolist()))
-        return (-distinct, len(trajectory), trajectory.id)
-
-    return min(candidates, key=key)
+    tops = segment_top_prototypes(site, candidates)
+    keys = [(-len(set(top.tolist())), len(t), t.id) for t, top in zip(candidates, tops)]
+    return candidates[keys.index(min(keys))]
 
 
 def shown_features(site: Site, states: np.ndarray) -> np.ndarray:
@@ -131,7 +129,8 @@ def segment_lines(explanation: TrajectoryExplanation, labels: list[str]) -> list
     for s, ((start, stop), weights) in enumerate(zip(explanation.bounds.tolist(), explanation.weights)):
         top = np.argsort(-weights, kind="stable")[:TOP_WEIGHTS]
         shares = ", ".join(f"{weights[i]:.0%} prototype {i} ({labels[i]})" for i in top)
-        lines.append(f"segment {s + 1} (steps {start + 1}-{stop}): {shares}")
+        steps = f"steps {start + 1}-{stop}" if stop > start + 1 else f"step {stop}"
+        lines.append(f"segment {s + 1} ({steps}): {shares}")
     return lines
 
 
@@ -145,9 +144,9 @@ def trajectory_figure(site: Site, explanation: TrajectoryExplanation, labels: li
     trajectory = explanation.trajectory
     steps = np.arange(1, len(trajectory) + 1)
     lines = segment_lines(explanation, labels)
-    fig = Figure(figsize=(11, 8.2 + 0.18 * len(lines)), layout="constrained")
+    fig = Figure(figsize=(11, 7.6 + 0.16 * len(lines)), layout="constrained")
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(4, 1, height_ratios=[2.4, 1.8, 2.4, 0.3 + 0.22 * len(lines)])
+    grid = fig.add_gridspec(4, 1, height_ratios=[2.4, 1.8, 2.4, 0.1 + 0.16 * len(lines)])
     features_ax = fig.add_subplot(grid[0])
     actions_ax = fig.add_subplot(grid[1], sharex=features_ax)
     weights_ax = fig.add_subplot(grid[2], sharex=features_ax)
@@ -161,8 +160,8 @@ def trajectory_figure(site: Site, explanation: TrajectoryExplanation, labels: li
             ax.axvline(start + 0.5, color="0.3", lw=0.8, ls="--")
 
     scaled = site.scaled(trajectory.states)
-    for f in explanation.features.tolist():
-        features_ax.plot(steps, scaled[:, f], marker=".", label=metadata.feature_names[f])
+    for f, style in zip(explanation.features.tolist(), LINE_STYLES):  # styles: lines that coincide stay visible
+        features_ax.plot(steps, scaled[:, f], ls=style, marker=".", lw=1.6, label=metadata.feature_names[f])
     features_ax.set_ylabel("scaled value")
     features_ax.set_ylim(-0.05, 1.05)
     features_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
