@@ -32,10 +32,11 @@ def check_chain(run: Run) -> Verdict:
     findings += _round_numbering(run.ledger.entries)
     if findings:
         return Verdict.fail(findings + ([crash] if crash else []))
+    after = sum(1 for line in run.ledger.entries if line.kind in AFTER_RUN_KINDS)
     reason = (
         f"{status.verified} entries, seq 0..{status.verified - 1}, every link and hash verifies, "
         f"every entry has its kind's fields, rounds numbered from 1, {LedgerKind.RUN_START} to "
-        f"{LedgerKind.RUN_END}; head {status.head}"
+        f"{LedgerKind.RUN_END}" + (f" (then {after} read the finished run)" if after else "") + f"; head {status.head}"
     )
     return Verdict.ok(reason + (f"; {crash}" if crash else ""))
 

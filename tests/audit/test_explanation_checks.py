@@ -51,7 +51,7 @@ def test_explanations_after_the_run_pass_checks_1_and_3(private_run):
     _explain(private_run, client=2, number=1)
     run = open_run(private_run)
     chain = check_chain(run)
-    assert chain.passed, chain.reason
+    assert chain.passed and "run_start to run_end (then 2 read the finished run); head" in chain.reason, chain.reason
     projection = check_projection(run)
     assert projection.passed, projection.reason
     assert f"and {2 * 2 * SHOWN} vectors of 2 explanations absent from" in projection.reason
