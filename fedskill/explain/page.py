@@ -31,7 +31,6 @@ from audit.report.document import Block, Facts, Figure, Heading, Paragraph, Tabl
 from audit.report.render import render_html
 from audit.schema import (
     CLIENTS_DIR,
-    EXPLANATIONS_DIR,
     LEDGER_FILE,
     SERVER_VIEW_DIR,
     ExplanationRecord,
@@ -304,7 +303,7 @@ _NUMBERED = re.compile(r"^(\d{4})\.npz$")
 
 
 def _next_number(run_dir: Path, client: int) -> int:
-    directory = run_dir / CLIENTS_DIR / str(client) / EXPLANATIONS_DIR
+    directory = (run_dir / explanation_file(client, 0, ".npz")).parent
     taken = [int(match.group(1)) for path in directory.glob("*.npz") if (match := _NUMBERED.match(path.name))]
     return max(taken, default=0) + 1
 
@@ -331,7 +330,7 @@ def write_explanation(
         raise ExplainError(f"--format must be one of {', '.join(FORMATS)}, not {fmt!r}")
     site = load_site(run_dir, client)
     if trajectory is not None:
-        site.trajectory(trajectory)  # refuse an unknown id before the minutes of work
+        site.trajectory(trajectory)  # an unknown id is refused before anything is drawn
     number = _next_number(run_dir, client)
     output = out if out is not None else run_dir / explanation_file(client, number, ".html" if fmt == "html" else "")
     _check_output(run_dir, client, fmt, output)
@@ -347,7 +346,7 @@ def write_explanation(
     )
     if fmt == "html":
         output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(render_html(blocks, None))
+        output.write_text(render_html(blocks, None), encoding="utf-8")  # the page declares utf-8
     else:
         output.mkdir(parents=True, exist_ok=True)
         figures = [block for block in blocks if isinstance(block, Figure) and block.png is not None]
