@@ -94,7 +94,8 @@ def curves_figure(curves: Curves) -> Figure:
         ax.plot(*np.array(curves.epsilon).T, marker=".", color="tab:purple", label="spent")
         if curves.target_epsilon is not None:
             ax.axhline(curves.target_epsilon, color="black", ls=":", lw=1, label="target")
-        ax.set_ylim(bottom=0)
+        highest = max([value for _, value in curves.epsilon] + [curves.target_epsilon or 0.0])
+        ax.set_ylim(0, highest * 1.1)  # room above the target line
         ax.set_title("epsilon spent (cumulative, from the ledger)", fontsize=9)
         ax.legend(fontsize=7)
     for ax in axes[:panels]:
