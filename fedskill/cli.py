@@ -19,6 +19,7 @@ from fedskill.data.files import DataFileError, new_file_format, random_sites, tr
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
 from fedskill.dp_client import public_units
+from fedskill.explain import FORMATS as EXPLAIN_FORMATS
 from fedskill.summary import format_table
 from fedskill.train import (
     ResumableRunDir,
@@ -90,6 +91,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     export.add_argument("--trajectories", type=int, metavar="N", help="how many (default: the source's own number)")
     export.add_argument("--seed", type=int, default=0, help="the source's seed (default 0, as data.seed)")
+    explain = commands.add_parser(
+        "explain", help="explain a site's model from its own files: one HTML page, or a folder of PNGs"
+    )
+    explain.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    explain.add_argument("--client", type=int, required=True, help="the site to explain (its client id)")
+    explain.add_argument(
+        "--trajectory", type=int, metavar="ID", help="the trajectory to follow step by step (default: docs/explain.md)"
+    )
+    explain.add_argument("--format", choices=EXPLAIN_FORMATS, default="html", help="html (default) or png")
+    explain.add_argument(
+        "--out", type=Path, help="the page or the folder to write (default: numbered, in the client's directory)"
+    )
     return parser
 
 
@@ -241,10 +254,20 @@ def _data(args: argparse.Namespace) -> int:
     return DATA_COMMANDS[args.data_command](args)
 
 
+def _explain(args: argparse.Namespace) -> int:
+    from fedskill.explain.page import write_explanation  # scikit-learn's t-SNE: imported only to explain
+
+    written = write_explanation(args.run_dir, args.client, args.trajectory, args.format, args.out)
+    print(f"explanation of client {args.client} written to {written.output} (the data it shows: {written.data})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"train": _train, "audit": _audit, "report": _report, "data": _data}[args.command](args)
+        return {"train": _train, "audit": _audit, "report": _report, "data": _data, "explain": _explain}[args.command](
+            args
+        )
     except (ConfigError, DataFileError, RunDirError, NotARunDir) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE

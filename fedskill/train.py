@@ -57,6 +57,7 @@ from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel
 from fedskill.projection import Projection, project_prototypes
 from fedskill.recording import RunRecorder, git_commit, software_version
+from fedskill.training_curves import record_training_curves
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.dp.record import adjacency
@@ -99,23 +100,27 @@ def load_source(config: Config) -> SourceData:
     return SOURCES[data.source](**data.source_settings()).load(data.seed)
 
 
-def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[Trajectory], list[Trajectory]]]:
-    """Each client's training and test trajectories (the validation part is not used).
+Parts = tuple[list[Trajectory], list[Trajectory], list[Trajectory]]  # a client's training, validation, test
+
+
+def client_trajectories(source: SourceData, config: Config) -> list[Parts]:
+    """Each client's training, validation and test trajectories.
 
     A source that assigns its trajectories to sites gives client i site i's, split into
     training, validation and test within the site, as that hospital would split its own.
-    Otherwise all trajectories are split, and the training and the test part are each
-    partitioned at random among the clients.
+    Otherwise all trajectories are split, and each part is partitioned at random among the
+    clients (a validation part too small for every client to get one leaves them all empty).
     """
     n = config.federation.clients
     if source.n_sites is None:
-        train, _validation, test = split_trajectories(source.trajectories, seed=config.data.seed)
+        train, validation, test = split_trajectories(source.trajectories, seed=config.data.seed)
         if len(test) < n:  # the test part is the smaller one
             raise ConfigError(
                 f"federation.clients {n}: {len(source.trajectories)} trajectories give {len(test)} test "
                 f"trajectories, fewer than one per client; ask the source for more"
             )
-        return list(zip(partition(train, n, seed=config.seed), partition(test, n, seed=config.seed)))
+        validation_parts = partition(validation, n, seed=config.seed) if len(validation) >= n else [[]] * n
+        return list(zip(partition(train, n, seed=config.seed), validation_parts, partition(test, n, seed=config.seed)))
     if source.n_sites != n:
         raise ConfigError(
             f"federation.clients {n}: data.source {config.data.source} assigns its trajectories to "
@@ -124,10 +129,10 @@ def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[T
     parts = []
     for site in range(n):
         held = [t for t in source.trajectories if t.site == site]
-        train, _validation, test = split_trajectories(held, seed=config.data.seed)
+        train, validation, test = split_trajectories(held, seed=config.data.seed)
         if not train or not test:
             raise ConfigError(f"site {site} holds {len(held)} trajectories, too few for a training and a test part")
-        parts.append((train, test))
+        parts.append((train, validation, test))
     return parts
 
 
@@ -135,7 +140,7 @@ def build_federation(config: Config) -> Federation:
     source = load_source(config)
     parts = client_trajectories(source, config)
     meta = source.metadata
-    for i, (_train, test) in enumerate(parts):
+    for i, (_train, _validation, test) in enumerate(parts):
         if not meta.evaluated(test):
             raise ConfigError(
                 f"client {i}'s {len(test)} test trajectories include none of those the metrics are "
@@ -156,8 +161,9 @@ def build_federation(config: Config) -> Federation:
             train_segments=segment_trajectories(train, m),
             prototypes=initial.copy(),
             fedavg_weight=public_weight or float(len(train)),
+            validation_trajectories=meta.evaluated(validation),  # scored like the test part
         )
-        for i, (train, test) in enumerate(parts)
+        for i, (train, validation, test) in enumerate(parts)
     ]
     # The server's P^g: K centroids to align k prototypes per client, or k averaged ones.
     averaged = config.federation.prototype_aggregation == "average"
@@ -621,6 +627,10 @@ def _train(
         report = _run_round(round_index, federation, local, config, aggregator, recorder, progress)
         for client_id, trainer in local.private.items():
             recorder.ledger.append(LedgerKind.DP_ROUND, **trainer.ledger_fields(round_index))
+        # Before the checkpoint: a crash between the two re-runs the round, whose line then wins.
+        record_training_curves(
+            federation.model, federation.server.shared, federation.clients, config, round_index, run_dir
+        )
         save_checkpoint(run_dir, federation)
         on_disk.rounds_done = federation.server.rounds_done
         if report is not None:
