@@ -13,7 +13,14 @@ from __future__ import annotations
 
 from privacy.dp.record import adjacency_statement, public_statement
 
-from ..schema import PROJECTION_FILE, PROTOTYPES_PLOT_FILE, PrivacyUnit, client_file
+from ..schema import (
+    EXPLANATIONS_DIR,
+    PROJECTION_FILE,
+    PROTOTYPES_PLOT_FILE,
+    TRAINING_CURVES_FILE,
+    PrivacyUnit,
+    client_file,
+)
 from .model import PrivacyReport, SecAggSummary, StatementItem
 
 
@@ -29,7 +36,11 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         f"representations and the chosen segments, and `{client_file('<id>', PROTOTYPES_PLOT_FILE)}` draws "
         "those real training segments (each one's path, start, end and target). Both stay in the client's "
         "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
-        "projected vectors, nor the chosen segments the picture draws, reached the server." + _segments_held(report),
+        "projected vectors, nor the chosen segments the picture draws, reached the server. The same holds for "
+        f"what `fedskill-secure explain` writes under `{client_file('<id>', EXPLANATIONS_DIR)}/` (real segments, "
+        "trajectories and their representations; check 3 searches the server's view for them too) and for "
+        f"`{client_file('<id>', TRAINING_CURVES_FILE)}` (the site's losses and validation metrics per round)."
+        + _segments_held(report),
     )
     verifiable = StatementItem(
         "Transparency and verifiability",

@@ -198,6 +198,7 @@ def test_what_is_not_protected_names_the_projection_and_its_picture(private_run,
     report = build_report(open_run(private_run))
     (item,) = [item for item in report.statement if item.title == "What is not protected"]
     assert "clients/<id>/projection.npz" in item.text and "clients/<id>/prototypes.png" in item.text
+    assert "clients/<id>/explanations/" in item.text and "clients/<id>/training_curves.jsonl" in item.text
     assert "Distinct training segments each client's files hold: client 0: 5, client 1: 3, client 2: 5." in item.text
 
 
