@@ -200,6 +200,11 @@ class FederationConfig:
     # Simulation: each client vanishes in a round with this probability, at a random
     # secure-aggregation stage.
     dropout_rate: float = checked(0.0, PROBABILITY_BELOW_ONE)
+    # Simulation: how a pool of trajectories (a source that assigns no sites) is dealt to the
+    # clients. iid: at random, equal sizes; dirichlet: label skew, each mean-action bin dealt
+    # in Dirichlet(dirichlet_alpha) shares (fedskill.data.splits.dirichlet_partition).
+    partition: Literal["iid", "dirichlet"] = "iid"
+    dirichlet_alpha: float = checked(0.4, POSITIVE)  # the paper's section 4.5 value; read with dirichlet
 
 
 @dataclass(frozen=True)
@@ -409,6 +414,14 @@ def _check_consistency(config: Config, source: _Source) -> None:
         raise ConfigError(
             f"{source}: data.source files with dp.epsilon needs dp.public_units (the number of training "
             "trajectories each site declares public): the files' own counts are not public"
+        )
+    alpha = "federation.dirichlet_alpha"
+    if config.federation.partition != "dirichlet" and (
+        alpha in source.given or config.federation.dirichlet_alpha != FederationConfig().dirichlet_alpha
+    ):
+        raise ConfigError(
+            f"{source}: {source.name(alpha)} is read only with federation.partition dirichlet, and "
+            f"federation.partition is {config.federation.partition}; remove it or set federation.partition: dirichlet"
         )
     if config.federation.dropout_rate > 0 and not config.secagg.enabled:
         raise ConfigError(

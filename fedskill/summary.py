@@ -7,6 +7,7 @@ the worst client instead, and writes the full table to the run directory.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +19,20 @@ MAX_LISTED_CLIENTS = 10
 LABEL_WIDTH, COLUMN_WIDTH = 26, 10
 KINDS = ("global", "local")  # before and after projection
 PROTOTYPE_COUNTS = ("distinct", "used")  # fedskill.explain.PrototypeCounts, out of k
+# A client's data (train.evaluate's clients.<id>.data): its counts, and its share of
+# training steps per action id in columns of SHARE_WIDTH.
+TRAJECTORY_COUNTS = {"train_trajectories": "train", "test_trajectories": "test"}  # key: column label
+SHARE_WIDTH = 7
+DATA_TITLE = "data (each client's own, not uploaded)"
 REFERENCE_LABELS = {"window_bayes": "window-Bayes"}  # a reference's label where it is not its name
 
 
-def _header(columns: tuple[str, ...]) -> list[str]:
-    header = f"{'':<{LABEL_WIDTH}}" + "".join(f"{name:>{COLUMN_WIDTH}}" for name in columns)
+def _rule(header: str) -> list[str]:
     return [header, "-" * len(header)]
+
+
+def _header(columns: tuple[str, ...]) -> list[str]:
+    return _rule(f"{'':<{LABEL_WIDTH}}" + "".join(f"{name:>{COLUMN_WIDTH}}" for name in columns))
 
 
 def _row(label: str, values: dict[str, float]) -> str:
@@ -48,9 +57,23 @@ def _k(metrics: dict) -> int:
     return next(iter(metrics["clients"].values()))["prototypes"]["k"]
 
 
+def _counts_row(label: str, counts: dict[str, int], names: Iterable[str]) -> str:
+    return f"{label:<{LABEL_WIDTH}}" + "".join(f"{counts[name]:>{COLUMN_WIDTH}d}" for name in names)
+
+
+def _share_columns(metrics: dict) -> str:
+    """The action ids as column labels, one per entry of a client's ``action_share``."""
+    n_actions = len(next(iter(metrics["clients"].values()))["data"]["action_share"])
+    return "".join(f"{action:>{SHARE_WIDTH}}" for action in range(n_actions))
+
+
+def _shares(shares: list[float]) -> str:
+    return "".join(f"{share:>{SHARE_WIDTH}.3f}" for share in shares)
+
+
 def metrics_table(metrics: dict) -> str:
     """Every client's Global and Local rows, the averages and references, then each client's
-    prototype counts."""
+    prototype counts and its data (trajectory counts and action share)."""
     lines = _header(METRIC_NAMES)
     for client, rows in metrics["clients"].items():
         lines += [_row(f"client {client} ({kind})", rows[kind]) for kind in KINDS]
@@ -58,17 +81,32 @@ def metrics_table(metrics: dict) -> str:
     lines += ["", f"prototypes (of k = {_k(metrics)}): distinct before projection, used after"]
     lines += _header(PROTOTYPE_COUNTS)
     for client, rows in metrics["clients"].items():
-        counts = rows["prototypes"]
-        lines.append(
-            f"{f'client {client}':<{LABEL_WIDTH}}"
-            + "".join(f"{counts[name]:>{COLUMN_WIDTH}d}" for name in PROTOTYPE_COUNTS)
-        )
+        lines.append(_counts_row(f"client {client}", rows["prototypes"], PROTOTYPE_COUNTS))
+    lines += ["", f"{DATA_TITLE}: trajectories, share of training steps by action"]
+    lines += _rule(
+        f"{'':<{LABEL_WIDTH}}"
+        + "".join(f"{label:>{COLUMN_WIDTH}}" for label in TRAJECTORY_COUNTS.values())
+        + _share_columns(metrics)
+    )
+    for client, rows in metrics["clients"].items():
+        data = rows["data"]
+        lines.append(_counts_row(f"client {client}", data, TRAJECTORY_COUNTS) + _shares(data["action_share"]))
     return "\n".join(lines)
+
+
+def _spread(what: str, counts: dict[str, int]) -> str:
+    """One line: the range and mean of a count over clients, and the client with the fewest."""
+    fewest = min(counts, key=lambda client: counts[client])
+    return (
+        f"{what}: {min(counts.values())}-{max(counts.values())}, "
+        f"mean {np.mean(list(counts.values())):.1f}, fewest: client {fewest}"
+    )
 
 
 def metrics_summary(metrics: dict) -> str:
     """The average and spread over clients of every metric, the client with the lowest local
-    Jaccard, the references, and the spread of the prototype counts."""
+    Jaccard, the references, the spread of the prototype and trajectory counts, and the
+    lowest and highest share of each action."""
     clients = metrics["clients"]
     lines = [f"{len(clients)} clients: average and spread over clients"] + _header(METRIC_NAMES)
     for kind in KINDS:
@@ -80,11 +118,17 @@ def metrics_summary(metrics: dict) -> str:
     lines += [_row(f"worst: client {worst} (local)", clients[worst]["local"]), *_references(metrics), ""]
     for name in PROTOTYPE_COUNTS:
         counts = {client: rows["prototypes"][name] for client, rows in clients.items()}
-        fewest = min(counts, key=lambda client: counts[client])
-        lines.append(
-            f"{name} prototypes of k = {_k(metrics)}: {min(counts.values())}-{max(counts.values())}, "
-            f"mean {np.mean(list(counts.values())):.1f}, fewest: client {fewest}"
-        )
+        lines.append(_spread(f"{name} prototypes of k = {_k(metrics)}", counts))
+    lines += ["", f"{DATA_TITLE}:"]
+    for name, label in TRAJECTORY_COUNTS.items():
+        counts = {client: rows["data"][name] for client, rows in clients.items()}
+        lines.append(_spread(f"{label} trajectories per client", counts))
+    shares = np.array([rows["data"]["action_share"] for rows in clients.values()])
+    lines += _rule(f"{'share of training steps':<{LABEL_WIDTH}}" + _share_columns(metrics))
+    lines += [
+        f"{f'{bound} over clients':<{LABEL_WIDTH}}" + _shares(getattr(shares, statistic)(0).tolist())
+        for bound, statistic in (("lowest", "min"), ("highest", "max"))
+    ]
     return "\n".join(lines)
 
 

@@ -43,7 +43,14 @@ from fedskill.client import Client, LocalUpdate, local_update
 from fedskill.config import Config, ConfigError, config_to_dict, dp_model_settings, load_config, save_config
 from fedskill.data.segments import segment_trajectories
 from fedskill.data.source import SOURCES
-from fedskill.data.splits import partition, split_trajectories
+from fedskill.data.splits import (
+    MAX_DIRICHLET_DRAWS,
+    NoPartitionFound,
+    action_share,
+    dirichlet_partition,
+    partition,
+    split_trajectories,
+)
 from fedskill.data.types import SourceData, Trajectory
 from fedskill.data.windows import stacked_windows
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
@@ -103,9 +110,12 @@ def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[T
     A source that assigns its trajectories to sites gives client i site i's, split into
     training, validation and test within the site, as that hospital would split its own.
     Otherwise all trajectories are split, and the training and the test part are each
-    partitioned at random among the clients.
+    partitioned among the clients (``federation.partition``): at random in equal sizes
+    (iid), or label-skewed (dirichlet), with the same client shares of each mean-action bin
+    in both parts, so that each client's test set is drawn like its training set.
     """
-    n = config.federation.clients
+    fed = config.federation
+    n = fed.clients
     if source.n_sites is None:
         train, _validation, test = split_trajectories(source.trajectories, seed=config.data.seed)
         if len(test) < n:  # the test part is the smaller one
@@ -113,7 +123,22 @@ def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[T
                 f"federation.clients {n}: {len(source.trajectories)} trajectories give {len(test)} test "
                 f"trajectories, fewer than one per client; ask the source for more"
             )
-        return list(zip(partition(train, n, seed=config.seed), partition(test, n, seed=config.seed)))
+        if fed.partition == "iid":
+            return list(zip(partition(train, n, seed=config.seed), partition(test, n, seed=config.seed)))
+        try:
+            train_parts, test_parts = dirichlet_partition((train, test), n, fed.dirichlet_alpha, seed=config.seed)
+        except NoPartitionFound:
+            raise ConfigError(
+                f"federation.partition dirichlet: none of {MAX_DIRICHLET_DRAWS} draws of Dirichlet("
+                f"{fed.dirichlet_alpha:g}) shares gave each of the {n} clients a training and a test trajectory; "
+                "raise federation.dirichlet_alpha, or ask the source for more trajectories"
+            ) from None
+        return list(zip(train_parts, test_parts))
+    if fed.partition == "dirichlet":
+        raise ConfigError(
+            f"federation.partition dirichlet: data.source {config.data.source} assigns its trajectories to "
+            f"{source.n_sites} sites, and each site keeps its own; remove federation.partition to train on the sites"
+        )
     if source.n_sites != n:
         raise ConfigError(
             f"federation.clients {n}: data.source {config.data.source} assigns its trajectories to "
@@ -129,9 +154,15 @@ def client_trajectories(source: SourceData, config: Config) -> list[tuple[list[T
     return parts
 
 
-def build_federation(config: Config) -> Federation:
+def build_federation(
+    config: Config, parts: list[tuple[list[Trajectory], list[Trajectory]]] | None = None
+) -> Federation:
+    """The configured federation; ``parts``, if given, are the clients' training and test
+    trajectories of the source's draw in place of ``client_trajectories`` (a benchmark trains
+    one client of a federation alone on exactly its own split)."""
     source = load_source(config)
-    parts = client_trajectories(source, config)
+    if parts is None:
+        parts = client_trajectories(source, config)
     meta = source.metadata
     for i, (_train, test) in enumerate(parts):
         if not meta.evaluated(test):
@@ -314,11 +345,13 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     exactly the same steps as the models; each reference is a row of its own name
     (grid-world: ``oracle`` and ``window_bayes``). Each client also gets its prototype
     counts (``fedskill.explain.prototype_counts``): how many of its k prototypes are
-    distinct, and how many are used after projection.
+    distinct, and how many are used after projection; and its data: its training and test
+    trajectory counts and the share of its training steps taking each action.
     """
     config, model, server = federation.config, federation.model, federation.server
     m = config.data.segment_length
-    clients: dict[str, dict[str, dict[str, float] | dict[str, int]]] = {}
+    n_actions = federation.source.metadata.n_actions
+    clients: dict[str, dict[str, dict]] = {}
     # The rows scored alike: the models' Global and Local, and the references.
     references = federation.source.references
     rows = ("global", "local", *(reference.name for reference in references))
@@ -332,6 +365,12 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
             "global": global_metrics,
             "local": local_metrics,
             "prototypes": prototype_counts(client.prototypes, projections[client.id]).as_dict(),
+            # The client's own description of its data: in its metrics, never in an upload.
+            "data": {
+                "train_trajectories": len(client.train_trajectories),
+                "test_trajectories": len(client.test_trajectories),
+                "action_share": action_share(client.train_trajectories, n_actions),
+            },
         }
         scores["global"].append(global_metrics)
         scores["local"].append(local_metrics)

@@ -80,6 +80,16 @@ def _write(tmp_path: Path, text: str) -> Path:
             "data:\n  source: sepsis\n  n_trajectories: 500\n",
             "'data.n_trajectories' is read only with data.source gridworld, and data.source is sepsis",
         ),
+        ("federation:\n  partition: label\n", "'federation.partition' must be one of iid, dirichlet, got 'label'"),
+        (
+            "federation:\n  partition: dirichlet\n  dirichlet_alpha: 0\n",
+            "'federation.dirichlet_alpha' must be positive, got 0",
+        ),
+        (
+            "federation:\n  dirichlet_alpha: 0.1\n",
+            "'federation.dirichlet_alpha' is read only with federation.partition dirichlet, and "
+            "federation.partition is iid; remove it or set federation.partition: dirichlet",
+        ),
         ("data: [1, 2\n", "malformed YAML at line"),
         ("- 1\n- 2\n", "the top level must be a mapping"),
     ],
@@ -121,6 +131,12 @@ def test_existing_output_directory_is_not_overwritten(tmp_path, capsys):
     assert main(["train", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (out / "keep").read_text() == "x"
+
+
+def test_the_partition_is_iid_unless_dirichlet_is_asked_for(tmp_path):
+    assert (Config().federation.partition, Config().federation.dirichlet_alpha) == ("iid", 0.4)
+    config = load_config(_write(tmp_path, "federation:\n  partition: dirichlet\n  dirichlet_alpha: 2\n"))
+    assert (config.federation.partition, config.federation.dirichlet_alpha) == ("dirichlet", 2.0)
 
 
 def test_partial_config_keeps_defaults(tmp_path):

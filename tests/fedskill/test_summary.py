@@ -7,6 +7,13 @@ from fedskill.metrics import METRIC_NAMES
 from fedskill.summary import MAX_LISTED_CLIENTS, format_table
 
 K = 20
+N_ACTIONS = 4
+
+
+def _action_share(c: int) -> list[float]:
+    """Client c's share of training steps by action: action c % 4 takes 0.4 + c / 1000."""
+    high = 0.4 + c / 1000
+    return [high if action == c % N_ACTIONS else (1 - high) / (N_ACTIONS - 1) for action in range(N_ACTIONS)]
 
 
 def _metrics(n_clients: int) -> dict:
@@ -21,6 +28,7 @@ def _metrics(n_clients: int) -> dict:
             "global": scores(0.6),
             "local": scores(0.6),
             "prototypes": {"k": K, "distinct": 15 + c % 6, "used": 3 + c % 5},
+            "data": {"train_trajectories": 100 + c, "test_trajectories": 30 + c % 7, "action_share": _action_share(c)},
         }
         for c in range(n_clients)
     }
@@ -50,6 +58,18 @@ def test_a_few_clients_are_listed_with_their_prototype_counts(tmp_path):
     assert not (tmp_path / METRICS_TABLE_FILE).exists()
 
 
+def test_a_few_clients_are_listed_with_their_trajectory_counts_and_action_shares(tmp_path):
+    lines = format_table(_metrics(3), tmp_path).splitlines()
+    title = lines.index("data (each client's own, not uploaded): trajectories, share of training steps by action")
+    assert lines[title + 1].split() == ["train", "test", "0", "1", "2", "3"]
+    # client 2: 102 training and 32 test trajectories; action 2 takes 0.402 of its steps
+    assert lines[title + 3 : title + 6] == [
+        f"{'client 0':<26}{100:>10}{30:>10}  0.400  0.200  0.200  0.200",
+        f"{'client 1':<26}{101:>10}{31:>10}  0.200  0.401  0.200  0.200",
+        f"{'client 2':<26}{102:>10}{32:>10}  0.199  0.199  0.402  0.199",
+    ]
+
+
 def test_200_clients_print_a_summary_and_write_the_full_table(tmp_path):
     metrics = _metrics(200)
     text = format_table(metrics, tmp_path)
@@ -67,6 +87,14 @@ def test_200_clients_print_a_summary_and_write_the_full_table(tmp_path):
     assert worst.startswith("worst: client 137 (local)")
     assert "used prototypes of k = 20: 3-7, mean 5.0, fewest: client 0" in lines
     assert "distinct prototypes of k = 20: 15-20" in text
+    assert "train trajectories per client: 100-299, mean 199.5, fewest: client 0" in lines
+    assert "test trajectories per client: 30-36, mean 33.0, fewest: client 0" in lines
+    # Action a's share is highest at the last client c with c % 4 = a, 0.4 + c / 1000, and
+    # lowest at the client of 0.4 + c / 1000 highest elsewhere: (1 - 0.599) / 3 or (1 - 0.598) / 3.
+    (lowest,) = [line for line in lines if line.startswith("lowest over clients")]
+    (highest,) = [line for line in lines if line.startswith("highest over clients")]
+    assert lowest.split()[3:] == ["0.134", "0.134", "0.134", "0.134"]
+    assert highest.split()[3:] == ["0.596", "0.597", "0.598", "0.599"]
     full = tmp_path / METRICS_TABLE_FILE
     assert lines[-1] == f"every client's rows: {full}"
     table = full.read_text()

@@ -18,11 +18,11 @@ from fedskill.cli import main
 from fedskill.config import SOURCE_KEYS, ConfigError, config_from_dict
 from fedskill.data.sepsis import ACTION_SPACES, SurvivorPolicyReference, shipped_mdp
 from fedskill.data.source import SOURCES
-from fedskill.data.splits import split_trajectories
+from fedskill.data.splits import mean_action_label, split_trajectories
 from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.summary import format_table
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.train import build_federation, client_trajectories, load_source, prepare_run_dir, train
 
 needs_mdp = pytest.mark.skipif(
     importlib.util.find_spec("icu_sepsis") is None,
@@ -145,11 +145,24 @@ GRIDWORLD_METRICS = {
 }
 
 
+def _without_data(metrics: dict) -> dict:
+    """``metrics`` without each client's ``data`` block (which metrics.json gained later)."""
+    clients = {c: {key: row for key, row in rows.items() if key != "data"} for c, rows in metrics["clients"].items()}
+    return {**metrics, "clients": clients}
+
+
 def test_the_grid_world_trains_bit_for_bit_as_before_the_sources(tmp_path, one_thread):
     config = config_from_dict(TINY_GRIDWORLD)
     metrics = train(config, prepare_run_dir(config, tmp_path / "run"), progress=False)
-    assert metrics == GRIDWORLD_METRICS
-    assert (tmp_path / "run" / "metrics.json").read_text() == json.dumps(GRIDWORLD_METRICS, indent=2)
+    assert _without_data(metrics) == GRIDWORLD_METRICS
+    written = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert written == metrics
+    assert json.dumps(_without_data(written), indent=2) == json.dumps(GRIDWORLD_METRICS, indent=2)
+    # The default partition: 150 trajectories, 90 for training and 30 for test, in equal thirds.
+    for rows in metrics["clients"].values():
+        data = rows["data"]
+        assert (data["train_trajectories"], data["test_trajectories"]) == (30, 10)
+        assert len(data["action_share"]) == 4 and sum(data["action_share"]) == pytest.approx(1.0)
 
 
 TWO_SITES = SourceMetadata(
@@ -235,6 +248,88 @@ def test_any_sources_references_are_rows_of_the_metrics_under_their_names(two_si
     assert set(metrics) == {"average", "clients", "largest_feature"}
     assert metrics["largest_feature"] == {"jaccard": 1.0, "mi_auc": 1.0, "ma_auc": 1.0}
     assert "largest_feature" in format_table(metrics, tmp_path)
+
+
+# --- partitions -------------------------------------------------------------------------
+
+
+def _dirichlet(**federation) -> dict:
+    return {**TINY_GRIDWORLD, "federation": {**TINY_GRIDWORLD["federation"], "partition": "dirichlet", **federation}}
+
+
+def test_a_dirichlet_partition_deals_the_same_split_in_skewed_shares():
+    config = config_from_dict(_dirichlet())
+    source = load_source(config)
+    train_part, _, test_part = split_trajectories(source.trajectories, seed=config.data.seed)
+    parts = client_trajectories(source, config)
+    for clients, whole in zip(zip(*parts), (train_part, test_part)):
+        assert all(clients)
+        assert sorted(t.id for client in clients for t in client) == [t.id for t in whole]
+    assert len({len(client_train) for client_train, _ in parts}) > 1  # sizes differ, unlike the iid thirds
+    ids = [[[t.id for t in part] for part in client] for client in parts]
+    assert [[[t.id for t in part] for part in client] for client in client_trajectories(source, config)] == ids
+
+    # Each client's test part is drawn in its training part's shares of each mean-action bin.
+    def bin_share(mine: list[Trajectory], whole: list[Trajectory], label: int) -> tuple[float, int]:
+        in_bin = sum(mean_action_label(t) == label for t in whole)
+        return sum(mean_action_label(t) == label for t in mine) / in_bin, in_bin
+
+    for client_train, client_test in parts:
+        for label in {mean_action_label(t) for t in train_part}:
+            (in_train, n_train), (in_test, n_test) = (
+                bin_share(client_train, train_part, label),
+                bin_share(client_test, test_part, label),
+            )
+            assert abs(in_train - in_test) <= 1 / n_train + 1 / n_test  # each within 1/n of the share (rounding)
+
+
+def test_dirichlet_is_refused_for_a_source_that_assigns_sites(two_sites):
+    config = two_sites()
+    config = dataclasses.replace(config, federation=dataclasses.replace(config.federation, partition="dirichlet"))
+    with pytest.raises(
+        ConfigError,
+        match="^federation.partition dirichlet: data.source two_sites assigns its trajectories to 2 sites, "
+        "and each site keeps its own; remove federation.partition to train on the sites$",
+    ):
+        build_federation(config)
+
+
+def test_a_dirichlet_alpha_that_leaves_a_client_empty_is_a_one_line_error(run_cli, tmp_path):
+    """The grid-world's trajectories fall in two mean-action bins: with a tiny alpha each bin
+    goes to one client, and the third never gets a trajectory."""
+    config = tmp_path / "c.yaml"
+    config.write_text(yaml.safe_dump(_dirichlet(dirichlet_alpha=1e-3)))
+    result = run_cli("train", "--config", config, "--out", tmp_path / "run", "--no-progress")
+    assert (result.returncode, result.stdout) == (2, "")
+    assert result.stderr == (
+        "error: federation.partition dirichlet: none of 100 draws of Dirichlet(0.001) shares gave each of the "
+        "3 clients a training and a test trajectory; raise federation.dirichlet_alpha, or ask the source for "
+        "more trajectories\n"
+    )
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
+def test_each_clients_data_is_in_its_metrics_and_not_in_the_servers_view(tmp_path):
+    """A secure run: the server's files hold neither a client's counts nor its action share;
+    of the counts it decodes only the sum, as the FedAvg weight of the weights' sum."""
+    config = config_from_dict({**_dirichlet(rounds=1), "secagg": {"enabled": True}})
+    run_dir = prepare_run_dir(config, tmp_path / "run")
+    metrics = train(config, run_dir, progress=False)
+    federation = build_federation(config)
+    for client in federation.clients:
+        data = metrics["clients"][str(client.id)]["data"]
+        assert data["train_trajectories"] == len(client.train_trajectories)
+        assert data["test_trajectories"] == len(client.test_trajectories)
+        steps = np.concatenate([t.actions for t in client.train_trajectories])
+        assert data["action_share"] == pytest.approx(np.bincount(steps, minlength=4) / len(steps))
+    counts = [rows["data"]["train_trajectories"] for rows in metrics["clients"].values()]
+    assert len(set(counts)) > 1
+    views = [json.loads(path.read_text()) for path in sorted((run_dir / "server_view").glob("*.json"))]
+    assert views and not any(key in json.dumps(view) for view in views for key in ("action_share", "_trajectories"))
+    (weights,) = [view for view in views if view["purpose"].endswith("/weights")]
+    assert weights["decoded_sum"][-1] == pytest.approx(sum(counts))  # the total only
 
 
 def test_too_few_trajectories_for_the_clients_is_a_one_line_config_error(run_cli, tmp_path):
