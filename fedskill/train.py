@@ -54,7 +54,7 @@ from fedskill.data.splits import (
     split_trajectories,
 )
 from fedskill.data.types import SourceData, SourceMetadata, Trajectory
-from fedskill.data.windows import stacked_windows
+from fedskill.data.windows import scored_steps
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.dropout import DropoutInjector
@@ -339,11 +339,6 @@ def _restore_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Pat
 # --- evaluation --------------------------------------------------------------------------
 
 
-def _test_steps(trajectories: list[Trajectory], m: int) -> tuple[np.ndarray, np.ndarray]:
-    """The model's input windows and the true actions of every step, in order."""
-    return stacked_windows(trajectories, m), np.concatenate([t.actions for t in trajectories])
-
-
 def _model_metrics(
     model: FedSkillModel, shared: np.ndarray, prototypes: np.ndarray, windows: np.ndarray, actions: np.ndarray
 ) -> dict[str, float]:
@@ -377,7 +372,7 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     scores: dict[str, list[dict[str, float]]] = {row: [] for row in rows}
     for client in federation.clients:
         evaluated = federation.source.metadata.evaluated(client.test_trajectories)
-        windows, actions = _test_steps(evaluated, m)
+        windows, actions = scored_steps(evaluated, m)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
         local_metrics = _model_metrics(model, server.shared, projections[client.id].prototypes, windows, actions)
         clients[str(client.id)] = {

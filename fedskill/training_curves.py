@@ -33,7 +33,7 @@ from fedskill.client import Client
 from fedskill.config import Config, dp_loss_settings
 from fedskill.data.segments import segment_batch
 from fedskill.data.types import Trajectory
-from fedskill.data.windows import stacked_windows
+from fedskill.data.windows import scored_steps
 from fedskill.losses import LossTerms, fedskill_loss
 from fedskill.metrics import action_metrics
 from fedskill.model import FedSkillModel
@@ -69,9 +69,8 @@ def training_loss(model: FedSkillModel, client: Client, config: Config) -> dict[
 def validation_metrics(model: FedSkillModel, trajectories: Sequence[Trajectory], m: int) -> dict[str, float] | None:
     if not trajectories:
         return None
-    windows = torch.from_numpy(stacked_windows(trajectories, m))
-    actions = np.concatenate([t.actions for t in trajectories])
-    return action_metrics(actions, model.action_probabilities(windows).numpy())
+    windows, actions = scored_steps(trajectories, m)
+    return action_metrics(actions, model.action_probabilities(torch.from_numpy(windows)).numpy())
 
 
 def curve_point(

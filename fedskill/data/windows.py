@@ -29,3 +29,9 @@ def step_windows(states: np.ndarray, m: int) -> np.ndarray:
 def stacked_windows(trajectories: Sequence[Trajectory], m: int) -> np.ndarray:
     """Windows (N, m, d) of every step of the trajectories, concatenated in order."""
     return np.concatenate([step_windows(t.states, m) for t in trajectories])
+
+
+def scored_steps(trajectories: Sequence[Trajectory], m: int) -> tuple[np.ndarray, np.ndarray]:
+    """What a model is scored on: the windows of every step (``stacked_windows``) and the
+    actions taken at those steps, in the same order."""
+    return stacked_windows(trajectories, m), np.concatenate([t.actions for t in trajectories])
