@@ -3,7 +3,7 @@ Dirichlet label-skew partition, its FedSkill local model against the same client
 alone. Prints JSON.
 
     python benchmarks/noniid.py [--config configs/sepsis.yaml] [--rounds N] [--alpha 0.4]
-                                [--out-root DIR] [--out FILE.json]
+                                [--seed S] [--alone-seeds S ...] [--out-root DIR] [--out FILE.json]
 
 1. The federated run: the configuration with ``federation.partition: dirichlet`` and
    ``federation.dirichlet_alpha`` (default 0.4, the paper's, over the configuration's
@@ -13,7 +13,9 @@ alone. Prints JSON.
    training steps.
 3. The same client alone: a one-client FedSkill run (no secure aggregation: there is no sum
    to hide) on exactly that client's training and test trajectories, with the same model,
-   local epochs and rounds.
+   local epochs and rounds; with ``--alone-seeds``, again with other training seeds (model
+   initialisation, batch order) on the same split, to show the spread training randomness
+   alone gives.
 
 Both models are scored as ``train`` scores them: on the client's test trajectories the
 source evaluates on (sepsis: the survivors), with the source's exact references on the same
@@ -83,6 +85,17 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=Path("configs/sepsis.yaml"))
     parser.add_argument("--rounds", type=int, help="federated rounds of both runs (default: the config's)")
     parser.add_argument("--alpha", type=float, default=0.4, help="Dirichlet concentration (default 0.4)")
+    parser.add_argument(
+        "--seed", type=int, help="the run's seed: partition, model init, training order (default: the config's)"
+    )
+    parser.add_argument(
+        "--alone-seeds",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="S",
+        help="also train the client alone with these training seeds, on the same split",
+    )
     parser.add_argument("--out-root", type=Path, help="where the two run directories go (default: a new temp dir)")
     parser.add_argument("--out", type=Path, help="also write the JSON here")
     args = parser.parse_args()
@@ -90,6 +103,7 @@ def main() -> None:
     config = override(
         load_config(args.config),
         {
+            "seed": args.seed,
             "federation.rounds": args.rounds,
             "federation.partition": "dirichlet",
             "federation.dirichlet_alpha": args.alpha,
@@ -108,6 +122,14 @@ def main() -> None:
     alone_config = override(config, {"federation.clients": 1, "secagg.enabled": False})
     alone, alone_seconds = _timed_train(alone_config, root / "alone", build_federation(alone_config, parts))
 
+    # The same client alone again, with other training seeds (model initialisation and batch
+    # order) on the same split: how much of a difference training randomness alone makes.
+    alone_other_seeds = {}
+    for seed in args.alone_seeds:
+        again = override(alone_config, {"seed": seed})
+        metrics, _ = _timed_train(again, root / f"alone-seed{seed}", build_federation(again, parts))
+        alone_other_seeds[str(seed)] = metrics["clients"]["0"]["local"]
+
     references = [name for name in alone if name not in ("average", "clients")]
     result = {
         "config": str(args.config),
@@ -125,13 +147,14 @@ def main() -> None:
         # source's references on the same test steps.
         "federated": {kind: federated["clients"][skewed][kind] for kind in ("global", "local")},
         "alone": {kind: alone["clients"]["0"][kind] for kind in ("global", "local")},
+        "alone_local_with_other_training_seeds": alone_other_seeds,
         "references_on_this_client": {name: alone[name] for name in references},
         "federated_average_over_clients": federated["average"],
         "wall_seconds": {"federated": round(federated_seconds, 1), "alone": round(alone_seconds, 1)},
         "load_average_before": load_before,
         "load_average_after": _load_average(),
         "cpus": os.cpu_count(),
-        "run_dirs": {"federated": str(root / "federated"), "alone": str(root / "alone")},
+        "run_root": str(root),
     }
     text = json.dumps(result, indent=2)
     if args.out is not None:

@@ -61,7 +61,7 @@ def partition(trajectories: Sequence[Trajectory], n_clients: int, seed: int = 0)
 
 def mean_action_label(trajectory: Trajectory) -> int:
     """The label a trajectory is binned by in :func:`dirichlet_partition`: its mean action
-    rounded to the nearest action id, halves up (mean 1.5 -> 2), as ``floor(mean + 0.5)``."""
+    rounded to the nearest action id, halves up (2.5 -> 3, where numpy.rint gives 2): ``floor(mean + 0.5)``."""
     return int(np.floor(trajectory.actions.mean() + 0.5))
 
 

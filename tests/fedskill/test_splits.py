@@ -50,12 +50,8 @@ def _mean_skew(clients: list[list[Trajectory]]) -> float:
 
 
 def test_the_label_is_the_mean_action_rounded_half_up():
-    assert [mean_action_label(_trajectory(0, actions)) for actions in ([0, 0, 1], [0, 1, 1], [1, 2], [3, 4])] == [
-        0,
-        1,
-        2,
-        4,
-    ]
+    labels = [mean_action_label(_trajectory(0, actions)) for actions in ([0, 0, 1], [0, 1, 1], [2, 3], [3, 4])]
+    assert labels == [0, 1, 3, 4]  # 2.5 -> 3, not numpy's half-to-even 2
 
 
 def test_the_action_share_is_the_share_of_steps():
