@@ -309,7 +309,6 @@ def test_a_dirichlet_alpha_that_leaves_a_client_empty_is_a_one_line_error(run_cl
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.slow
 @pytest.mark.usefixtures("one_thread")
 def test_each_clients_data_is_in_its_metrics_and_not_in_the_servers_view(tmp_path):
     """A secure run: the server's files hold neither a client's counts nor its action share;
