@@ -3,7 +3,8 @@
 Each ``aggregate`` call is one protocol instance (fresh session id, fresh keys) over the
 given clients, a subset of the roster: the whole federation's client ids, fixed for the
 run. Client ids are arbitrary ints; they are mapped to protocol indices in sorted order,
-and each id keeps one long-term Ed25519 identity across instances. The instance runs
+and each id keeps one long-term Ed25519 identity across instances: the caller's (a site's
+own key) or, by default, a fresh one. The instance runs
 in-process through :mod:`privacy.secagg.simulation`; a network runtime would carry the
 same messages.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from privacy.aggregation import AggregateResult
 
@@ -52,6 +54,13 @@ class SecureAggregator:
     - ``seed``: fixes the stochastic rounding of every instance, for reproducible
       experiments; secrets never depend on it, nor does the sparse graph (derived from
       the advertised keys).
+    - ``identities``: client id -> that client's long-term Ed25519 private key, for every
+      roster id (default: fresh keys, made here). Only the in-process clients use them:
+      this class runs the clients as well as the server.
+    - ``public_keys``: client id -> the raw Ed25519 public key the server and the other
+      clients check that client's signatures against, for every roster id: the roster the
+      sites exchanged (default: the identities' own). A client whose key is not the one
+      listed fails the protocol's signature checks (:class:`BadSignature`).
 
     An instance that falls below the threshold or the floor raises :class:`ThresholdError`.
     """
@@ -65,6 +74,8 @@ class SecureAggregator:
         on_instance: InstanceHook | None = None,
         participation: Mapping[int, ParticipationLog] | None = None,
         seed: int | None = None,
+        identities: Mapping[int, Ed25519PrivateKey] | None = None,
+        public_keys: Mapping[int, bytes] | None = None,
     ) -> None:
         self.roster = tuple(sorted(set(roster)))
         if len(self.roster) != len(roster):
@@ -81,7 +92,17 @@ class SecureAggregator:
             raise ConfigurationError(f"no participation log for roster clients {missing}")
         self._participation = participation
         self._seed = seed
-        self._identities = {client: crypto.new_identity_key() for client in self.roster}
+        if identities is None:
+            identities = {client: crypto.new_identity_key() for client in self.roster}
+        if public_keys is None:
+            public_keys = {client: crypto.public_bytes(key) for client, key in identities.items()}
+        for what, given in (("identities", identities), ("public keys", public_keys)):
+            if given.keys() != set(self.roster):
+                raise ConfigurationError(
+                    f"{what} are for client ids {sorted(given)}, not the roster's {list(self.roster)}"
+                )
+        self._identities = dict(identities)
+        self._public_keys = dict(public_keys)
         self._scheduled: Mapping[str, Iterable[int]] | None = None
         self.instances = 0
 
@@ -103,6 +124,7 @@ class SecureAggregator:
             federation_size=len(self.roster),
             seed=self._instance_seed(),
             identities=[self._identities[client] for client in ids],
+            roster=[self._public_keys[client] for client in ids],
             guards=None
             if self._participation is None
             else [UnmaskGuard(self._participation[client], purpose, ids) for client in ids],

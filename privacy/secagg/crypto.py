@@ -1,6 +1,8 @@
 """The cryptographic primitives the protocol is built from, all from ``cryptography``.
 
-- Identity: long-term Ed25519 keys; a roster maps client indices to public keys.
+- Identity: long-term Ed25519 keys; a roster maps client indices to public keys. A key
+  is stored as unencrypted PKCS#8 PEM (:func:`identity_to_pem`) and shown as the SHA-256
+  fingerprint of its raw public key (:func:`fingerprint`).
 - Key agreement: X25519; raw shared secrets are never used directly, only through
   HKDF-SHA256 with the session id as salt and the purpose and party ids as info.
 - Share encryption: AES-256-GCM, random 96-bit nonce, caller-supplied associated data.
@@ -24,7 +26,7 @@ import time
 
 import numpy as np
 from cryptography.exceptions import InvalidSignature, InvalidTag
-from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey, X25519PublicKey
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
@@ -45,6 +47,42 @@ def random_bytes(n: int) -> bytes:
 
 def new_identity_key() -> Ed25519PrivateKey:
     return Ed25519PrivateKey.from_private_bytes(random_bytes(KEY_BYTES))
+
+
+def identity_to_pem(key: Ed25519PrivateKey) -> bytes:
+    """The key as unencrypted PKCS#8 PEM.
+
+    An explicit, standard format rather than a Python object dump (pickle would run code
+    on load): ``openssl pkey`` reads it, and loading it back parses only a key. The file
+    is protected by its permissions, not by a passphrase (a site's process must start
+    unattended).
+    """
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def identity_from_pem(data: bytes) -> Ed25519PrivateKey:
+    """Inverse of :func:`identity_to_pem`; raises ``ValueError`` for anything but an Ed25519 key."""
+    try:
+        key = serialization.load_pem_private_key(data, password=None)
+    except (ValueError, TypeError) as err:  # TypeError: the PEM is encrypted
+        raise ValueError(f"not an unencrypted PEM private key ({err})") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise ValueError(f"a {type(key).__name__}, not an Ed25519 key")
+    return key
+
+
+def fingerprint(public_key: bytes) -> str:
+    """SHA-256 of a raw public key, as 16 colon-separated groups of 4 hex digits.
+
+    What two people compare, over the phone or on paper, to know they hold the same key
+    (as with SSH host keys and TLS certificates).
+    """
+    digest = hashes.Hash(hashes.SHA256())
+    digest.update(public_key)
+    hex_digits = digest.finalize().hex()
+    return ":".join(hex_digits[i : i + 4] for i in range(0, len(hex_digits), 4))
 
 
 def new_agreement_key() -> X25519PrivateKey:

@@ -139,11 +139,16 @@ def setup(
     federation_size: int | None = None,
     seed: int | None = None,
     identities: Sequence[Ed25519PrivateKey] | None = None,
+    roster: Sequence[bytes] | None = None,
     guards: Sequence[UnmaskGuard | None] | None = None,
 ) -> Deployment:
     """Check the configuration, then create the roster, the clients and the server.
 
     ``identities`` are long-term Ed25519 keys, one per client; fresh ones if omitted.
+    ``roster`` is the raw Ed25519 public keys, one per client, that the server and every
+    client check signatures against (default: the identities' own). Only the clients see
+    the identities; the server sees the roster. A roster key that is not its client's
+    makes that client's signatures fail the protocol's checks.
     ``guards`` are the clients' participation checks (:class:`UnmaskGuard`), one per
     client (None: no check).
     ``federation_size`` is the number of clients in the whole federation (default: these
@@ -163,11 +168,16 @@ def setup(
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
     if guards is None:
         guards = [None] * num_clients
-    if len(identities) != num_clients or len(guards) != num_clients:
-        raise ConfigurationError(f"{len(identities)} identities and {len(guards)} guards for {num_clients} clients")
+    if roster is None:
+        roster = [crypto.public_bytes(key) for key in identities]
+    if not len(identities) == len(roster) == len(guards) == num_clients:
+        raise ConfigurationError(
+            f"{len(identities)} identities, {len(roster)} roster keys and {len(guards)} guards"
+            f" for {num_clients} clients"
+        )
     config = SessionConfig(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
-        roster=tuple(crypto.public_bytes(key) for key in identities),
+        roster=tuple(roster),
         federation_size=num_clients if federation_size is None else federation_size,
         threshold_spec=params.threshold,
         graph=params.graph,

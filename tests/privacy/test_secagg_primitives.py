@@ -1,20 +1,31 @@
-"""Building blocks of secure aggregation: Shamir, fixed point, graph, PRG, wire format."""
+"""Building blocks of secure aggregation: Shamir, fixed point, graph, PRG, identity keys, wire format."""
 
 from __future__ import annotations
 
+import hashlib
 import math
 import random
 import secrets
 
 import numpy as np
 import pytest
+from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from privacy.secagg import SecAggParams, shamir, simulate
 from privacy.secagg.constants import SERVER, SESSION_ID_BYTES, VERSION
-from privacy.secagg.crypto import MaskExpander, random_bytes
+from privacy.secagg.crypto import (
+    MaskExpander,
+    fingerprint,
+    identity_from_pem,
+    identity_to_pem,
+    new_agreement_key,
+    new_identity_key,
+    public_bytes,
+    random_bytes,
+)
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.errors import (
     ConfigurationError,
@@ -260,6 +271,32 @@ def test_mask_is_aes_ctr_keystream_and_subtract_undoes_add(dtype):
     expander.subtract(accumulator, seed)
     assert np.array_equal(accumulator, np.arange(1000, dtype=dtype))
     assert expander.bytes_generated == 2 * 1000 * dtype.itemsize
+
+
+# -- identity keys --------------------------------------------------------------------
+
+
+def test_identity_pem_round_trips_and_refuses_other_keys():
+    key = new_identity_key()
+    pem = identity_to_pem(key)
+    assert pem.startswith(b"-----BEGIN PRIVATE KEY-----\n")
+    assert public_bytes(identity_from_pem(pem)) == public_bytes(key)
+    x25519_pem = new_agreement_key().private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+    with pytest.raises(ValueError, match="not an Ed25519 key"):
+        identity_from_pem(x25519_pem)
+    with pytest.raises(ValueError, match="not an unencrypted PEM private key"):
+        identity_from_pem(pem[:40])
+
+
+def test_fingerprint_is_the_grouped_sha256_of_the_raw_public_key():
+    key = public_bytes(new_identity_key())
+    shown = fingerprint(key)
+    groups = shown.split(":")
+    assert len(groups) == 16 and all(len(group) == 4 for group in groups)
+    assert "".join(groups) == hashlib.sha256(key).hexdigest()
+    assert fingerprint(public_bytes(new_identity_key())) != shown
 
 
 # -- wire format ----------------------------------------------------------------------

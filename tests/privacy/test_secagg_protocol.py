@@ -10,6 +10,7 @@ from scipy import stats
 
 from privacy.aggregation import PlaintextAggregator
 from privacy.secagg import (
+    BadSignature,
     ConfigurationError,
     InputError,
     SecAggParams,
@@ -17,6 +18,7 @@ from privacy.secagg import (
     ServerView,
     ThresholdError,
     WrapAroundError,
+    crypto,
     rounding_generator,
     simulate,
 )
@@ -263,6 +265,32 @@ def test_secure_aggregator_matches_plaintext_and_maps_ids():
     first, second = instances[0][2], instances[1][2]
     assert first.roster == second.roster and first.session_id != second.session_id  # long-term identities
     assert first.threshold == second.threshold == 4
+
+
+def test_secure_aggregator_signs_with_the_given_identities_and_verifies_the_given_public_keys():
+    identities = {cid: crypto.new_identity_key() for cid in (5, 8, 13, 21)}
+    public_keys = {cid: crypto.public_bytes(key) for cid, key in identities.items()}
+    inputs = {cid: np.array([cid, -1.0, 0.5 * cid]) for cid in identities}  # on the fixed-point grid: exact
+    instances = []
+    aggregator = SecureAggregator(
+        roster=sorted(identities),
+        identities=identities,
+        public_keys=public_keys,
+        on_instance=lambda purpose, ids, r: instances.append(r),
+    )
+    result = aggregator.aggregate(inputs, purpose="weights")
+    assert np.array_equal(result.sum, np.sum(list(inputs.values()), axis=0)) and result.included == (5, 8, 13, 21)
+    assert instances[0].roster == tuple(public_keys[cid] for cid in (5, 8, 13, 21))
+
+    # The roster lists another key for client 13: its signature no longer verifies.
+    forged = public_keys | {13: crypto.public_bytes(crypto.new_identity_key())}
+    impostor = SecureAggregator(roster=sorted(identities), identities=identities, public_keys=forged)
+    with pytest.raises(BadSignature, match="advertised keys"):
+        impostor.aggregate(inputs, purpose="weights")
+    with pytest.raises(ConfigurationError, match="identities are for client ids"):
+        SecureAggregator(roster=[5, 8, 13, 21, 34], identities=identities)
+    with pytest.raises(ConfigurationError, match="public keys are for client ids"):
+        SecureAggregator(roster=sorted(identities), public_keys={5: public_keys[5]})
 
 
 def test_secure_aggregator_sparse_graph():
