@@ -18,6 +18,8 @@ from fedskill.config import ConfigError, load_config, override
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
+from fedskill.deploy.roster import RosterError, build_roster, position_of, read_roster, write_roster
+from fedskill.deploy.site import IDENTITY_FILE, PUBLIC_FILE, SiteError, init_site, load_site, public_entry_file
 from fedskill.dp_client import public_units
 from fedskill.explain import FORMATS as EXPLAIN_FORMATS
 from fedskill.summary import format_table
@@ -103,6 +105,20 @@ def _parser() -> argparse.ArgumentParser:
     explain.add_argument(
         "--out", type=Path, help="the page or the folder to write (default: numbered, in the client's directory)"
     )
+    site = commands.add_parser("site", help="a site's own identity, and the roster of every site's public key")
+    site_commands = site.add_subparsers(dest="site_command", metavar="{init,roster,check}", required=True)
+    init = site_commands.add_parser("init", help="at a site: create its directory and long-term identity key")
+    init.add_argument("--data", type=Path, required=True, metavar="PATH", help="the site's data (an existing path)")
+    init.add_argument("--out", type=Path, required=True, metavar="SITE_DIR", help="the site directory (new or empty)")
+    init.add_argument("--name", help="the site's name in the roster (default: SITE_DIR's name)")
+    roster = site_commands.add_parser("roster", help="at the coordinator: the roster of the sites' public entries")
+    roster.add_argument(
+        "entries", type=Path, nargs="+", metavar="PUBLIC", help=f"a site's {PUBLIC_FILE} or directory, in id order"
+    )
+    roster.add_argument("--out", type=Path, required=True, metavar="ROSTER", help="the roster file (a new file)")
+    check_roster_command = site_commands.add_parser("check", help="at a site: check the roster it was sent")
+    check_roster_command.add_argument("site_dir", type=Path, metavar="SITE_DIR")
+    check_roster_command.add_argument("roster", type=Path, metavar="ROSTER")
     return parser
 
 
@@ -262,13 +278,54 @@ def _explain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _site_init(args: argparse.Namespace) -> int:
+    site = init_site(args.out, args.data, args.name)
+    directory, tool = shlex.quote(str(site.path)), self_command()
+    print(f"site {site.record.name!r} created in {site.path}")
+    print(f"public key:  {site.record.public_key}")
+    print(f"fingerprint: {site.record.fingerprint}")
+    print(f"private key: {site.path / IDENTITY_FILE} (mode 0600): it stays here; never copy, send or print it")
+    print(
+        f"next: send {site.path / PUBLIC_FILE} to the coordinator, and confirm the fingerprint with them"
+        " by a second channel you trust (phone, in person)"
+    )
+    print(f"then check the roster they send back: {tool} site check {directory} ROSTER")
+    return 0
+
+
+def _site_roster(args: argparse.Namespace) -> int:
+    roster = build_roster(public_entry_file(path) for path in args.entries)
+    write_roster(roster, args.out)
+    print(f"roster of {len(roster.entries)} sites written to {args.out} (client id, name, fingerprint):")
+    for client, entry in enumerate(roster.entries):
+        print(f"  {client}  {entry.name}  {entry.fingerprint}")
+    print(f"next: send it to every site; each checks it with: {self_command()} site check SITE_DIR {args.out}")
+    return 0
+
+
+def _site_check(args: argparse.Namespace) -> int:
+    site, roster = load_site(args.site_dir), read_roster(args.roster)
+    me = position_of(roster, site.entry, str(args.roster))
+    print(f"{args.roster}: lists this site ({site.record.name}) as client {me} of {len(roster.entries)}")
+    print("compare each fingerprint with the one that site gave you by a channel you trust:")
+    for client, entry in enumerate(roster.entries):
+        print(f"  {client}  {entry.name}  {entry.fingerprint}{'  (this site)' if client == me else ''}")
+    return 0
+
+
+SITE_COMMANDS = {"init": _site_init, "roster": _site_roster, "check": _site_check}
+
+
+def _site(args: argparse.Namespace) -> int:
+    return SITE_COMMANDS[args.site_command](args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"train": _train, "audit": _audit, "report": _report, "data": _data, "explain": _explain}[args.command](
-            args
-        )
-    except (ConfigError, DataFileError, RunDirError, NotARunDir) as err:
+        commands = {"train": _train, "audit": _audit, "report": _report, "data": _data, "explain": _explain}
+        return (commands | {"site": _site})[args.command](args)
+    except (ConfigError, DataFileError, RunDirError, NotARunDir, SiteError, RosterError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:  # `train` says where it stopped; `audit` and `report` have nothing to resume
