@@ -4,8 +4,9 @@ Each ``aggregate`` call is one protocol instance (fresh session id, fresh keys) 
 given clients, a subset of the roster: the whole federation's client ids, fixed for the
 run. Client ids are arbitrary ints; they are mapped to protocol indices in sorted order,
 and each id keeps one long-term Ed25519 identity across instances: the caller's (a site's
-own key) or, by default, a fresh one. The instance runs in-process through
-:mod:`privacy.secagg.simulation`; a network runtime would carry the same messages.
+own key, see ``docs/deployment.md``) or, by default, a fresh one. The instance runs
+in-process through :mod:`privacy.secagg.simulation`; a network runtime would carry the
+same messages.
 """
 
 from __future__ import annotations
