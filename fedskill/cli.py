@@ -116,9 +116,9 @@ def _parser() -> argparse.ArgumentParser:
         "entries", type=Path, nargs="+", metavar="PUBLIC", help=f"a site's {PUBLIC_FILE} or directory, in id order"
     )
     roster.add_argument("--out", type=Path, required=True, metavar="ROSTER", help="the roster file (a new file)")
-    check_roster_command = site_commands.add_parser("check", help="at a site: check the roster it was sent")
-    check_roster_command.add_argument("site_dir", type=Path, metavar="SITE_DIR")
-    check_roster_command.add_argument("roster", type=Path, metavar="ROSTER")
+    site_check = site_commands.add_parser("check", help="at a site: check the roster it was sent")
+    site_check.add_argument("site_dir", type=Path, metavar="SITE_DIR")
+    site_check.add_argument("roster", type=Path, metavar="ROSTER")
     return parser
 
 
@@ -299,7 +299,8 @@ def _site_roster(args: argparse.Namespace) -> int:
     print(f"roster of {len(roster.entries)} sites written to {args.out} (client id, name, fingerprint):")
     for client, entry in enumerate(roster.entries):
         print(f"  {client}  {entry.name}  {entry.fingerprint}")
-    print(f"next: send it to every site; each checks it with: {self_command()} site check SITE_DIR {args.out}")
+    check = f"{self_command()} site check SITE_DIR {shlex.quote(str(args.out))}"
+    print(f"next: send it to every site; each checks it with: {check}")
     return 0
 
 
@@ -323,8 +324,15 @@ def _site(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        commands = {"train": _train, "audit": _audit, "report": _report, "data": _data, "explain": _explain}
-        return (commands | {"site": _site})[args.command](args)
+        commands = {
+            "train": _train,
+            "audit": _audit,
+            "report": _report,
+            "data": _data,
+            "explain": _explain,
+            "site": _site,
+        }
+        return commands[args.command](args)
     except (ConfigError, DataFileError, RunDirError, NotARunDir, SiteError, RosterError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
