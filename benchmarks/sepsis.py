@@ -5,7 +5,7 @@
 
 Each run is ``fedskill-secure train --config configs/sepsis.yaml --seed S`` (and
 ``--epsilon E`` unless E is ``none``), one after the other in a subprocess, each in its own
-run directory under --out-root; a run directory that already holds a metrics.json is
+run directory under --out-root, with one torch thread (OMP_NUM_THREADS=1); a run directory that already holds a metrics.json is
 measured, not trained again, so an interrupted benchmark resumes. ``--seed`` sets the
 cohort, the split and the model's initialisation alike.
 
@@ -51,7 +51,10 @@ def train_run(run_dir: Path, config: Path, seed: int, epsilon: str, rounds: int 
         command += ["--rounds", str(rounds)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    # One thread per run: torch's intra-op threads spin at barriers, and on a machine whose
+    # cores are shared with other jobs a descheduled thread stalls every operation.
+    environment = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, env=environment)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
