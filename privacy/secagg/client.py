@@ -166,6 +166,14 @@ class Client:
         """SHA-256 digests of the server messages this client accepted: its replay guard."""
         return self._accepted
 
+    def resume(self, state: ClientState, accepted: frozenset[bytes]) -> None:
+        """Continue an instance from a saved state and replay guard (:mod:`privacy.secagg.snapshot`).
+
+        A deployed client runs in a fresh process for every stage; this puts back what
+        the previous stage's process left, so the next message meets the same checks.
+        """
+        self.state, self._accepted = state, accepted
+
     # -- entry points -------------------------------------------------------------------
 
     def advertise_keys(self) -> bytes:

@@ -126,7 +126,10 @@ class SessionConfig:
 
     def topology(self, entries: Sequence[KeyEntry]) -> Topology:
         """The graph of this instance, from the advertised keys; checked before it is returned."""
-        digest = key_set_digest(self.session_id, entries)
+        return self.topology_of(key_set_digest(self.session_id, entries))
+
+    def topology_of(self, digest: bytes) -> Topology:
+        """The graph derived from a key-set digest (a client resuming from a snapshot keeps only the digest)."""
         graph = derive_graph(self.num_clients, self.degree, digest)  # checked: symmetric, regular, connected
         check_threshold(self.threshold, graph.neighbourhood_size)  # hence a majority of every neighbourhood
         return Topology(digest, graph)

@@ -132,6 +132,28 @@ class Deployment:
     setup_seconds: float = 0.0
 
 
+def new_session(
+    params: SecAggParams, roster: Sequence[bytes], length: int, *, federation_size: int | None = None
+) -> SessionConfig:
+    """The checked public parameters of a fresh instance: a new session id, ``roster``'s
+    Ed25519 public keys as clients 0..n-1, vectors of ``length`` coordinates.
+
+    ``federation_size`` defaults to the roster's size. The server of a deployment calls this
+    itself and sends the result to the clients (:func:`snapshot.encode_config`).
+    """
+    num_clients = len(roster)
+    return SessionConfig(
+        session_id=crypto.random_bytes(SESSION_ID_BYTES),
+        roster=tuple(roster),
+        federation_size=num_clients if federation_size is None else federation_size,
+        threshold_spec=params.threshold,
+        graph=params.graph,
+        degree=params.degree_for(num_clients),
+        encoding=params.encoding(num_clients),
+        length=length,
+    )
+
+
 def setup(
     inputs: Sequence[np.ndarray],
     params: SecAggParams,
@@ -158,23 +180,14 @@ def setup(
     first = check_vector(inputs[0])
     vectors = [first] + [check_vector(x, first.shape[0]) for x in inputs[1:]]
     num_clients = len(vectors)
-    degree = params.degree_for(num_clients)
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
     if guards is None:
         guards = [None] * num_clients
     if len(identities) != num_clients or len(guards) != num_clients:
         raise ConfigurationError(f"{len(identities)} identities and {len(guards)} guards for {num_clients} clients")
-    config = SessionConfig(
-        session_id=crypto.random_bytes(SESSION_ID_BYTES),
-        roster=tuple(crypto.public_bytes(key) for key in identities),
-        federation_size=num_clients if federation_size is None else federation_size,
-        threshold_spec=params.threshold,
-        graph=params.graph,
-        degree=degree,
-        encoding=params.encoding(num_clients),
-        length=vectors[0].shape[0],
-    )
+    roster = tuple(crypto.public_bytes(key) for key in identities)
+    config = new_session(params, roster, vectors[0].shape[0], federation_size=federation_size)
     clients = [
         Client(config, i, identities[i], vectors[i], rounding_generator(seed, i), guards[i]) for i in range(num_clients)
     ]

@@ -93,10 +93,10 @@ def pack_ids(ids: Sequence[int]) -> bytes:
 
 
 class Writer:
-    """Collects the parts of one message."""
+    """Collects the parts of one message (or, without a header, of another record such as a client snapshot)."""
 
-    def __init__(self, header: Header) -> None:
-        self._parts: list[bytes | memoryview] = [HEADER.pack([(MAGIC, VERSION, *header)])]
+    def __init__(self, header: Header | None = None) -> None:
+        self._parts: list[bytes | memoryview] = [] if header is None else [HEADER.pack([(MAGIC, VERSION, *header)])]
 
     def getvalue(self) -> bytes:
         return b"".join(self._parts)
