@@ -1,0 +1,284 @@
+"""One secure aggregation instance on Flower's deployment runtime: the ServerApp and the ClientApp.
+
+The parties are the project's own (:mod:`privacy.secagg`): the ServerApp drives one
+:class:`Server` and each site's ClientApp one :class:`Client`. Flower only carries their
+byte messages, each inside a ``ConfigRecord`` of a ``query.secagg`` message:
+
+- Each stage is one broadcast and its replies (``Grid.send_and_receive`` with the stage's
+  timeout). AdvertiseKeys is opened by the session configuration (the same to every
+  node); every later stage by the server's message to each client. A site whose reply
+  does not arrive in time, arrives as an error (its SuperNode is gone, its ClientApp
+  failed), or is refused by the server, has dropped out of this instance; the protocol's
+  recovery (Shamir unmasking of its pairwise masks) completes the sum if enough remain.
+- A node becomes client i by advertising keys signed by roster key i; the server then
+  keeps that node as client i's channel for the rest of the instance.
+- The SuperNode runs a fresh ClientApp process for every message, so the client's state
+  between stages is its snapshot (:mod:`privacy.secagg.snapshot`) in the node's
+  ``context.state``, which stays at the site. Protocol stages import no torch.
+
+The ServerApp writes to ``out-dir``: ``sum.npy`` (the decoded sum, if the instance
+completed), ``view.bin`` (:class:`ServerView`: every message the server received),
+``result.json`` (status, included clients, per-stage seconds, bytes and dropouts) and
+``progress.jsonl`` (one line as each stage is opened).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from flwr.app import ConfigRecord, Context, Message, RecordDict
+from flwr.clientapp import ClientApp
+from flwr.serverapp import Grid, ServerApp
+
+from privacy.secagg import SecAggError, SecAggParams, ServerView, ThresholdError
+from privacy.secagg.client import Client
+from privacy.secagg.config import SessionConfig
+from privacy.secagg.constants import Stage
+from privacy.secagg.encoding import check_vector
+from privacy.secagg.errors import ConfigurationError
+from privacy.secagg.server import Server
+from privacy.secagg.simulation import new_session, rounding_generator
+from privacy.secagg.snapshot import decode_config, encode_config, restore_client, snapshot_client
+from privacy.secagg.wire import read_header
+
+from .site import SiteError, load_identity, load_input, public_key, read_roster
+
+ACTION = "query.secagg"
+RECORD = "secagg"  # the ConfigRecord carrying the protocol's bytes, in messages and in context.state
+SITE_DIR_KEY = "site-dir"  # the SuperNode's --node-config key naming its site directory
+
+server_app = ServerApp()
+client_app = ClientApp()
+
+
+# -- the server ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    """The ServerApp's run config (``[tool.flwr.app.config]`` in app/pyproject.toml, overridable)."""
+
+    out_dir: Path
+    roster: Path
+    length: int  # coordinates of the vectors
+    stage_timeout: float  # seconds a stage waits for replies; who has not answered has dropped
+    nodes_timeout: float  # seconds to wait for the roster's SuperNodes to connect
+    params: SecAggParams
+
+    @classmethod
+    def from_run_config(cls, run_config: dict[str, Any]) -> "ServerSettings":
+        def path(key: str) -> Path:
+            value = str(run_config.get(key, ""))
+            if not value:
+                raise ConfigurationError(f"run config {key!r} must name a path")
+            return Path(value)
+
+        def positive(key: str) -> float:
+            value = float(run_config[key])
+            if not value > 0:
+                raise ConfigurationError(f"run config {key!r} must be positive, not {value}")
+            return value
+
+        return cls(
+            out_dir=path("out-dir"),
+            roster=path("roster"),
+            length=int(positive("length")),
+            stage_timeout=positive("stage-timeout"),
+            nodes_timeout=positive("nodes-timeout"),
+            params=SecAggParams(
+                threshold=float(run_config["threshold"]),
+                graph=str(run_config["graph"]),
+                clip=float(run_config["clip"]),
+                bits=int(run_config["bits"]),
+            ),
+        )
+
+
+@dataclass
+class StageRecord:
+    """What happened in one stage, for result.json and the benchmark."""
+
+    seconds: float = 0.0
+    sent: dict[int, int] = field(default_factory=dict)  # node -> bytes of the server's message to it
+    received: dict[int, int] = field(default_factory=dict)  # node -> bytes of its reply
+    client_seconds: dict[int, float] = field(default_factory=dict)  # node -> its ClientApp's seconds
+    failed: dict[int, str] = field(default_factory=dict)  # node -> why it dropped (error reply, refusal)
+    accepted: tuple[int, ...] = ()  # client indices whose message the server accepted
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "seconds": self.seconds,
+            "sent_bytes": _by_node(self.sent),
+            "received_bytes": _by_node(self.received),
+            "client_seconds": _by_node(self.client_seconds),
+            "failed": _by_node(self.failed),
+            "accepted": list(self.accepted),
+        }
+
+
+def _by_node(values: dict[int, Any]) -> dict[str, Any]:
+    return {str(node): value for node, value in sorted(values.items())}
+
+
+class InstanceDriver:
+    """Steps one :class:`Server` through the stages, as broadcasts and replies over ``grid``."""
+
+    def __init__(self, grid: Grid, config: SessionConfig, settings: ServerSettings) -> None:
+        self.grid = grid
+        self.config = config
+        self.settings = settings
+        self.server = Server(config)
+        self.node_of: dict[int, int] = {}  # client index -> node id, fixed by its signed advertised keys
+        self.stages: dict[str, StageRecord] = {}
+
+    def run(self, nodes: Iterable[int]) -> None:
+        """Run all stages; raises :class:`ThresholdError` if the instance must abort (nothing revealed)."""
+        opening = dict.fromkeys(nodes, {"config": encode_config(self.config)})
+        for stage in Stage:
+            downloads = self._stage(stage, opening)
+            opening = {self.node_of[client]: {"message": raw} for client, raw in downloads.items()}
+
+    def _stage(self, stage: Stage, opening: dict[int, dict[str, Any]]) -> dict[int, bytes]:
+        record = StageRecord()
+        self.stages[stage.label] = record
+        _progress(self.settings.out_dir, stage.label, sorted(opening))
+        started = time.perf_counter()
+        timeout = self.settings.stage_timeout
+        messages = [
+            self.grid.create_message(RecordDict({RECORD: ConfigRecord(content)}), ACTION, node, stage.label, ttl=timeout)
+            for node, content in opening.items()
+        ]
+        for node, content in opening.items():
+            record.sent[node] = sum(map(len, content.values()))
+        index_of = {node: client for client, node in self.node_of.items()}
+        for reply in self.grid.send_and_receive(messages, timeout=timeout):
+            node = reply.metadata.src_node_id
+            if reply.has_error():
+                record.failed[node] = f"error reply {reply.error.code}: {reply.error.reason}"
+                continue
+            answer = reply.content.config_records[RECORD]
+            raw = _bytes(answer, "message")
+            record.received[node] = len(raw)
+            record.client_seconds[node] = _number(answer, "seconds")
+            try:
+                sender = index_of[node] if stage is not Stage.ADVERTISE else read_header(raw)[0].sender
+                if stage is Stage.ADVERTISE and sender in self.node_of:
+                    raise SecAggError(f"client {sender} already advertised from node {self.node_of[sender]}")
+                self.server.receive(raw, sender)
+            except (SecAggError, KeyError) as error:
+                record.failed[node] = f"refused: {error}"
+                continue
+            if stage is Stage.ADVERTISE:
+                self.node_of[sender] = node
+        record.accepted = tuple(sorted(self.server.inbox))
+        try:
+            return self.server.close_stage()
+        finally:
+            record.seconds = time.perf_counter() - started
+
+
+def wait_for_nodes(grid: Grid, count: int, timeout: float) -> list[int]:
+    """The connected nodes, once ``count`` are there; a clear error after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        nodes = sorted(grid.get_node_ids())
+        if len(nodes) >= count:
+            return nodes
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{len(nodes)} of the roster's {count} SuperNodes connected within {timeout:.0f} s")
+        time.sleep(1.0)
+
+
+@server_app.main()
+def server_main(grid: Grid, context: Context) -> None:
+    settings = ServerSettings.from_run_config(dict(context.run_config))
+    settings.out_dir.mkdir(parents=True, exist_ok=True)
+    roster = read_roster(settings.roster)
+    config = new_session(settings.params, roster, settings.length)
+    started = time.perf_counter()
+    nodes = wait_for_nodes(grid, len(roster), settings.nodes_timeout)
+    waited = time.perf_counter() - started
+    driver = InstanceDriver(grid, config, settings)
+    result: dict[str, Any] = {"nodes_wait_seconds": waited, "num_clients": len(roster), "length": settings.length}
+    try:
+        driver.run(nodes)
+    except ThresholdError as error:
+        result |= {"status": "aborted", "reason": str(error)}
+    else:
+        output = driver.server.output()
+        np.save(settings.out_dir / "sum.npy", config.encoding.decode(output.integer_sum), allow_pickle=False)
+        result |= {"status": "completed", "included": list(output.included)}
+    result |= {
+        "seconds": time.perf_counter() - started,
+        "nodes": {str(client): node for client, node in sorted(driver.node_of.items())},
+        "stages": {label: record.as_json() for label, record in driver.stages.items()},
+    }
+    (settings.out_dir / "view.bin").write_bytes(ServerView(tuple(driver.server.view)).to_bytes())
+    (settings.out_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+
+
+def _progress(out_dir: Path, label: str, nodes: list[int]) -> None:
+    """One line per opened stage, written before its messages go out (tests and operators follow it)."""
+    with (out_dir / "progress.jsonl").open("a") as log:
+        log.write(json.dumps({"stage": label, "nodes": nodes, "time": time.time()}) + "\n")
+
+
+# -- the site -----------------------------------------------------------------------------
+
+
+@client_app.query("secagg")
+def client_answer(message: Message, context: Context) -> Message:
+    """Answer one stage with the site's own client, restored from and saved to ``context.state``."""
+    started = time.perf_counter()
+    site_dir = Path(str(context.node_config[SITE_DIR_KEY]))
+    request = message.content.config_records[RECORD]
+    identity = load_identity(site_dir)
+    if "config" in request:  # AdvertiseKeys is opened by the instance's configuration
+        raw_config = _bytes(request, "config")
+        config = decode_config(raw_config)
+        index = _roster_index(config, public_key(site_dir), site_dir)
+        client = Client(config, index, identity, _input(site_dir, config), rounding_generator(None, index))
+        reply = client.advertise_keys()
+    else:
+        saved = context.state.config_records[RECORD]
+        raw_config, index = _bytes(saved, "config"), int(_number(saved, "index"))
+        config = decode_config(raw_config)
+        data = _input(site_dir, config)
+        client = restore_client(_bytes(saved, "client"), config, index, identity, data, rounding_generator(None, index))
+        reply = client.handle(_bytes(request, "message"))
+    context.state[RECORD] = ConfigRecord({"config": raw_config, "index": index, "client": snapshot_client(client)})
+    answer = ConfigRecord({"message": reply, "seconds": time.perf_counter() - started})
+    return Message(RecordDict({RECORD: answer}), reply_to=message)
+
+
+def _roster_index(config: SessionConfig, own_key: bytes, site_dir: Path) -> int:
+    """This site's client index: the one place of its public key in the roster the server sent."""
+    places = [i for i, key in enumerate(config.roster) if key == own_key]
+    if len(places) != 1:
+        found = "is not in" if not places else f"appears {len(places)} times in"
+        raise SiteError(f"{site_dir}: this site's public key {found} the instance's roster; refusing to take part")
+    return places[0]
+
+
+def _input(site_dir: Path, config: SessionConfig) -> np.ndarray:
+    return check_vector(load_input(site_dir), config.length)
+
+
+def _number(record: ConfigRecord, key: str) -> float:
+    value = record[key]
+    if not isinstance(value, int | float):
+        raise SecAggError(f"{key!r} in the {RECORD} record is {type(value).__name__}, not a number")
+    return value
+
+
+def _bytes(record: ConfigRecord, key: str) -> bytes:
+    value = record[key]
+    if not isinstance(value, bytes):
+        raise SecAggError(f"{key!r} in the {RECORD} record is {type(value).__name__}, not bytes")
+    return value
