@@ -180,7 +180,9 @@ class LocalFederation:
 
     # -- running an app -------------------------------------------------------------------
 
-    def run(self, run_config: Mapping[str, str | int | float], *, app_dir: Path = APP_DIR, timeout: float) -> RunOutcome:
+    def run(
+        self, run_config: Mapping[str, str | int | float], *, app_dir: Path = APP_DIR, timeout: float
+    ) -> RunOutcome:
         """Run the Flower app in ``app_dir`` with ``run_config`` overrides; its status once it has ended.
 
         Raises :class:`FederationError` if the run is not accepted, does not end within
@@ -196,7 +198,8 @@ class LocalFederation:
         try:
             run_id = int(json.loads(submitted)["run-id"])
         except (ValueError, KeyError, TypeError):
-            raise FederationError(f"flwr run did not accept the app in {app_dir}: {submitted.strip()[-2000:]}") from None
+            reply = submitted.strip()[-2000:]
+            raise FederationError(f"flwr run did not accept the app in {app_dir}: {reply}") from None
         log = self.logs / f"run-{run_id}.log"
         remaining = max(1.0, timeout - (time.perf_counter() - started))
         self._cli(["flwr", "log", str(run_id), CONNECTION, "--stream"], timeout=remaining, output=log)
@@ -210,7 +213,7 @@ class LocalFederation:
     # -- helpers --------------------------------------------------------------------------
 
     def _spawn(self, name: str, command: list[str], log: Path, *, stderr: Path | None = None) -> _Process:
-        """Start ``command`` in a new session (its own process group), stdout to ``log``, stderr to ``stderr`` or the log."""
+        """Start ``command`` in its own session and process group; stdout to ``log``, stderr to ``stderr`` or it."""
         with log.open("ab") as out, (stderr or log).open("ab") as err:
             popen = subprocess.Popen(
                 command, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self._env,

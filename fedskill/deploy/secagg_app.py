@@ -28,6 +28,7 @@ import json
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -92,12 +93,22 @@ class ServerSettings:
             stage_timeout=positive("stage-timeout"),
             nodes_timeout=positive("nodes-timeout"),
             params=SecAggParams(
-                threshold=float(run_config["threshold"]),
+                threshold=_threshold(run_config["threshold"]),
                 graph=str(run_config["graph"]),
                 clip=float(run_config["clip"]),
                 bits=int(run_config["bits"]),
             ),
         )
+
+
+def _threshold(value: Any) -> int | float:
+    """A TOML integer is a count of clients; a string is a fraction of the roster, e.g. "2/3" (exact)."""
+    if isinstance(value, int):
+        return value
+    try:
+        return float(Fraction(str(value)))
+    except (ValueError, ZeroDivisionError):
+        raise ConfigurationError(f"run config 'threshold' must be a count or a fraction such as \"2/3\", not {value!r}")
 
 
 @dataclass
@@ -151,7 +162,7 @@ class InstanceDriver:
         started = time.perf_counter()
         timeout = self.settings.stage_timeout
         messages = [
-            self.grid.create_message(RecordDict({RECORD: ConfigRecord(content)}), ACTION, node, stage.label, ttl=timeout)
+            self.grid.create_message(_content(content), ACTION, node, stage.label, ttl=timeout)
             for node, content in opening.items()
         ]
         for node, content in opening.items():
@@ -268,6 +279,10 @@ def _roster_index(config: SessionConfig, own_key: bytes, site_dir: Path) -> int:
 
 def _input(site_dir: Path, config: SessionConfig) -> np.ndarray:
     return check_vector(load_input(site_dir), config.length)
+
+
+def _content(values: dict[str, Any]) -> RecordDict:
+    return RecordDict({RECORD: ConfigRecord(values)})
 
 
 def _number(record: ConfigRecord, key: str) -> float:
