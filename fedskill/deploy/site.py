@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -94,3 +95,17 @@ def read_roster(path: Path) -> tuple[bytes, ...]:
     if not keys:
         raise SiteError(f"{path}: the roster is empty")
     return tuple(keys)
+
+
+def create_sites(root: Path, inputs: Sequence[np.ndarray]) -> tuple[list[Path], Path]:
+    """Site directories ``root/site-i`` with fresh identities and ``inputs[i]``, and their roster
+    ``root/roster.txt`` (on one machine, standing in for the out-of-band exchange)."""
+    sites, keys = [], []
+    for i, vector in enumerate(inputs):
+        site = root / f"site-{i}"
+        keys.append(create_identity(site))
+        np.save(site / INPUT_FILE, np.asarray(vector, dtype=np.float64), allow_pickle=False)
+        sites.append(site)
+    roster = root / "roster.txt"
+    write_roster(roster, keys)
+    return sites, roster

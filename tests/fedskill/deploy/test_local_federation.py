@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fedskill.deploy.local import LocalFederation, _alive, processes_in_groups
-from fedskill.deploy.site import INPUT_FILE, create_identity, write_roster
+from fedskill.deploy.site import create_sites
 from privacy.secagg import ServerView
 from privacy.secagg.messages import MaskedInput, UnmaskResponse
 
@@ -30,14 +30,8 @@ def sites(tmp_path_factory):
     """Three site directories with identities and inputs exactly representable in the encoding."""
     root = tmp_path_factory.mktemp("federation")
     rng = np.random.default_rng(16)
-    dirs, keys, inputs = [], [], []
-    for i in range(SITES):
-        site = root / f"site-{i}"
-        keys.append(create_identity(site))
-        inputs.append(rng.integers(-(2**20), 2**20, LENGTH) / 2**10)  # multiples of 2^-10: no rounding
-        np.save(site / INPUT_FILE, inputs[-1])
-        dirs.append(site)
-    write_roster(root / "roster.txt", keys)
+    inputs = [rng.integers(-(2**20), 2**20, LENGTH) / 2**10 for _ in range(SITES)]  # multiples of 2^-10: no rounding
+    dirs, _ = create_sites(root, inputs)
     return root, dirs, inputs
 
 
