@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -64,3 +66,11 @@ def test_a_site_its_own_roster_does_not_list_is_refused(federation, tmp_path):
     (outsider_dir,), _ = create_sites(tmp_path / "elsewhere", [np.zeros(3)])
     with pytest.raises(RosterError, match="does not list this site's key"):
         client_index(config, roster, load_site(outsider_dir))
+
+
+def test_the_apps_import_no_torch():
+    """Flower starts a fresh ClientApp process for every stage: importing torch (several
+    seconds) in each would dominate a stage's time."""
+    probe = "import sys, fedskill.deploy.secagg_app; print(sorted(m for m in ('torch', 'opacus') if m in sys.modules))"
+    found = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert found.stdout.strip() == "[]"
