@@ -28,7 +28,7 @@ loss:
   reduction: mean
 federation:
   clients: 3
-  rounds: 40
+  rounds: 20             # chosen on the validation split (docs/sepsis.md)
   local_epochs: 3
   batch_size: 64
   lr: 0.01

@@ -8,6 +8,7 @@ column; `data export` and `train --data` refuse bad input with exit code 2, writ
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -297,7 +298,8 @@ def test_malformed_csv_is_refused_in_one_line(case, tmp_path):
     path = csv(tmp_path, *lines)
     with pytest.raises(DataFileError) as refused:
         load(path, **settings).load(0)
-    assert str(refused.value) == error.format(path=path)
+    # Arrow names the row of a parse error only when it reads on one thread.
+    assert re.sub(r"Row #\d+: ", "", str(refused.value)) == error.format(path=path)
 
 
 def _parquet(path: Path, **columns) -> Path:
