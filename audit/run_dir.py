@@ -19,7 +19,7 @@ import numpy as np
 
 from .findings import AuditDataError, Finding
 from .ledger import LedgerEntry, LedgerScan, scan_ledger
-from .schema import CONFIG_FILE, LEDGER_FILE, LedgerKind
+from .schema import CONFIG_FILE, DEFAULT_MODEL_KIND, LEDGER_FILE, MODEL_KINDS_WITH_PROTOTYPES, LedgerKind
 from .server_view import ServerViewFiles, load_server_view
 
 PROJECTION_ARRAYS = ("prototypes", "segment_index", "segment_windows", "representations")
@@ -56,6 +56,21 @@ class Run:
         start = self.run_start
         privacy = start.entry.get("privacy") if start else None
         return privacy if isinstance(privacy, dict) else {}
+
+    @property
+    def model_kind(self) -> str:
+        """run_start's ``config.model.kind``; ``DEFAULT_MODEL_KIND`` when the configuration
+        names none (it predates the key) or there is no readable run_start (check 1 fails)."""
+        start = self.run_start
+        config = start.entry.get("config") if start else None
+        model = config.get("model") if isinstance(config, dict) else None
+        kind = model.get("kind") if isinstance(model, dict) else None
+        return kind if isinstance(kind, str) else DEFAULT_MODEL_KIND
+
+    @property
+    def has_prototypes(self) -> bool:
+        """Whether the run's model has prototypes, and so a projection per client."""
+        return self.model_kind in MODEL_KINDS_WITH_PROTOTYPES
 
     @property
     def is_private(self) -> bool:

@@ -77,6 +77,17 @@ def checkpoint_name(rounds_done: int) -> str:
     return f"round_{rounds_done:04d}.pt"
 
 
+# -- the model ----------------------------------------------------------------------------
+
+# The run's model, ``model.kind`` in its configuration (run_start's ``config``): the kinds
+# with prototypes, which every client projects after the last round (a ``projection``
+# entry, PROJECTION_FILE, PROTOTYPES_PLOT_FILE; check 3). The others (the baselines bc and
+# convbc) have no prototypes, so their runs project nothing. ``fedskill.model.MODEL_KINDS``
+# says the same of each kind (a test keeps the two equal).
+MODEL_KINDS_WITH_PROTOTYPES = ("fedskill",)
+DEFAULT_MODEL_KIND = "fedskill"  # a configuration without model.kind predates the key
+
+
 # -- ledger entries -----------------------------------------------------------------------
 
 ENVELOPE_FIELDS = ("seq", "kind", "time", "prev", "hash")  # on every entry, written by the ledger itself

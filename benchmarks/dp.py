@@ -51,6 +51,7 @@ from fedskill.data.segments import trajectory_batch
 from fedskill.dp_client import PrivateTrainer, data_independent_loss, unit_losses
 from fedskill.federation import LocalTrainer, federated_round
 from fedskill.losses import evidence_loss, last_step
+from fedskill.model import ContextualPolicy
 from fedskill.projection import Projection
 from fedskill.train import build_federation, evaluate, load_latest_checkpoint, prepare_run_dir, project_clients, train
 from fedskill.weights import get_shared_vector, set_shared_vector
@@ -107,13 +108,15 @@ def step_time(config: Config, repeats: int) -> dict:
     # The same ratio within each repeat (its kinds run seconds apart), so that the
     # machine's speed drifting between repeats cancels; the median over repeats and range.
     paired = [dp / plain for dp, plain in zip(repeat_medians["dp_like_for_like"], repeat_medians["non_private"])]
+    policy, own_policy = federation.model.policy, non_private.model.policy
+    assert isinstance(policy, ContextualPolicy) and isinstance(own_policy, ContextualPolicy)  # the FedSkill model
     return {
-        "policy_hidden": federation.model.policy.layers[0].out_features,
-        "policy_activation": type(federation.model.policy.layers[1]).__name__,
+        "policy_hidden": policy.layers[0].out_features,
+        "policy_activation": type(policy.layers[1]).__name__,
         "non_private_ms": round(median["non_private"], 2),
         "non_private_segments_per_step": config.federation.batch_size,
         "non_private_own_model_ms": round(median["non_private_own_model"], 2),
-        "non_private_own_model_policy_hidden": non_private.model.policy.layers[0].out_features,
+        "non_private_own_model_policy_hidden": own_policy.layers[0].out_features,
         "dp_ratio_to_non_private_own_model": round(median["dp"] / median["non_private_own_model"], 3),
         "dp_ms": round(median["dp"], 2),
         "dp_ratio": round(median["dp"] / median["non_private"], 3),

@@ -26,11 +26,11 @@ import torch
 
 from fedskill.config import Config, dp_loss_settings, override
 from fedskill.dp_client import PrivateTrainer, unit_gradients
-from fedskill.model import FedSkillModel
+from fedskill.model import ImitationModel
 from fedskill.train import build_federation
 
 
-def gradient_signal(model: FedSkillModel, trainer: PrivateTrainer, config: Config, units: np.ndarray) -> dict:
+def gradient_signal(model: ImitationModel, trainer: PrivateTrainer, config: Config, units: np.ndarray) -> dict:
     batch = trainer.unit.batch(trainer.client.train_segments, units)  # as the trainer batches
     grads, _ = unit_gradients(model, dp_loss_settings(config), batch)
     groups = {"all": list(grads)}

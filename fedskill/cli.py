@@ -55,6 +55,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--clients", type=int, help="number of clients")
     run.add_argument("--seed", type=int, help="seed for model init and training order")
     run.add_argument(
+        "--model",
+        metavar="KIND",
+        help="the model: fedskill (default), or the baseline bc or convbc, which have no prototypes",
+    )
+    run.add_argument(
         "--no-secagg",
         action="store_true",
         help="plaintext aggregation (the paper's reference; the server sees every upload)",
@@ -114,6 +119,7 @@ def _train(args: argparse.Namespace) -> int:
             args.rounds,
             args.clients,
             args.seed,
+            args.model,
             args.out,
             args.dropout_rate,
             args.epsilon,
@@ -137,6 +143,7 @@ def _train(args: argparse.Namespace) -> int:
                 "federation.clients": args.clients,
                 "federation.dropout_rate": args.dropout_rate,
                 "seed": args.seed,
+                "model.kind": args.model,
                 "secagg.enabled": False if args.no_secagg else None,
                 "dp.epsilon": args.epsilon,
                 "dp.delta": args.delta,
@@ -163,7 +170,7 @@ def _train(args: argparse.Namespace) -> int:
             where = f"during round 1 of {rounds} (no round is complete)"
         print(f"interrupted {where}; resume with: {resume_command(run_dir)}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    print(format_table(metrics, run_dir))
+    print(format_table(metrics, run_dir, config.model.kind))
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
         weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""

@@ -1,6 +1,7 @@
 """A client (one hospital): its private data, its own prototypes, and LocalUpdate.
 
-What a client keeps between rounds is only its prototypes (the server never needs them); the shared
+What a client keeps between rounds is only its prototypes (the server never needs them; a
+model kind without prototypes, ``fedskill.model``, keeps nothing); the shared
 encoder and policy weights arrive from the server every round. Training randomness comes
 from generators seeded by (run seed, round, client), so any round can be replayed exactly,
 which is what makes ``--resume`` give the same result as an uninterrupted run.
@@ -18,7 +19,7 @@ from fedskill.config import Config
 from fedskill.data.segments import SegmentSet, shuffled_segment_batches
 from fedskill.data.types import Trajectory
 from fedskill.losses import fedskill_loss
-from fedskill.model import FedSkillModel
+from fedskill.model import ImitationModel
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 
 
@@ -28,7 +29,7 @@ class Client:
     train_trajectories: list[Trajectory]
     test_trajectories: list[Trajectory]
     train_segments: SegmentSet
-    prototypes: np.ndarray  # (k, h), this client's own; never sent in the clear
+    prototypes: np.ndarray | None  # (k, h), this client's own, never sent in the clear; None: the model has none
     # FedAvg weight n_c, uploaded (masked) with the weights: the number of training
     # trajectories, or in a DP run the site's public size (the count itself is not DP).
     fedavg_weight: float
@@ -39,7 +40,7 @@ class Client:
 @dataclass(frozen=True)
 class LocalUpdate:
     shared: np.ndarray  # flat encoder + policy weights after training
-    prototypes: np.ndarray  # (k, h) after training
+    prototypes: np.ndarray | None  # (k, h) after training; None: the model has none
 
 
 def round_generators(seed: int, round_index: int, client_id: int) -> np.random.Generator:
@@ -50,7 +51,7 @@ def round_generators(seed: int, round_index: int, client_id: int) -> np.random.G
 
 def local_update(
     client: Client,
-    model: FedSkillModel,
+    model: ImitationModel,
     global_shared: np.ndarray,
     config: Config,
     round_index: int,
@@ -59,8 +60,7 @@ def local_update(
     """E local epochs of Adam on L (plus FedProx's mu/2 ||w - W||^2 when selected)."""
     rng = round_generators(config.seed, round_index, client.id)
     set_shared_vector(model, global_shared)
-    with torch.no_grad():
-        model.prototypes.copy_(torch.from_numpy(client.prototypes))
+    model.load_prototypes(client.prototypes)
     anchor = [p.detach().clone() for p in shared_parameters(model)]
     optimizer = torch.optim.Adam(model.parameters(), lr=config.federation.lr)
     proximal = config.federation.mu if config.federation.algorithm == "fedprox" else 0.0
@@ -75,4 +75,4 @@ def local_update(
             loss.backward()
             optimizer.step()
             on_step(loss.item())
-    return LocalUpdate(shared=get_shared_vector(model), prototypes=model.prototypes.detach().numpy().copy())
+    return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())

@@ -91,6 +91,11 @@ def checked(default: Any, *rules: Rule) -> Any:
 Activation = Literal["relu", "tanh"]
 
 
+# The names of fedskill.model.MODEL_KINDS (a test keeps the two equal): FedSkill, and the
+# paper's baselines behaviour cloning and ConvBC (docs/fedskill.md, "Model kinds").
+ModelKind = Literal["fedskill", "bc", "convbc"]
+
+
 # The names of fedskill.data.source.SOURCES (a test keeps the two equal).
 SourceName = Literal["gridworld", "sepsis", "files"]
 
@@ -160,6 +165,7 @@ SOURCE_KEYS: dict[SourceName, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class ModelConfig:
+    kind: ModelKind = "fedskill"  # bc and convbc have no prototypes: the prototype keys are not read
     prototypes: int = checked(20, at_least(1))  # k
     dim: int = checked(4, at_least(1))  # h, the number of encoder kernels
     hidden: int = checked(128, at_least(1))  # width of the policy MLP's two hidden layers
@@ -319,6 +325,10 @@ def _check_type(value: Any, expected: Any, where: str) -> Any:
     return value
 
 
+# The command line's flags that are not spelled after their key's last part.
+FLAG_NAMES = {"model.kind": "--model"}
+
+
 @dataclass(frozen=True)
 class _Source:
     """Where settings come from, as the errors name it: a file's keys by their dotted path,
@@ -334,7 +344,7 @@ class _Source:
 
     def name(self, path: str) -> str:
         if path in self.flags:
-            return "--" + path.rsplit(".", 1)[-1].replace("_", "-")
+            return FLAG_NAMES.get(path, "--" + path.rsplit(".", 1)[-1].replace("_", "-"))
         return f"'{path}'"
 
 

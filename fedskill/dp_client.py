@@ -16,7 +16,8 @@ The loss in DP mode (every data-dependent term a sum of per-unit terms; docs/dp.
     l(u) = mean_{steps of u} CE  +  l1 mean_{segments of u} min_i ||r - p_i||^2
            +  l2 / k * sum_i min_{segments s of u} ||p_i - r_s||^2
 
-with l2 = ``dp.evidence_weight`` (``dp_loss_settings``).
+with l2 = ``dp.evidence_weight`` (``dp_loss_settings``). A model kind without prototypes
+(bc, convbc) has l(u) = mean_{steps of u} CE and no L_d.
 
 B is the *expected* number of units per batch, a constant. l(u) is the mean-reduction
 loss of the paper (without L_d) on a batch made of u alone; each term is normalised by
@@ -50,7 +51,7 @@ from fedskill.losses import (
     nearest_segment_distance,
     per_row_sum,
 )
-from fedskill.model import FedSkillModel, ModelOutput, PrototypeLayer
+from fedskill.model import ImitationModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan, default_delta
 from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
@@ -107,24 +108,33 @@ PRIVACY_UNITS: dict[str, PrivacyUnit] = {
 
 def unit_losses(output: ModelOutput, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
     """l(u) for every unit u of the batch, shape (U,): its L_im + l1 L_c + l2 L_e, each
-    mean-reduced over the unit's own steps, segments and the k prototypes."""
+    mean-reduced over the unit's own steps, segments and the k prototypes (L_im alone for
+    a model without prototypes)."""
+    per_unit = batch.per_unit
+    imitation = per_unit(imitation_loss(output, batch)) / per_unit(per_row_sum(batch.step_mask))
+    if output.distance is None:
+        return imitation
     distance = last_step(output.distance, batch)
     mask = batch.segment_mask
     k = distance.shape[-1]
-    per_unit = batch.per_unit
     return (
-        per_unit(imitation_loss(output, batch)) / per_unit(per_row_sum(batch.step_mask))
+        imitation
         + config.l1 * per_unit(clustering_loss(distance, mask)) / per_unit(per_row_sum(mask))
         + config.l2 * per_unit(nearest_segment_distance(distance, mask), "amin").sum(-1) / k
     )
 
 
 def data_independent_loss(
-    model: FedSkillModel, config: LossConfig, proximal: float, anchor: list[torch.Tensor]
+    model: ImitationModel, config: LossConfig, proximal: float, anchor: list[torch.Tensor]
 ) -> torch.Tensor:
-    """l3 L_d (mean-reduced, as in ``fedskill_loss``) plus FedProx's mu/2 ||w - W||^2."""
-    k = len(model.prototypes)
-    loss = config.l3 * diversity_loss(model.prototypes, config.d_min) / max(k * (k - 1), 1)
+    """l3 L_d (mean-reduced, as in ``fedskill_loss``; none without prototypes) plus FedProx's
+    mu/2 ||w - W||^2. Without prototypes and FedProx it is a constant 0, which the trainer
+    does not pass to the optimizer (it has no gradient)."""
+    prototypes = model.prototypes
+    loss = torch.zeros(())
+    if prototypes is not None:
+        k = len(prototypes)
+        loss = config.l3 * diversity_loss(prototypes, config.d_min) / max(k * (k - 1), 1)
     if proximal:
         loss = loss + proximal / 2 * sum((p - a).pow(2).sum() for p, a in zip(shared_parameters(model), anchor))
     return loss
@@ -134,7 +144,7 @@ UnitLosses = Callable[[ModelOutput, UnitBatch, LossConfig], torch.Tensor]
 
 
 def unit_gradients(
-    model: FedSkillModel, config: LossConfig, batch: UnitBatch, losses: UnitLosses | None = None
+    model: ImitationModel, config: LossConfig, batch: UnitBatch, losses: UnitLosses | None = None
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Each unit's gradient of its DP loss l(u) and the losses (U,): what a DP-SGD step
     clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
@@ -213,7 +223,7 @@ class PrivateTrainer:
 
     def local_update(
         self,
-        model: FedSkillModel,
+        model: ImitationModel,
         global_shared: np.ndarray,
         round_index: int,
         on_step: Callable[[float], None] = lambda loss: None,
@@ -236,13 +246,14 @@ class PrivateTrainer:
         dp, fed = config.dp, config.federation
         round_generators(config.seed, round_index, self.client.id)  # seeds torch: Gumbel noise only
         set_shared_vector(model, global_shared)
-        with torch.no_grad():
-            model.prototypes.copy_(torch.from_numpy(self.client.prototypes))
+        model.load_prototypes(self.client.prototypes)
         anchor = [p.detach().clone() for p in shared_parameters(model)]
         proximal = fed.mu if fed.algorithm == "fedprox" else 0.0
+        # A model without prototypes trained with FedAvg has no term that reads no data.
+        has_data_independent_loss = model.has_prototypes or proximal > 0
         optimizer = engine.make_optimizer(
             torch.optim.Adam(model.parameters(), lr=dp.lr if dp.lr is not None else fed.lr),
-            partial(data_independent_loss, model, config.loss, proximal, anchor),
+            partial(data_independent_loss, model, config.loss, proximal, anchor) if has_data_independent_loss else None,
         )
         loss_config = dp_loss_settings(config)
         model.train()
@@ -257,7 +268,7 @@ class PrivateTrainer:
             steps += 1
             on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
         self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
-        return LocalUpdate(shared=get_shared_vector(model), prototypes=model.prototypes.detach().numpy().copy())
+        return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
 
     def ledger_fields(self, round_index: int) -> dict[str, Any]:
         """The ``dp_round`` ledger entry for ``round_index``; a round this trainer was not

@@ -8,7 +8,8 @@ by the realised batch size passes a same-size swap).
 
 A check that cannot fail proves nothing, so the same comparison runs on two losses that
 do couple units, and each must be caught: the paper's L_e (a minimum over the whole
-batch) and the DP loss divided by the realised batch size.
+batch) and the DP loss divided by the realised batch size. A model without prototypes
+(bc, convbc) has no L_e, so only the second applies to it.
 
 What the ledger gets is ``SelftestResult.ledger_record()``: pass/fail, the relative
 change, the tolerance and the companion set sizes. No unit index, gradient entry or loss
@@ -28,7 +29,7 @@ from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch
 from fedskill.dp_client import PRIVACY_UNITS, UnitLosses, unit_gradients, unit_losses
 from fedskill.losses import evidence_loss, last_step
-from fedskill.model import FedSkillModel, ModelOutput
+from fedskill.model import ImitationModel, ModelOutput
 
 COMPANION_SIZES = (1, 4)
 # Units compared, each with its own companions: the paper's L_e moves a unit's gradient
@@ -41,6 +42,8 @@ TOLERANCE = 1e-5  # largest relative change of the unit's gradient still read as
 def batch_minimum_evidence(output: ModelOutput, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
     """The DP loss with the paper's L_e, whose minimum runs over the whole batch, spread
     evenly over the units: a coupled loss."""
+    if output.distance is None:
+        raise ValueError("the batch-minimum L_e control reads prototype distances, and the model has no prototypes")
     decoupled = unit_losses(output, batch, dataclasses.replace(config, l2=0.0))
     distance = last_step(output.distance, batch)
     coupled = config.l2 * evidence_loss(distance, batch.segment_mask) / distance.shape[-1]
@@ -57,6 +60,17 @@ NEGATIVE_CONTROLS: dict[str, UnitLosses] = {
     "batch-minimum L_e (the paper's)": batch_minimum_evidence,
     "divided by the realised batch size": realised_batch_mean,
 }
+# The controls that read the prototypes' distances: a model without prototypes has none.
+READS_PROTOTYPES = frozenset({"batch-minimum L_e (the paper's)"})
+
+
+def negative_controls(model: ImitationModel) -> dict[str, UnitLosses]:
+    """The coupled controls that apply to ``model``'s kind."""
+    return {
+        name: control
+        for name, control in NEGATIVE_CONTROLS.items()
+        if model.has_prototypes or name not in READS_PROTOTYPES
+    }
 
 
 class SelftestError(ValueError):
@@ -89,7 +103,7 @@ class SelftestResult:
 
 
 def _relative_change(
-    model: FedSkillModel,
+    model: ImitationModel,
     segments: SegmentSet,
     config: Config,
     losses: UnitLosses | None,
@@ -111,7 +125,7 @@ def _relative_change(
     return worst
 
 
-def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config: Config) -> SelftestResult:
+def decomposability_selftest(model: ImitationModel, segments: SegmentSet, config: Config) -> SelftestResult:
     n_units = PRIVACY_UNITS[config.dp.privacy_unit].count(segments)
     per_trial = 1 + sum(COMPANION_SIZES)
     if n_units < TRIALS * per_trial:
@@ -124,6 +138,6 @@ def decomposability_selftest(model: FedSkillModel, segments: SegmentSet, config:
     change = _relative_change(model, segments, config, None, trials)
     detected = {
         name: _relative_change(model, segments, config, control, trials) > TOLERANCE
-        for name, control in NEGATIVE_CONTROLS.items()
+        for name, control in negative_controls(model).items()
     }
     return SelftestResult(change <= TOLERANCE and all(detected.values()), change, detected)

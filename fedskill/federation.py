@@ -6,7 +6,8 @@
     prototypes, either
       cluster: K-means / GMM on summed per-cluster statistics, then each client matches
                its own prototypes to its own clusters' centroids, locally;
-      average: averaged like W (the paper's FedSkill_Avg / FedSkill_Prox).
+      average: averaged like W (the paper's FedSkill_Avg / FedSkill_Prox);
+      none for a model kind without prototypes (the baselines bc and convbc).
 
 Every upload goes through a ``SumAggregator``: the plaintext one is the paper's reference,
 the secure one reveals only sums. The round code is the same for both.
@@ -21,7 +22,7 @@ import numpy as np
 
 from fedskill.client import Client, LocalUpdate
 from fedskill.config import Config
-from fedskill.model import FedSkillModel
+from fedskill.model import ImitationModel
 from privacy.aggregation import SumAggregator
 from privacy.clustering import GaussianMixtureClient, KMeansClient, secure_gmm, secure_kmeans
 
@@ -30,10 +31,10 @@ from privacy.clustering import GaussianMixtureClient, KMeansClient, secure_gmm, 
 class ServerState:
     rounds_done: int
     shared: np.ndarray  # flat encoder + policy weights W^g
-    centroids: np.ndarray  # (K, h): last alignment's centroids, or the averaged prototypes
+    centroids: np.ndarray | None  # (K, h): last alignment's centroids, or the averaged prototypes; None: no prototypes
 
 
-LocalTrainer = Callable[[FedSkillModel, np.ndarray, int, Callable[[float], None]], LocalUpdate | None]
+LocalTrainer = Callable[[ImitationModel, np.ndarray, int, Callable[[float], None]], LocalUpdate | None]
 """(workspace model, W^g, round, on_step) -> the client's update, or None: nothing to send
 (a DP client whose budget would be exceeded)."""
 
@@ -88,7 +89,7 @@ def federated_round(
     server: ServerState,
     clients: list[Client],
     trainers: Mapping[int, LocalTrainer],
-    model: FedSkillModel,
+    model: ImitationModel,
     config: Config,
     aggregator: SumAggregator,
     on_step: Callable[[float], None] = lambda loss: None,
@@ -115,21 +116,25 @@ def federated_round(
     # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
     shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
 
-    # Prototypes: aligned by clustering on summed statistics, or averaged.
-    if fed.prototype_aggregation == "average":
+    # Prototypes: aligned by clustering on summed statistics, or averaged; a model without
+    # prototypes has no prototype step.
+    prototypes = {c: u.prototypes for c, u in updates.items() if u.prototypes is not None}
+    if not model.has_prototypes:
+        centroids, new_prototypes, iterations = None, {}, 0
+    elif fed.prototype_aggregation == "average":
         mean, included = weighted_mean(
             aggregator,
-            {c: updates[c].prototypes.ravel() for c in included},
+            {c: prototypes[c].ravel() for c in included},
             weights,
             f"{label}/prototypes",
         )
-        centroids = mean.reshape(server.centroids.shape)
+        centroids = mean.reshape(config.model.prototypes, -1)  # the k averaged prototypes
         new_prototypes = {c.id: centroids.copy() for c in clients}  # a public broadcast
         iterations = 0
     else:
         alignment = ALIGNMENTS[fed.clustering](
             server.centroids,
-            {c: updates[c].prototypes for c in included},
+            {c: prototypes[c] for c in included},
             fed.match,
             aggregator,
             fed.clustering_max_iter,

@@ -10,6 +10,9 @@ segments, from ``nearest_segment_distance``.
 The paper writes L_im = sum pi_E log pi_theta; with pi_E the expert's (one-hot) action it
 is the log-likelihood, and minimising the objective means minimising its negation, the
 cross-entropy. We implement the cross-entropy.
+
+A model kind without prototypes (the baselines bc and convbc, ``fedskill.model``) is
+trained on L_im alone: its other three terms do not exist, and are reported as 0.
 """
 
 from __future__ import annotations
@@ -87,11 +90,18 @@ def diversity_loss(prototypes: torch.Tensor, d_min: float) -> torch.Tensor:
     return F.relu(d_min - squared)[off_diagonal].sum()
 
 
-def fedskill_loss(output: ModelOutput, batch: UnitBatch, prototypes: torch.Tensor, config: LossConfig) -> LossTerms:
-    """L = L_im + l1 L_c + l2 L_e + l3 L_d."""
+def fedskill_loss(
+    output: ModelOutput, batch: UnitBatch, prototypes: torch.Tensor | None, config: LossConfig
+) -> LossTerms:
+    """L = L_im + l1 L_c + l2 L_e + l3 L_d; L = L_im for a model without prototypes (None)."""
+    imitation = imitation_loss(output, batch).sum()
+    if prototypes is None or output.distance is None:
+        if config.reduction == "mean":
+            imitation = imitation / batch.step_mask.sum()
+        zero = torch.zeros_like(imitation)
+        return LossTerms(imitation, zero, zero, zero, imitation)
     segment_distance = last_step(output.distance, batch)
     mask = batch.segment_mask
-    imitation = imitation_loss(output, batch).sum()
     clustering = clustering_loss(segment_distance, mask).sum()
     evidence = evidence_loss(segment_distance, mask)
     diversity = diversity_loss(prototypes, config.d_min)

@@ -1,8 +1,17 @@
-"""The interpretable skill learning model of paper section 3.2.
+"""The interpretable skill learning model of paper section 3.2, and the paper's two
+non-adversarial baselines (section 4.2.1), one class per ``model.kind`` (:data:`MODEL_KINDS`).
 
-window (m x d) -> segment encoder -> r (h) -> prototype layer -> skill embedding e (h)
-                                                    |
-                       s_t (the window's last row) -+-> contextual policy -> action logits
+fedskill: window (m x d) -> segment encoder -> r (h) -> prototype layer -> skill embedding e (h)
+                                                            |
+                               s_t (the window's last row) -+-> contextual policy -> action logits
+convbc:   window (m x d) -> segment encoder -> r (h) -------+-> contextual policy -> action logits
+bc:       s_t (the window's last row) ---------------------------> policy MLP -> action logits
+
+The three share their parts: the same encoder, the same 3-layer MLP of width
+``model.hidden`` and activation ``model.activation`` (the paper's "same 3-layer MLP with the
+same neuron size and activation function"). Only FedSkill has prototypes; a model kind
+says so in ``has_prototypes``, and a run of a kind without them has no prototype step
+(no alignment, no projection, nothing to explain).
 
 The encoder is the paper's 2-D convolution with h kernels of size m x d. A kernel that
 covers the whole window produces a single output, so the layer is exactly a linear map of
@@ -13,7 +22,9 @@ DP-SGD a layer with a simple per-unit gradient rule (``privacy.dp.grad_sample``)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -24,9 +35,9 @@ from fedskill.config import ModelConfig
 @dataclass(frozen=True)
 class ModelOutput:
     logits: torch.Tensor  # (..., n_actions)
-    representation: torch.Tensor  # r, (..., h)
-    distance: torch.Tensor  # ||r - p_i||^2, (..., k)
-    similarity: torch.Tensor  # the weights that combine prototypes into e, (..., k)
+    representation: torch.Tensor | None  # r, (..., h); None: the model has no encoder (bc)
+    distance: torch.Tensor | None  # ||r - p_i||^2, (..., k); None: the model has no prototypes
+    similarity: torch.Tensor | None  # the weights that combine prototypes into e, (..., k); None: likewise
 
 
 class SegmentEncoder(nn.Module):
@@ -73,41 +84,50 @@ class PrototypeLayer(nn.Module):
 ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
+def policy_mlp(inputs: int, hidden: int, n_actions: int, activation: str) -> nn.Sequential:
+    """The policy network of every model kind: a 3-layer MLP, ``inputs`` -> actions' logits."""
+    nonlinearity = ACTIVATIONS[activation]
+    return nn.Sequential(
+        nn.Linear(inputs, hidden),
+        nonlinearity(),
+        nn.Linear(hidden, hidden),
+        nonlinearity(),
+        nn.Linear(hidden, n_actions),
+    )
+
+
 class ContextualPolicy(nn.Module):
-    """pi_theta(a | e_t, s_t): a 3-layer MLP on the concatenation of skill and state."""
+    """pi_theta(a | e_t, s_t): a 3-layer MLP on the concatenation of context and state."""
 
     def __init__(self, dim: int, state_dim: int, hidden: int, n_actions: int, activation: str) -> None:
         super().__init__()
-        nonlinearity = ACTIVATIONS[activation]
-        self.layers = nn.Sequential(
-            nn.Linear(dim + state_dim, hidden),
-            nonlinearity(),
-            nn.Linear(hidden, hidden),
-            nonlinearity(),
-            nn.Linear(hidden, n_actions),
-        )
+        self.layers = policy_mlp(dim + state_dim, hidden, n_actions, activation)
 
     def forward(self, skill: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         return self.layers(torch.cat([skill, state], dim=-1))
 
 
-class FedSkillModel(nn.Module):
-    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
-        super().__init__()
-        self.encoder = SegmentEncoder(window, state_dim, config.dim)
-        self.prototype_layer = PrototypeLayer(config.prototypes, config.dim, config.hard_selection, config.gumbel_tau)
-        self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions, config.activation)
+class ImitationModel(nn.Module):
+    """What training, federation and evaluation use of a model kind: windows (..., m, d),
+    the current state in the last row, to a ``ModelOutput``; and its prototypes, if any.
+
+    Every parameter outside ``prototype_layer`` is shared (``fedskill.weights``)."""
+
+    has_prototypes: ClassVar[bool]
 
     @property
-    def prototypes(self) -> nn.Parameter:
-        return self.prototype_layer.prototypes
+    def prototypes(self) -> nn.Parameter | None:
+        """The client-specific prototypes P (k, h); None for a kind without them."""
+        return None
 
-    def forward(self, windows: torch.Tensor) -> ModelOutput:
-        """``windows``: (..., m, d) with the current state in the last row."""
-        representation = self.encoder(windows)
-        skill, distance, similarity = self.prototype_layer(representation)
-        logits = self.policy(skill, windows[..., -1, :])
-        return ModelOutput(logits, representation, distance, similarity)
+    def load_prototypes(self, prototypes: np.ndarray | None) -> None:
+        """Set P to a client's prototypes (a kind without prototypes takes None)."""
+        if prototypes is not None:
+            raise ValueError(f"{type(self).__name__} has no prototypes to load")
+
+    def trained_prototypes(self) -> np.ndarray | None:
+        """A copy of P as trained, for the client's upload; None for a kind without them."""
+        return None
 
     def action_probabilities(self, windows: torch.Tensor, batch_size: int = 65536) -> torch.Tensor:
         was_training = self.training
@@ -118,3 +138,74 @@ class FedSkillModel(nn.Module):
             )
         self.train(was_training)
         return probs
+
+
+class FedSkillModel(ImitationModel):
+    """FedSkill (paper section 3.2): the policy's context is the skill embedding e."""
+
+    has_prototypes = True
+
+    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
+        super().__init__()
+        self.encoder = SegmentEncoder(window, state_dim, config.dim)
+        self.prototype_layer = PrototypeLayer(config.prototypes, config.dim, config.hard_selection, config.gumbel_tau)
+        self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions, config.activation)
+
+    @property
+    def prototypes(self) -> nn.Parameter:
+        return self.prototype_layer.prototypes
+
+    def load_prototypes(self, prototypes: np.ndarray | None) -> None:
+        if prototypes is None:
+            raise ValueError("FedSkillModel needs a client's prototypes")
+        with torch.no_grad():
+            self.prototypes.copy_(torch.from_numpy(prototypes))
+
+    def trained_prototypes(self) -> np.ndarray:
+        return self.prototypes.detach().numpy().copy()
+
+    def forward(self, windows: torch.Tensor) -> ModelOutput:
+        """``windows``: (..., m, d) with the current state in the last row."""
+        representation = self.encoder(windows)
+        skill, distance, similarity = self.prototype_layer(representation)
+        logits = self.policy(skill, windows[..., -1, :])
+        return ModelOutput(logits, representation, distance, similarity)
+
+
+class ConvBCModel(ImitationModel):
+    """ConvBC (paper section 4.2.1): FedSkill without the prototype layer; the policy's
+    context is the segment's own representation r."""
+
+    has_prototypes = False
+
+    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
+        super().__init__()
+        self.encoder = SegmentEncoder(window, state_dim, config.dim)
+        self.policy = ContextualPolicy(config.dim, state_dim, config.hidden, n_actions, config.activation)
+
+    def forward(self, windows: torch.Tensor) -> ModelOutput:
+        representation = self.encoder(windows)
+        logits = self.policy(representation, windows[..., -1, :])
+        return ModelOutput(logits, representation, None, None)
+
+
+class BCModel(ImitationModel):
+    """Behaviour cloning (paper section 4.2.1): the policy MLP on the current state alone."""
+
+    has_prototypes = False
+
+    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
+        super().__init__()
+        self.policy = policy_mlp(state_dim, config.hidden, n_actions, config.activation)
+
+    def forward(self, windows: torch.Tensor) -> ModelOutput:
+        return ModelOutput(self.policy(windows[..., -1, :]), None, None, None)
+
+
+# ``model.kind`` -> its class (fedskill.config.ModelKind names the same; a test keeps them equal).
+MODEL_KINDS: dict[str, type[ImitationModel]] = {"fedskill": FedSkillModel, "bc": BCModel, "convbc": ConvBCModel}
+
+
+def build_model(config: ModelConfig, window: int, state_dim: int, n_actions: int) -> ImitationModel:
+    """The model of kind ``config.kind``, freshly initialised from torch's global generator."""
+    return MODEL_KINDS[config.kind](config, window, state_dim, n_actions)

@@ -2,7 +2,8 @@
 
 Up to :data:`MAX_LISTED_CLIENTS` clients it lists every client; above, a table of 2 rows per
 client would scroll the rest of the output away, so it prints the spread over clients and
-the worst client instead, and writes the full table to the run directory.
+the worst client instead, and writes the full table to the run directory. Either starts
+with the model kind (``model.kind``); a kind without prototypes has no prototype counts.
 """
 
 from __future__ import annotations
@@ -53,6 +54,17 @@ def _average(metrics: dict, kind: str) -> str:
     return _row(f"average ({kind})", metrics["average"][kind])
 
 
+def _model_line(metrics: dict, model_kind: str) -> str:
+    if _has_prototypes(metrics):
+        return f"model: {model_kind}"
+    return f"model: {model_kind} (no prototypes, no projection: each client's local model is the global one)"
+
+
+def _has_prototypes(metrics: dict) -> bool:
+    """Whether the clients' rows have prototype counts (``train.evaluate``: a model with prototypes)."""
+    return "prototypes" in next(iter(metrics["clients"].values()))
+
+
 def _k(metrics: dict) -> int:
     return next(iter(metrics["clients"].values()))["prototypes"]["k"]
 
@@ -71,17 +83,19 @@ def _shares(shares: list[float]) -> str:
     return "".join(f"{share:>{SHARE_WIDTH}.3f}" for share in shares)
 
 
-def metrics_table(metrics: dict) -> str:
-    """Every client's Global and Local rows, the averages and references, then each client's
-    prototype counts and its data (trajectory counts and action share)."""
-    lines = _header(METRIC_NAMES)
+def metrics_table(metrics: dict, model_kind: str) -> str:
+    """The model kind; every client's Global and Local rows, the averages and references,
+    then each client's prototype counts (if the model has prototypes) and its data
+    (trajectory counts and action share)."""
+    lines = [_model_line(metrics, model_kind), *_header(METRIC_NAMES)]
     for client, rows in metrics["clients"].items():
         lines += [_row(f"client {client} ({kind})", rows[kind]) for kind in KINDS]
     lines += [*(_average(metrics, kind) for kind in KINDS), *_references(metrics)]
-    lines += ["", f"prototypes (of k = {_k(metrics)}): distinct before projection, used after"]
-    lines += _header(PROTOTYPE_COUNTS)
-    for client, rows in metrics["clients"].items():
-        lines.append(_counts_row(f"client {client}", rows["prototypes"], PROTOTYPE_COUNTS))
+    if _has_prototypes(metrics):
+        lines += ["", f"prototypes (of k = {_k(metrics)}): distinct before projection, used after"]
+        lines += _header(PROTOTYPE_COUNTS)
+        for client, rows in metrics["clients"].items():
+            lines.append(_counts_row(f"client {client}", rows["prototypes"], PROTOTYPE_COUNTS))
     lines += ["", f"{DATA_TITLE}: trajectories, share of training steps by action"]
     lines += _rule(
         f"{'':<{LABEL_WIDTH}}"
@@ -103,12 +117,13 @@ def _spread(what: str, counts: dict[str, int]) -> str:
     )
 
 
-def metrics_summary(metrics: dict) -> str:
-    """The average and spread over clients of every metric, the client with the lowest local
-    Jaccard, the references, the spread of the prototype and trajectory counts, and the
-    lowest and highest share of each action."""
+def metrics_summary(metrics: dict, model_kind: str) -> str:
+    """The model kind; the average and spread over clients of every metric, the client with
+    the lowest local Jaccard, the references, the spread of the prototype counts (if the
+    model has prototypes) and trajectory counts, and the lowest and highest share of each action."""
     clients = metrics["clients"]
-    lines = [f"{len(clients)} clients: average and spread over clients"] + _header(METRIC_NAMES)
+    lines = [_model_line(metrics, model_kind), "", f"{len(clients)} clients: average and spread over clients"]
+    lines += _header(METRIC_NAMES)
     for kind in KINDS:
         values = {name: np.array([rows[kind][name] for rows in clients.values()]) for name in METRIC_NAMES}
         lines.append(_average(metrics, kind))
@@ -116,10 +131,12 @@ def metrics_summary(metrics: dict) -> str:
             lines.append(_row(f"{statistic} ({kind})", {name: getattr(v, statistic)() for name, v in values.items()}))
     worst = min(clients, key=lambda client: clients[client]["local"]["jaccard"])
     lines += [_row(f"worst: client {worst} (local)", clients[worst]["local"]), *_references(metrics), ""]
-    for name in PROTOTYPE_COUNTS:
-        counts = {client: rows["prototypes"][name] for client, rows in clients.items()}
-        lines.append(_spread(f"{name} prototypes of k = {_k(metrics)}", counts))
-    lines += ["", f"{DATA_TITLE}:"]
+    if _has_prototypes(metrics):
+        for name in PROTOTYPE_COUNTS:
+            counts = {client: rows["prototypes"][name] for client, rows in clients.items()}
+            lines.append(_spread(f"{name} prototypes of k = {_k(metrics)}", counts))
+        lines.append("")
+    lines += [f"{DATA_TITLE}:"]
     for name, label in TRAJECTORY_COUNTS.items():
         counts = {client: rows["data"][name] for client, rows in clients.items()}
         lines.append(_spread(f"{label} trajectories per client", counts))
@@ -132,11 +149,11 @@ def metrics_summary(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def format_table(metrics: dict, run_dir: Path) -> str:
-    """What ``train`` prints: the full table for a few clients; for more, the summary, with
-    the full table written to ``run_dir`` and its path."""
+def format_table(metrics: dict, run_dir: Path, model_kind: str) -> str:
+    """What ``train`` prints for a run of ``model_kind``: the full table for a few clients;
+    for more, the summary, with the full table written to ``run_dir`` and its path."""
     if len(metrics["clients"]) <= MAX_LISTED_CLIENTS:
-        return metrics_table(metrics)
+        return metrics_table(metrics, model_kind)
     path = run_dir / METRICS_TABLE_FILE
-    path.write_text(metrics_table(metrics) + "\n")
-    return f"{metrics_summary(metrics)}\n\nevery client's rows: {path}"
+    path.write_text(metrics_table(metrics, model_kind) + "\n")
+    return f"{metrics_summary(metrics, model_kind)}\n\nevery client's rows: {path}"

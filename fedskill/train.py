@@ -61,7 +61,7 @@ from fedskill.dropout import DropoutInjector
 from fedskill.explain import plot_prototype_segments, prototype_counts
 from fedskill.federation import LocalTrainer, NoUploads, RoundReport, ServerState, federated_round
 from fedskill.metrics import action_metrics, mean_metrics
-from fedskill.model import FedSkillModel
+from fedskill.model import FedSkillModel, ImitationModel, build_model
 from fedskill.projection import Projection, project_prototypes
 from fedskill.recording import RunRecorder, git_commit, software_version
 from fedskill.training_curves import record_training_curves
@@ -95,7 +95,7 @@ class TrainingInterrupted(KeyboardInterrupt):
 @dataclass
 class Federation:
     config: Config
-    model: FedSkillModel  # a workspace module: weights are loaded into it per client
+    model: ImitationModel  # a workspace module of the kind model.kind: weights are loaded into it per client
     clients: list[Client]
     server: ServerState
     source: SourceData  # the data drawn: its names, evaluation subset, exact references, notes
@@ -180,9 +180,10 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
             )
     m = config.data.segment_length
     torch.manual_seed(config.seed)
-    model = FedSkillModel(dp_model_settings(config), m, meta.n_features, meta.n_actions)
-    # Round 0 starts every client, and the clustering, from the server's initial P^g.
-    initial = model.prototypes.detach().double().numpy()
+    model = build_model(dp_model_settings(config), m, meta.n_features, meta.n_actions)
+    # Round 0 starts every client, and the clustering, from the server's initial P^g (none
+    # for a model kind without prototypes).
+    initial = None if model.prototypes is None else model.prototypes.detach().double().numpy()
     # A DP run weights every site by its public size: the true count is not DP.
     public_weight = float(public_units(config)) if config.dp.epsilon is not None else None
     clients = [
@@ -191,17 +192,22 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
             train_trajectories=train,
             test_trajectories=test,
             train_segments=segment_trajectories(train, m),
-            prototypes=initial.copy(),
+            prototypes=None if initial is None else initial.copy(),
             fedavg_weight=public_weight or float(len(train)),
             validation_trajectories=meta.evaluated(validation),  # scored like the test part
         )
         for i, (train, validation, test) in enumerate(parts)
     ]
-    # The server's P^g: K centroids to align k prototypes per client, or k averaged ones.
-    averaged = config.federation.prototype_aggregation == "average"
-    centroids = initial.copy() if averaged else initial[: config.federation.clusters].copy()
-    server = ServerState(rounds_done=0, shared=get_shared_vector(model), centroids=centroids)
+    server = ServerState(rounds_done=0, shared=get_shared_vector(model), centroids=_initial_centroids(initial, config))
     return Federation(config, model, clients, server, source)
+
+
+def _initial_centroids(initial: np.ndarray | None, config: Config) -> np.ndarray | None:
+    """The server's P^g: K centroids to align k prototypes per client, or k averaged ones."""
+    if initial is None:
+        return None
+    averaged = config.federation.prototype_aggregation == "average"
+    return initial.copy() if averaged else initial[: config.federation.clusters].copy()
 
 
 def write_data_names(run_dir: Path, metadata: SourceMetadata) -> None:
@@ -219,12 +225,23 @@ def write_data_names(run_dir: Path, metadata: SourceMetadata) -> None:
 # --- checkpoints -------------------------------------------------------------------------
 
 
+def _prototype_state(federation: Federation) -> dict[str, np.ndarray]:
+    """The prototype part of a checkpoint: the server's centroids and every client's
+    prototypes; nothing for a model kind without prototypes (its centroids are None)."""
+    centroids = federation.server.centroids
+    if centroids is None:
+        return {}
+    return {
+        "centroids": centroids,
+        "client_prototypes": np.stack([c.prototypes for c in federation.clients if c.prototypes is not None]),
+    }
+
+
 def save_checkpoint(run_dir: Path, federation: Federation) -> None:
     state = {
         "rounds_done": torch.tensor(federation.server.rounds_done),
         "shared": torch.from_numpy(federation.server.shared),
-        "centroids": torch.from_numpy(federation.server.centroids),
-        "client_prototypes": torch.from_numpy(np.stack([c.prototypes for c in federation.clients])),
+        **{name: torch.from_numpy(array) for name, array in _prototype_state(federation).items()},
     }
     directory = run_dir / CHECKPOINTS_DIR
     directory.mkdir(exist_ok=True)
@@ -252,13 +269,10 @@ class DamagedCheckpoint(Exception):
 
 def _checkpoint_layout(federation: Federation) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
     """Name -> (shape, dtype) of every tensor ``save_checkpoint`` writes for this federation."""
-    server = federation.server
-    client_prototypes = (len(federation.clients), *federation.clients[0].prototypes.shape)
     return {
         "rounds_done": ((), torch.int64),
-        "shared": (server.shared.shape, torch.float64),
-        "centroids": (server.centroids.shape, torch.float64),
-        "client_prototypes": (client_prototypes, torch.float64),
+        "shared": (federation.server.shared.shape, torch.float64),
+        **{name: (array.shape, torch.float64) for name, array in _prototype_state(federation).items()},
     }
 
 
@@ -299,9 +313,10 @@ def load_latest_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[
             continue
         federation.server.rounds_done = int(state["rounds_done"])
         federation.server.shared = state["shared"].numpy()
-        federation.server.centroids = state["centroids"].numpy()
-        for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
-            client.prototypes = prototypes
+        if federation.model.has_prototypes:
+            federation.server.centroids = state["centroids"].numpy()
+            for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
+                client.prototypes = prototypes
         break
     return damaged
 
@@ -340,11 +355,10 @@ def _restore_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Pat
 
 
 def _model_metrics(
-    model: FedSkillModel, shared: np.ndarray, prototypes: np.ndarray, windows: np.ndarray, actions: np.ndarray
+    model: ImitationModel, shared: np.ndarray, prototypes: np.ndarray | None, windows: np.ndarray, actions: np.ndarray
 ) -> dict[str, float]:
     set_shared_vector(model, shared)
-    with torch.no_grad():
-        model.prototypes.copy_(torch.from_numpy(prototypes))
+    model.load_prototypes(prototypes)
     probs = model.action_probabilities(torch.from_numpy(windows)).numpy()
     return action_metrics(actions, probs)
 
@@ -353,7 +367,9 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     """Table 3's Global and Local rows per client, their average, and the source's references.
 
     Global: the federated model before projection (W^g with the client's aligned prototypes,
-    or the averaged prototypes). Local: the same after the client's local projection.
+    or the averaged prototypes). Local: the same after the client's local projection. A
+    model kind without prototypes has no projection (``projections`` is empty): its local
+    model is the global one, and it has no prototype counts.
     Every row is scored on the steps of the client's test trajectories the source evaluates
     on (``SourceMetadata.evaluated``: all of them, or the survivors), the references on
     exactly the same steps as the models; each reference is a row of its own name
@@ -374,11 +390,16 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
         evaluated = federation.source.metadata.evaluated(client.test_trajectories)
         windows, actions = scored_steps(evaluated, m)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
-        local_metrics = _model_metrics(model, server.shared, projections[client.id].prototypes, windows, actions)
+        projection = projections.get(client.id)
+        if projection is None or client.prototypes is None:  # a model kind without prototypes
+            local_metrics, counts = global_metrics, {}
+        else:
+            local_metrics = _model_metrics(model, server.shared, projection.prototypes, windows, actions)
+            counts = {"prototypes": prototype_counts(client.prototypes, projection).as_dict()}
         clients[str(client.id)] = {
             "global": global_metrics,
             "local": local_metrics,
-            "prototypes": prototype_counts(client.prototypes, projections[client.id]).as_dict(),
+            **counts,
             # The client's own description of its data: in its metrics, never in an upload.
             "data": {
                 "train_trajectories": len(client.train_trajectories),
@@ -722,13 +743,15 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
 
 def project_clients(federation: Federation) -> dict[int, Projection]:
     """Algorithm 2 for every client: its prototypes onto its own training segments, under
-    the global model."""
-    set_shared_vector(federation.model, federation.server.shared)
+    the global model (none for a model kind without prototypes)."""
+    model = federation.model
+    if not isinstance(model, FedSkillModel):
+        return {}
+    set_shared_vector(model, federation.server.shared)
     projections = {}
     for client in federation.clients:
-        with torch.no_grad():
-            federation.model.prototypes.copy_(torch.from_numpy(client.prototypes))
-        projections[client.id] = project_prototypes(federation.model, client.train_segments)
+        model.load_prototypes(client.prototypes)
+        projections[client.id] = project_prototypes(model, client.train_segments)
     return projections
 
 
@@ -737,7 +760,10 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
 
     A client whose projection entry is already in the ledger (a run interrupted during
     projection) is not recorded again: the projection is a function of the final
-    checkpoint, so it is the same, and the audit allows one per client."""
+    checkpoint, so it is the same, and the audit allows one per client. A model kind
+    without prototypes has nothing to project: no projection, no entry, no picture."""
+    if not federation.model.has_prototypes:
+        return {}
     projections = project_clients(federation)
     recorded = {e["client"] for e in read_entries(recorder.ledger.path) if e["kind"] == LedgerKind.PROJECTION}
     for client in federation.clients:

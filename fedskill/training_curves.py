@@ -6,7 +6,8 @@ weights W^g with its own prototypes after the match) on its own data:
 - each loss term of paper section 3.2.4 (``fedskill.losses.fedskill_loss``, with the run's
   reduction and weights; a DP run's l2 is ``dp.evidence_weight``), as its mean over the
   site's training segments taken in batches of ``federation.batch_size``, in order, since
-  L_e is a minimum over a batch. A DP run trains a per-unit L_e (``fedskill.dp_client``);
+  L_e is a minimum over a batch (a model kind without prototypes has L_im alone, its other
+  terms 0). A DP run trains a per-unit L_e (``fedskill.dp_client``);
   the curve shows the paper's, so that private and non-private runs read alike;
 - the action metrics (``fedskill.metrics``) on the steps of its validation trajectories.
 
@@ -36,7 +37,7 @@ from fedskill.data.types import Trajectory
 from fedskill.data.windows import scored_steps
 from fedskill.losses import LossTerms, fedskill_loss
 from fedskill.metrics import action_metrics
-from fedskill.model import FedSkillModel
+from fedskill.model import ImitationModel
 from fedskill.weights import set_shared_vector
 
 LOSS_TERMS = ("imitation", "clustering", "evidence", "diversity", "total")  # LossTerms' fields
@@ -49,7 +50,7 @@ class CurvePoint:
     validation: dict[str, float] | None  # metrics on the validation steps; None: the site has none
 
 
-def training_loss(model: FedSkillModel, client: Client, config: Config) -> dict[str, float]:
+def training_loss(model: ImitationModel, client: Client, config: Config) -> dict[str, float]:
     """Each loss term's mean over the client's training segments, in batches, in order."""
     segments = client.train_segments
     loss_config = dp_loss_settings(config) if config.dp.epsilon is not None else config.loss
@@ -66,7 +67,7 @@ def training_loss(model: FedSkillModel, client: Client, config: Config) -> dict[
     return {name: total / len(batches) for name, total in sums.items()}
 
 
-def validation_metrics(model: FedSkillModel, trajectories: Sequence[Trajectory], m: int) -> dict[str, float] | None:
+def validation_metrics(model: ImitationModel, trajectories: Sequence[Trajectory], m: int) -> dict[str, float] | None:
     if not trajectories:
         return None
     windows, actions = scored_steps(trajectories, m)
@@ -74,12 +75,11 @@ def validation_metrics(model: FedSkillModel, trajectories: Sequence[Trajectory],
 
 
 def curve_point(
-    model: FedSkillModel, shared: np.ndarray, client: Client, config: Config, round_number: int
+    model: ImitationModel, shared: np.ndarray, client: Client, config: Config, round_number: int
 ) -> CurvePoint:
     """The client's point after round ``round_number``: W^g ``shared`` with its own prototypes."""
     set_shared_vector(model, shared)
-    with torch.no_grad():
-        model.prototypes.copy_(torch.from_numpy(client.prototypes))
+    model.load_prototypes(client.prototypes)
     return CurvePoint(
         round=round_number,
         loss=training_loss(model, client, config),
@@ -88,7 +88,12 @@ def curve_point(
 
 
 def record_training_curves(
-    model: FedSkillModel, shared: np.ndarray, clients: Sequence[Client], config: Config, round_index: int, run_dir: Path
+    model: ImitationModel,
+    shared: np.ndarray,
+    clients: Sequence[Client],
+    config: Config,
+    round_index: int,
+    run_dir: Path,
 ) -> None:
     """Append every client's point after round ``round_index`` (from 0, as train.py counts)
     to its own file, ``clients/<id>/training_curves.jsonl``."""

@@ -1,7 +1,11 @@
 """Check 3: projection ran once per client after the last round, and none of its outputs
 (projected prototypes, chosen segments' windows, representations) reached the server; nor
 did any segment or representation an explanation shows (``explain`` runs at a site after
-the run and records each explanation's data in the ledger's ``explanation`` entries)."""
+the run and records each explanation's data in the ledger's ``explanation`` entries).
+
+A run whose model has no prototypes (run_start's ``model.kind``, ``MODEL_KINDS_WITH_PROTOTYPES``)
+has no projection: the check is not applicable to it, and says so, as long as the ledger
+records no projection and no explanation (either would be a finding)."""
 
 from __future__ import annotations
 
@@ -30,9 +34,21 @@ class Secret:
 def check_projection(run: Run) -> Verdict:
     projections = run.entries(LedgerKind.PROJECTION)
     explanations = run.entries(LedgerKind.EXPLANATION)
+    if not run.has_prototypes and not projections and not explanations:
+        return Verdict.ok(
+            f"not applicable: the run's model ({run.model_kind}, model.kind in run_start's config) has no "
+            "prototypes, so no client projected anything and there are no projected vectors to search for"
+        )
     rounds = [line.field("round", int) for line in run.entries(LedgerKind.ROUND)]
     last_round = max(rounds, default=None)
-    findings = _projection_schedule(run, projections, last_round) + _explanation_schedule(run, projections)
+    if run.has_prototypes:
+        findings = _projection_schedule(run, projections, last_round)
+    else:
+        findings = [
+            Finding(line.where, f"a projection, but the run's model ({run.model_kind}) has no prototypes")
+            for line in projections
+        ]
+    findings += _explanation_schedule(run, projections)
     secrets = []
     for line in projections:
         try:

@@ -49,6 +49,8 @@ def build_report(run: Run) -> PrivacyReport:
         software_version=start.get("software_version"),
         git_commit=start.get("git_commit"),
         private=run.is_private,
+        model_kind=run.model_kind,
+        has_prototypes=run.has_prototypes,
         privacy_unit=privacy.get("unit"),
         adjacency=privacy.get("adjacency"),
         public_units=privacy.get("public_units"),

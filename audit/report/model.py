@@ -102,6 +102,8 @@ class PrivacyReport:
     software_version: str | None  # fedskill-secure's version, as run_start records it
     git_commit: str | None
     private: bool
+    model_kind: str  # run_start's model.kind (``Run.model_kind``)
+    has_prototypes: bool  # the model has prototypes, and so a projection per client
     privacy_unit: str | None
     adjacency: str | None
     public_units: int | None  # each site's declared size; the true counts are never recorded

@@ -28,20 +28,7 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
     """The statement section, in the order of the "How to DP-fy ML" reporting checklist."""
     unit = report.privacy_unit
     secagg = report.secagg.enabled
-    projected = StatementItem(
-        "What is not protected",
-        "The locally projected models and their picture. After the last round each client replaces its "
-        "prototypes by representations of real training segments (projection, Algorithm 2 of the paper). "
-        f"Neither file is differentially private: `{client_file('<id>', PROJECTION_FILE)}` holds the "
-        f"representations and the chosen segments, and `{client_file('<id>', PROTOTYPES_PLOT_FILE)}` draws "
-        "those real training segments (each one's path, start, end and target). Both stay in the client's "
-        "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
-        "projected vectors, nor the chosen segments the picture draws, reached the server. The same holds for "
-        f"what `fedskill-secure explain` writes under `{client_file('<id>', EXPLANATIONS_DIR)}/` (real segments, "
-        "trajectories and their representations; check 3 searches the server's view for them too) and for "
-        f"`{client_file('<id>', TRAINING_CURVES_FILE)}` (the site's losses and validation metrics per round)."
-        + _segments_held(report),
-    )
+    projected = _not_protected(report)
     verifiable = StatementItem(
         "Transparency and verifiability",
         "Every number in this report is recomputed from the run directory by `fedskill-secure audit RUN_DIR` "
@@ -53,11 +40,18 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             StatementItem(
                 "What secure aggregation does not hide",
                 "The server received only masked uploads and learned only the sums over the clients included in "
-                "each instance. Secure aggregation alone does not hide a single prototype: secure clustering "
-                "releases one sum per K-means iteration over the same prototypes, so when an iteration's summed "
-                "change count is 1 the difference of two sums is one prototype, and when a client drops out "
-                "between iterations the difference is that client's own statistics. Only differential privacy "
-                "bounds this; see docs/secure_clustering.md.",
+                "each instance. "
+                + (
+                    "Secure aggregation alone does not hide a single prototype: secure clustering "
+                    "releases one sum per K-means iteration over the same prototypes, so when an iteration's summed "
+                    "change count is 1 the difference of two sums is one prototype, and when a client drops out "
+                    "between iterations the difference is that client's own statistics. Only differential privacy "
+                    "bounds this; see docs/secure_clustering.md."
+                    if report.has_prototypes
+                    else "Secure aggregation alone does not hide what the sums themselves reveal about the clients' "
+                    "data (the global model after each round is computed from them); only differential privacy "
+                    "bounds that."
+                ),
             )
             if secagg
             else StatementItem(
@@ -127,6 +121,33 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             "that of the idealised mechanism.",
         ),
         verifiable,
+    )
+
+
+def _not_protected(report: PrivacyReport) -> StatementItem:
+    """What stays at each client and is not differentially private: the projection's files
+    (a model with prototypes), the explanations and the training curves."""
+    if not report.has_prototypes:
+        return StatementItem(
+            "What is not protected",
+            f"The site's own training curves: `{client_file('<id>', TRAINING_CURVES_FILE)}` (its losses and "
+            f"validation metrics per round) is not differentially private and stays in the client's directory. "
+            f"The run's model ({report.model_kind}) has no prototypes, so there is no projection and nothing to "
+            "explain: no client file holds projected training segments, and audit check 3 does not apply.",
+        )
+    return StatementItem(
+        "What is not protected",
+        "The locally projected models and their picture. After the last round each client replaces its "
+        "prototypes by representations of real training segments (projection, Algorithm 2 of the paper). "
+        f"Neither file is differentially private: `{client_file('<id>', PROJECTION_FILE)}` holds the "
+        f"representations and the chosen segments, and `{client_file('<id>', PROTOTYPES_PLOT_FILE)}` draws "
+        "those real training segments (each one's path, start, end and target). Both stay in the client's "
+        "directory: share them only as the training data itself. Audit check 3 verifies that none of the "
+        "projected vectors, nor the chosen segments the picture draws, reached the server. The same holds for "
+        f"what `fedskill-secure explain` writes under `{client_file('<id>', EXPLANATIONS_DIR)}/` (real segments, "
+        "trajectories and their representations; check 3 searches the server's view for them too) and for "
+        f"`{client_file('<id>', TRAINING_CURVES_FILE)}` (the site's losses and validation metrics per round)."
+        + _segments_held(report),
     )
 
 

@@ -20,14 +20,13 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from audit.schema import CONFIG_FILE, PROJECTION_FILE, client_file
 from fedskill.client import Client
 from fedskill.config import Config, load_config
 from fedskill.data.segments import SegmentSet
 from fedskill.data.types import SourceMetadata, Trajectory
-from fedskill.model import FedSkillModel
+from fedskill.model import MODEL_KINDS, FedSkillModel
 from fedskill.projection import segment_representations
 from fedskill.train import Federation, RunDirError, build_federation, finished_rounds, load_latest_checkpoint
 from fedskill.weights import set_shared_vector
@@ -159,6 +158,13 @@ def _projected_segments(path: Path, relative: str, representations: np.ndarray) 
     return segments
 
 
+def fedskill_model(federation: Federation) -> FedSkillModel:
+    """The federation's model, which an explanation needs to be FedSkill's (it has prototypes)."""
+    if not isinstance(federation.model, FedSkillModel):
+        raise ExplainError(f"a {federation.config.model.kind} model has no prototypes to explain")
+    return federation.model
+
+
 def load_site(run_dir: Path, client_id: int) -> Site:
     """The site ``client_id`` of the finished run in ``run_dir``, or :class:`ExplainError`."""
     if not (run_dir / CONFIG_FILE).is_file():
@@ -167,6 +173,12 @@ def load_site(run_dir: Path, client_id: int) -> Site:
     if rounds is None:
         raise ExplainError(f"{run_dir} holds a run that has not finished; explain it once training has ended")
     config = load_config(run_dir / CONFIG_FILE)
+    kind = config.model.kind
+    if not MODEL_KINDS[kind].has_prototypes:
+        raise ExplainError(
+            f"{run_dir} holds a model.kind {kind} run: that model has no prototypes, and an explanation "
+            "shows a site's projected prototypes (only a fedskill run can be explained)"
+        )
     n = config.federation.clients
     if not 0 <= client_id < n:
         raise ExplainError(f"--client {client_id}: the run has clients 0 to {n - 1}")
@@ -178,8 +190,9 @@ def load_site(run_dir: Path, client_id: int) -> Site:
     if damaged or federation.server.rounds_done != rounds:
         raise ExplainError(f"the run's final checkpoint (after round {rounds}) is missing or damaged")
     client = federation.clients[client_id]
-    set_shared_vector(federation.model, federation.server.shared)
-    representations = segment_representations(federation.model, client.train_segments)
+    model = fedskill_model(federation)
+    set_shared_vector(model, federation.server.shared)
+    representations = segment_representations(model, client.train_segments)
     segments = _projected_segments(run_dir / relative, relative, representations)
     return make_site(run_dir, federation, client_id, segments, representations, rounds)
 
@@ -194,10 +207,9 @@ def make_site(
 ) -> Site:
     """A site from a federation holding W^g: its model gets the prototypes ``prototype_segments``
     (training segments of ``client_id``, whose ``representations`` under W^g are given)."""
-    model = federation.model
+    model = fedskill_model(federation)
     set_shared_vector(model, federation.server.shared)
-    with torch.no_grad():
-        model.prototypes.copy_(torch.from_numpy(representations[prototype_segments]))
+    model.load_prototypes(representations[prototype_segments])
     model.eval()
     config = federation.config
     client = federation.clients[client_id]

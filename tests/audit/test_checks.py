@@ -237,6 +237,42 @@ def test_a_missing_projection_file_fails(private_run):
     assert len(findings) == 1 and findings[0].startswith("clients/0/projection.npz: cannot read projection outputs")
 
 
+def _as_model_kind(kind: str, keep_projections: bool):
+    """A ledger edit: run_start names model ``kind``; the projection entries are dropped
+    unless ``keep_projections``."""
+
+    def edit(entries):
+        entries[0]["config"]["model"] = {"kind": kind}
+        return [e for e in entries if keep_projections or e["kind"] != "projection"]
+
+    return edit
+
+
+def test_a_run_of_a_model_without_prototypes_and_no_projection_is_not_applicable(plaintext_run, files):
+    files.rechain(plaintext_run, _as_model_kind("bc", keep_projections=False))
+    verdict = check_projection(open_run(plaintext_run))
+    assert verdict.passed and verdict.reason == (
+        "not applicable: the run's model (bc, model.kind in run_start's config) has no prototypes, so no client "
+        "projected anything and there are no projected vectors to search for"
+    )
+
+
+def test_a_fedskill_run_without_its_projections_fails(plaintext_run, files):
+    """The same ledger as above naming model fedskill: its clients owe a projection each."""
+    files.rechain(plaintext_run, _as_model_kind("fedskill", keep_projections=False))
+    findings = _findings(check_projection(open_run(plaintext_run)))
+    assert findings == [
+        f"ledger.jsonl: client {client} took part in the run but has no projection entry" for client in range(3)
+    ]
+
+
+def test_a_projection_in_a_run_of_a_model_without_prototypes_fails(plaintext_run, files):
+    files.rechain(plaintext_run, _as_model_kind("convbc", keep_projections=True))
+    findings = _findings(check_projection(open_run(plaintext_run)))
+    assert len(findings) == 3
+    assert all(f.endswith("a projection, but the run's model (convbc) has no prototypes") for f in findings)
+
+
 # -- 4. masking ---------------------------------------------------------------------------
 
 

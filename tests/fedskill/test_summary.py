@@ -42,7 +42,7 @@ def _metrics(n_clients: int) -> dict:
 
 
 def test_a_few_clients_are_listed_with_their_prototype_counts(tmp_path):
-    text = format_table(_metrics(3), tmp_path)
+    text = format_table(_metrics(3), tmp_path, "fedskill")
     lines = text.splitlines()
     assert [line.split("(")[0].strip() for line in lines if line.startswith("client ") and "(" in line] == [
         "client 0",
@@ -59,7 +59,7 @@ def test_a_few_clients_are_listed_with_their_prototype_counts(tmp_path):
 
 
 def test_a_few_clients_are_listed_with_their_trajectory_counts_and_action_shares(tmp_path):
-    lines = format_table(_metrics(3), tmp_path).splitlines()
+    lines = format_table(_metrics(3), tmp_path, "fedskill").splitlines()
     title = lines.index("data (each client's own, not uploaded): trajectories, share of training steps by action")
     assert lines[title + 1].split() == ["train", "test", "0", "1", "2", "3"]
     # client 2: 102 training and 32 test trajectories; action 2 takes 0.402 of its steps
@@ -72,11 +72,11 @@ def test_a_few_clients_are_listed_with_their_trajectory_counts_and_action_shares
 
 def test_200_clients_print_a_summary_and_write_the_full_table(tmp_path):
     metrics = _metrics(200)
-    text = format_table(metrics, tmp_path)
+    text = format_table(metrics, tmp_path, "fedskill")
     lines = text.splitlines()
     assert len(lines) < 30, "the summary must not list the clients"
     assert not any(line.startswith("client ") for line in lines)
-    assert lines[0] == "200 clients: average and spread over clients"
+    assert lines[:3] == ["model: fedskill", "", "200 clients: average and spread over clients"]
     local_jaccard = [rows["local"]["jaccard"] for rows in metrics["clients"].values()]
     (minimum,) = [line for line in lines if line.startswith("min (local)")]
     assert float(minimum.split()[2]) == round(min(local_jaccard), 4) == 0.1
@@ -103,8 +103,8 @@ def test_200_clients_print_a_summary_and_write_the_full_table(tmp_path):
 
 def test_the_threshold_is_more_than_ten_clients(tmp_path):
     assert MAX_LISTED_CLIENTS == 10
-    assert "client 9 (local)" in format_table(_metrics(10), tmp_path)
-    assert "client 10 (local)" not in format_table(_metrics(11), tmp_path)
+    assert "client 9 (local)" in format_table(_metrics(10), tmp_path, "fedskill")
+    assert "client 10 (local)" not in format_table(_metrics(11), tmp_path, "fedskill")
 
 
 def _reference_rows(text: str) -> list[str]:
@@ -118,15 +118,36 @@ def test_the_reference_rows_are_those_of_the_source_in_metrics_order(tmp_path):
     """The grid-world's two rows keep their labels; any other source's rows are named after
     its references; the privacy block of a DP run is no reference row."""
     metrics = _metrics(3)
-    assert _reference_rows(format_table(metrics, tmp_path)) == ["oracle", "window-Bayes"]
+    assert _reference_rows(format_table(metrics, tmp_path, "fedskill")) == ["oracle", "window-Bayes"]
     del metrics["oracle"], metrics["window_bayes"]
     metrics["clinician_rule"] = {name: 0.5 for name in METRIC_NAMES}
     metrics["privacy"] = {"0": {"epsilon": 8.0, "delta": 1e-5}}
-    assert _reference_rows(format_table(metrics, tmp_path)) == ["clinician_rule"]
+    assert _reference_rows(format_table(metrics, tmp_path, "fedskill")) == ["clinician_rule"]
     del metrics["clinician_rule"]
-    assert _reference_rows(format_table(metrics, tmp_path)) == []
-    summary = format_table(_metrics(11), tmp_path)
+    assert _reference_rows(format_table(metrics, tmp_path, "fedskill")) == []
+    summary = format_table(_metrics(11), tmp_path, "fedskill")
     assert [line.split()[0] for line in summary.splitlines() if line.startswith(("oracle", "window-"))] == [
         "oracle",
         "window-Bayes",
     ]
+
+
+def _without_prototypes(metrics: dict) -> dict:
+    """``metrics`` as ``evaluate`` writes it for a model kind without prototypes: no counts."""
+    for rows in metrics["clients"].values():
+        del rows["prototypes"]
+    return metrics
+
+
+def test_the_table_names_the_model_kind_and_a_kind_without_prototypes_has_no_counts(tmp_path):
+    lines = format_table(_metrics(3), tmp_path, "fedskill").splitlines()
+    assert lines[0] == "model: fedskill"
+    text = format_table(_without_prototypes(_metrics(3)), tmp_path, "bc")
+    assert text.splitlines()[0] == (
+        "model: bc (no prototypes, no projection: each client's local model is the global one)"
+    )
+    assert "prototypes (of k" not in text and "client 2 (local)" in text
+    assert "data (each client's own, not uploaded)" in text
+    summary = format_table(_without_prototypes(_metrics(11)), tmp_path, "convbc")
+    assert summary.startswith("model: convbc (no prototypes") and "prototypes of k" not in summary
+    assert "train trajectories per client: 100-110, mean 105.0, fewest: client 0" in summary

@@ -247,7 +247,7 @@ def test_any_sources_references_are_rows_of_the_metrics_under_their_names(two_si
     metrics = train(config, prepare_run_dir(config, tmp_path / "run"), progress=False)
     assert set(metrics) == {"average", "clients", "largest_feature"}
     assert metrics["largest_feature"] == {"jaccard": 1.0, "mi_auc": 1.0, "ma_auc": 1.0}
-    assert "largest_feature" in format_table(metrics, tmp_path)
+    assert "largest_feature" in format_table(metrics, tmp_path, "fedskill")
 
 
 # --- partitions -------------------------------------------------------------------------
