@@ -36,7 +36,7 @@ def check_projection(run: Run) -> Verdict:
     explanations = run.entries(LedgerKind.EXPLANATION)
     if not run.has_prototypes and not projections and not explanations:
         return Verdict.ok(
-            f"not applicable: the run's model ({run.model_kind}, model.kind in run_start's config) has no "
+            f"not applicable: the run's model ({run.model_kind}, model.kind in {LedgerKind.RUN_START}'s config) has no "
             "prototypes, so no client projected anything and there are no projected vectors to search for"
         )
     rounds = [line.field("round", int) for line in run.entries(LedgerKind.ROUND)]
