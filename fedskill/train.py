@@ -390,10 +390,10 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
         evaluated = federation.source.metadata.evaluated(client.test_trajectories)
         windows, actions = scored_steps(evaluated, m)
         global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
-        projection = projections.get(client.id)
-        if projection is None or client.prototypes is None:  # a model kind without prototypes
+        if client.prototypes is None:  # a model kind without prototypes: no projection, one model
             local_metrics, counts = global_metrics, {}
         else:
+            projection = projections[client.id]
             local_metrics = _model_metrics(model, server.shared, projection.prototypes, windows, actions)
             counts = {"prototypes": prototype_counts(client.prototypes, projection).as_dict()}
         clients[str(client.id)] = {
