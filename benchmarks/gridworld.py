@@ -1,10 +1,11 @@
 """Train the default grid-world configuration once and print metrics and wall time as JSON.
 
-    python benchmarks/gridworld.py [--config PATH] [--rounds N] [--no-secagg]
+    python benchmarks/gridworld.py [--config PATH] [--model KIND] [--rounds N] [--no-secagg]
 
 Goals: local-model Jaccard, MI-AUC and MA-AUC each at least 0.97 of the
 window-Bayes predictor's; the whole run under 10 minutes on a 2-core machine; the data's
-generation (also printed) a few seconds.
+generation (also printed) a few seconds. ``--model bc`` or ``convbc`` measures a baseline
+the same way (its local model is its global one).
 """
 
 from __future__ import annotations
@@ -24,12 +25,17 @@ from fedskill.train import load_source, prepare_run_dir, train
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path)
+    parser.add_argument("--model", metavar="KIND", help="model.kind: fedskill (default), bc or convbc")
     parser.add_argument("--rounds", type=int)
     parser.add_argument("--no-secagg", action="store_true")
     args = parser.parse_args()
     config = override(
         load_config(args.config),
-        {"federation.rounds": args.rounds, "secagg.enabled": False if args.no_secagg else None},
+        {
+            "model.kind": args.model,
+            "federation.rounds": args.rounds,
+            "secagg.enabled": False if args.no_secagg else None,
+        },
     )
     run_dir = Path(tempfile.mkdtemp(prefix="bench-gridworld-")) / "run"
     start = time.perf_counter()
@@ -44,6 +50,7 @@ def main() -> None:
     json.dump(
         {
             "config": {
+                "model": config.model.kind,
                 "rounds": config.federation.rounds,
                 "clients": config.federation.clients,
                 "secagg": config.secagg.enabled,
