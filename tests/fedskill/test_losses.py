@@ -95,3 +95,15 @@ def test_total_loss_weights_the_terms():
     expected = terms.imitation + 0.5 * terms.clustering + 2.0 * terms.evidence + 3.0 * terms.diversity
     assert terms.total.item() == pytest.approx(expected.item())
     assert terms.diversity.item() == pytest.approx(0.0)  # the two prototypes are at distance 1
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_a_model_without_prototypes_is_trained_on_the_imitation_loss_alone(reduction):
+    """bc and convbc: L = L_im, reduced as configured; the prototype terms are 0."""
+    output = ModelOutput(LOGITS, None, None, None)
+    terms = fedskill_loss(output, _batch(), None, LossConfig(reduction=reduction))
+    # The three real steps: action 0 at p 0.5, action 1 at p 0.75, action 1 at p 0.9.
+    imitation = -(math.log(0.5) + math.log(0.75) + math.log(0.9))
+    expected = imitation / 3 if reduction == "mean" else imitation
+    assert float(terms.imitation) == pytest.approx(expected) and float(terms.total) == pytest.approx(expected)
+    assert float(terms.clustering) == float(terms.evidence) == float(terms.diversity) == 0.0
