@@ -57,7 +57,8 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
             else StatementItem(
                 "What the server learns",
                 "Everything uploaded: secure aggregation was off, so the server received every client's weights "
-                "and clustering statistics in the clear (audit check 4 fails for this reason).",
+                + ("and clustering statistics " if report.has_prototypes else "")
+                + "in the clear (audit check 4 fails for this reason).",
             )
         )
         return (
@@ -90,8 +91,13 @@ def statement(report: PrivacyReport) -> tuple[StatementItem, ...]:
         ),
         StatementItem(
             "What is protected",
-            "Every released aggregate of every round (summed model weights and summed clustering statistics), "
-            "and hence, as post-processing, the global model after each round and the prototype centroids.",
+            (
+                "Every released aggregate of every round (summed model weights and summed clustering statistics), "
+                "and hence, as post-processing, the global model after each round and the prototype centroids."
+                if report.has_prototypes
+                else "Every released aggregate of every round (summed model weights: the model has no prototypes "
+                "and nothing else is aggregated), and hence, as post-processing, the global model after each round."
+            ),
         ),
         projected,
         StatementItem(
