@@ -32,7 +32,8 @@ federation:
   clustering: kmeans     # kmeans | gmm
   clusters: 20           # K
   match: one_to_one      # one_to_one (keeps prototypes distinct) | nearest (the paper's rule)
-  clustering_max_iter: 100
+  clustering_max_iter: 100   # read with alignment loop
+  alignment: loop        # loop (weights, then clustering to convergence) | single (one instance per round)
   dropout_rate: 0.0      # simulation: chance a client vanishes in a round
 secagg:
   enabled: true          # false = the plaintext reference path (--no-secagg)

@@ -38,4 +38,5 @@ federation:
   clustering: kmeans
   clusters: 30           # K = k, as the paper adopts
   clustering_max_iter: 100
+  alignment: loop        # loop | single (one aggregation instance per round)
   dropout_rate: 0.0

@@ -196,7 +196,12 @@ class FederationConfig:
     # How a client matches its prototypes to the aligned clusters: one_to_one keeps them
     # distinct (docs/secure_clustering.md); nearest is the paper's rule.
     match: MatchRule = "one_to_one"
-    clustering_max_iter: int = checked(100, at_least(1))
+    clustering_max_iter: int = checked(100, at_least(1))  # read with alignment loop
+    # Aggregation instances per round (docs/secure_clustering.md). loop: one for the weights,
+    # then the clustering run to convergence (up to clustering_max_iter), one instance per
+    # iteration. single: exactly one instance per round, holding the weights and one
+    # warm-started clustering step against the previous round's centroids.
+    alignment: Literal["loop", "single"] = "loop"
     # Simulation: each client vanishes in a round with this probability, at a random
     # secure-aggregation stage.
     dropout_rate: float = checked(0.0, PROBABILITY_BELOW_ONE)
@@ -427,6 +432,7 @@ def _check_consistency(config: Config, source: _Source) -> None:
         raise ConfigError(
             f"{source}: federation.dropout_rate simulates secure-aggregation dropouts; it needs secagg.enabled"
         )
+    _check_alignment(config.federation, source)
     if config.model.prototypes < config.federation.clusters:
         raise ConfigError(
             f"{source}: model.prototypes ({config.model.prototypes}) is below "
@@ -440,6 +446,23 @@ def _check_consistency(config: Config, source: _Source) -> None:
         )
     if dp.epsilon is not None:
         _check_dp_figures(config, dp.epsilon, source)
+
+
+def _check_alignment(federation: FederationConfig, source: _Source) -> None:
+    if federation.alignment != "single":
+        return
+    max_iter = "federation.clustering_max_iter"
+    if max_iter in source.given or federation.clustering_max_iter != FederationConfig().clustering_max_iter:
+        raise ConfigError(
+            f"{source}: {source.name(max_iter)} is read only with federation.alignment loop, and "
+            "federation.alignment is single (one clustering step per round); remove it or set "
+            "federation.alignment: loop"
+        )
+    if federation.prototype_aggregation == "cluster" and federation.clustering == "gmm":
+        raise ConfigError(
+            f"{source}: federation.alignment single runs one K-means step per round; federation.clustering gmm "
+            "needs federation.alignment: loop (its warm start needs the previous round's variances and weights)"
+        )
 
 
 def _check_dp_figures(config: Config, epsilon: float, source: _Source) -> None:

@@ -8,22 +8,30 @@
                its own prototypes to its own clusters' centroids, locally;
       average: averaged like W (the paper's FedSkill_Avg / FedSkill_Prox).
 
+That is ``federation.alignment: loop``, with one aggregation instance per stage (and per
+clustering iteration). ``single`` packs the weights and one warm-started K-means step (or
+the averaged prototypes) into the round's only instance, for deployments where each
+instance costs seconds.
+
 Every upload goes through a ``SumAggregator``: the plaintext one is the paper's reference,
 the secure one reveals only sums. The round code is the same for both.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
 
 from fedskill.client import Client, LocalUpdate
-from fedskill.config import Config
+from fedskill.config import Config, FederationConfig
 from fedskill.model import FedSkillModel
-from privacy.aggregation import SumAggregator
+from privacy.aggregation import AggregateResult, SumAggregator
 from privacy.clustering import GaussianMixtureClient, KMeansClient, secure_gmm, secure_kmeans
+from privacy.clustering.kmeans import KMeansState, kmeans_server_step
+from privacy.clustering.protocol import aggregate_round, pack, start_run
 
 
 @dataclass
@@ -83,6 +91,85 @@ def weighted_mean(
     return result.sum[:-1] / result.sum[-1], result.included
 
 
+@dataclass(frozen=True)
+class RoundOutcome:
+    """What a round's aggregation instances give the server and the clients."""
+
+    shared: np.ndarray  # the new W^g
+    centroids: np.ndarray  # (K, h): the server's new P^g
+    included: tuple[int, ...]  # clients in the last instance's sum
+    matched: dict[int, np.ndarray]  # client id -> its prototypes after the local match
+    broadcast_prototypes: bool  # average: every client takes ``centroids`` as its prototypes
+    clustering_iterations: int  # aggregation instances spent on clustering
+
+
+RoundAggregation = Callable[
+    [ServerState, Mapping[int, LocalUpdate], Mapping[int, float], FederationConfig, SumAggregator, str], RoundOutcome
+]
+"""(server, clients' updates, FedAvg weights, settings, aggregator, round label) -> outcome."""
+
+
+def aggregate_in_stages(server, updates, weights, fed, aggregator, label) -> RoundOutcome:
+    """``federation.alignment: loop``: one instance for the weights, then the prototypes'
+    own: one for their average, or one per clustering iteration until it converges."""
+    # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
+    shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
+
+    # Prototypes: aligned by clustering on summed statistics, or averaged.
+    if fed.prototype_aggregation == "average":
+        mean, included = weighted_mean(
+            aggregator,
+            {c: updates[c].prototypes.ravel() for c in included},
+            weights,
+            f"{label}/prototypes",
+        )
+        return RoundOutcome(shared, mean.reshape(server.centroids.shape), included, {}, True, 0)
+    alignment = ALIGNMENTS[fed.clustering](
+        server.centroids,
+        {c: updates[c].prototypes for c in included},
+        fed.match,
+        aggregator,
+        fed.clustering_max_iter,
+        f"{label}/{fed.clustering}",
+    )
+    return RoundOutcome(shared, alignment.centroids, included, alignment.matched, False, alignment.iterations)
+
+
+def aggregate_in_one_instance(server, updates, weights, fed, aggregator, label) -> RoundOutcome:
+    """``federation.alignment: single``: the whole round in one aggregation instance.
+
+    Each client uploads [n_c W_c | n_c | its prototypes' statistics] in one masked vector:
+    for average, n_c P_c; for K-means, the statistics of one Lloyd step against the
+    centroids broadcast at the start of the round (the previous round's: a warm start),
+    computed on its prototypes after its local update, exactly as in the loop's first
+    iteration. The server divides the sums, then runs the K-means server step (empty
+    clusters re-placed from the sums); each client matches locally to the new centroids.
+    """
+    n_weights = len(server.shared)
+    if fed.prototype_aggregation == "average":
+        vectors = {c: np.concatenate([u.shared, u.prototypes.ravel()]) for c, u in updates.items()}
+        mean, included = weighted_mean(aggregator, vectors, weights, f"{label}/weights+prototypes")
+        return RoundOutcome(mean[:n_weights], mean[n_weights:].reshape(server.centroids.shape), included, {}, True, 0)
+
+    clients = [KMeansClient(c, u.prototypes, fed.match) for c, u in updates.items()]
+    start_run(clients, dim=server.centroids.shape[1])
+
+    def upload(client: KMeansClient) -> np.ndarray:
+        n_c = weights[client.client_id]
+        return pack(n_c * updates[client.client_id].shared, n_c, client.upload(server.centroids))
+
+    aggregate = aggregate_round(clients, aggregator, upload, purpose=f"{label}/weights+kmeans")
+    weighted_sum, total_weight = aggregate.sum[:n_weights], aggregate.sum[n_weights]
+    statistics = AggregateResult(sum=aggregate.sum[n_weights + 1 :], included=aggregate.included)
+    step = kmeans_server_step(KMeansState(centroids=server.centroids, inertia=math.nan, converged=False), statistics)
+    # Match runs on each client; memberships stay in its KMeansClient.
+    matched = {c.client_id: c.match(step.centroids) for c in clients if c.active}
+    return RoundOutcome(weighted_sum / total_weight, step.centroids, aggregate.included, matched, False, 1)
+
+
+ROUND_AGGREGATIONS: dict[str, RoundAggregation] = {"loop": aggregate_in_stages, "single": aggregate_in_one_instance}
+
+
 def federated_round(
     round_index: int,
     server: ServerState,
@@ -112,37 +199,17 @@ def federated_round(
     if not updates:
         raise NoUploads("no client had an update to upload")
 
-    # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
-    shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
-
-    # Prototypes: aligned by clustering on summed statistics, or averaged.
-    if fed.prototype_aggregation == "average":
-        mean, included = weighted_mean(
-            aggregator,
-            {c: updates[c].prototypes.ravel() for c in included},
-            weights,
-            f"{label}/prototypes",
-        )
-        centroids = mean.reshape(server.centroids.shape)
-        new_prototypes = {c.id: centroids.copy() for c in clients}  # a public broadcast
-        iterations = 0
-    else:
-        alignment = ALIGNMENTS[fed.clustering](
-            server.centroids,
-            {c: updates[c].prototypes for c in included},
-            fed.match,
-            aggregator,
-            fed.clustering_max_iter,
-            f"{label}/{fed.clustering}",
-        )
-        centroids, new_prototypes, iterations = alignment.centroids, alignment.matched, alignment.iterations
+    outcome = ROUND_AGGREGATIONS[fed.alignment](server, updates, weights, fed, aggregator, label)
 
     # Commit.
-    server.shared, server.centroids, server.rounds_done = shared, centroids, round_index + 1
+    server.shared, server.centroids, server.rounds_done = outcome.shared, outcome.centroids, round_index + 1
     for client in clients:
-        client.prototypes = new_prototypes.get(client.id, client.prototypes)
+        if outcome.broadcast_prototypes:
+            client.prototypes = outcome.centroids.copy()
+        else:
+            client.prototypes = outcome.matched.get(client.id, client.prototypes)
     return RoundReport(
         round=round_index,
-        included=included,
-        clustering_iterations=iterations,
+        included=outcome.included,
+        clustering_iterations=outcome.clustering_iterations,
     )
