@@ -1,0 +1,124 @@
+"""What one aggregation instance per round costs in utility: trains default grid-world runs
+with federation.alignment loop (the weights, then K-means to convergence) and single (one
+instance: the weights and one warm-started Lloyd step), and prints one JSON document with,
+per run, the local-model metrics, the distinct prototypes per client, the aggregation
+instances per round (from the ledger) and the training wall time; then, per alignment and
+epsilon, the mean over seeds and single's largest metric loss against loop.
+
+    python benchmarks/round_instances.py --out-root runs/instances                 # seeds 0 1 2, no DP
+    python benchmarks/round_instances.py --out-root R --seeds 0 --epsilon 8
+    python benchmarks/round_instances.py --measure RUN_DIR [RUN_DIR ...]          # runs made elsewhere
+
+Each run is `fedskill-secure train` with the default configuration except
+federation.alignment, --seed and --epsilon; a run whose metrics.json exists is measured,
+not retrained. Run it alone on the machine: the wall times are the runs' own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from audit.ledger import read_entries
+from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
+
+METRICS = ("jaccard", "mi_auc", "ma_auc")
+INSTANCES = (LedgerKind.SECAGG_INSTANCE, LedgerKind.PLAINTEXT_INSTANCE)
+ROUND_OF_PURPOSE = re.compile(r"^round(\d+)/")
+
+
+def measure(run_dir: Path) -> dict:
+    """One finished run's figures, from its directory alone."""
+    config = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
+    metrics = json.loads((run_dir / METRICS_FILE).read_text())
+    entries = list(read_entries(run_dir / LEDGER_FILE))
+    per_round = Counter(
+        int(match.group(1))
+        for entry in entries
+        if entry["kind"] in INSTANCES and (match := ROUND_OF_PURPOSE.match(entry["purpose"]))
+    )
+    times = {entry["kind"]: entry["time"] for entry in entries if entry["kind"] in ("run_start", "run_end")}
+    counts = [per_round[r] for r in range(1, config["federation"]["rounds"] + 1)]
+    return {
+        "run_dir": str(run_dir),
+        "alignment": config["federation"].get("alignment", "loop"),  # runs from before the setting looped
+        "seed": config["seed"],
+        "epsilon": config["dp"]["epsilon"],
+        "local": {name: metrics["average"]["local"][name] for name in METRICS},
+        "distinct_prototypes": [metrics["clients"][c]["prototypes"]["distinct"] for c in sorted(metrics["clients"])],
+        "instances_per_round": {"mean": float(np.mean(counts)), "min": min(counts), "max": max(counts)},
+        "instances": sum(counts),
+        "wall_s": round(times["run_end"] - times["run_start"], 1),
+    }
+
+
+def train_run(out: Path, alignment: str, seed: int, epsilon: float | None) -> Path:
+    run_dir = out / f"{alignment}-seed{seed}-eps{epsilon or 'none'}"
+    if (run_dir / METRICS_FILE).exists():
+        return run_dir
+    out.mkdir(parents=True, exist_ok=True)
+    config = out / f"{alignment}.yaml"
+    config.write_text(yaml.safe_dump({"federation": {"alignment": alignment}}))
+    command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--seed", str(seed)]
+    command += ["--no-progress", "--out", str(run_dir)]
+    if epsilon is not None:
+        command += ["--epsilon", str(epsilon)]
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    return run_dir
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """Per (alignment, epsilon): the mean over seeds; for single, its largest loss against
+    loop over the seeds both have (positive = single is worse)."""
+    groups: dict[tuple[str, float | None], list[dict]] = {}
+    for run in runs:
+        groups.setdefault((run["alignment"], run["epsilon"]), []).append(run)
+    summary = []
+    for (alignment, epsilon), members in sorted(groups.items(), key=lambda item: (item[0][1] or 0, item[0][0])):
+        row: dict = {"alignment": alignment, "epsilon": epsilon, "seeds": sorted(run["seed"] for run in members)}
+        row["local"] = {name: float(np.mean([run["local"][name] for run in members])) for name in METRICS}
+        row["instances_per_round"] = float(np.mean([run["instances_per_round"]["mean"] for run in members]))
+        row["wall_s"] = float(np.mean([run["wall_s"] for run in members]))
+        loops = {run["seed"]: run for run in groups.get(("loop", epsilon), [])}
+        paired = [(run, loops[run["seed"]]) for run in members if run["seed"] in loops]
+        if alignment == "single" and paired:
+            row["largest_loss_vs_loop"] = {
+                name: float(max(loop["local"][name] - run["local"][name] for run, loop in paired)) for name in METRICS
+            }
+        summary.append(row)
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--measure", nargs="+", type=Path, metavar="RUN_DIR", help="only measure these runs")
+    parser.add_argument("--out-root", type=Path, help="where the trained runs go")
+    parser.add_argument("--alignment", nargs="+", default=["loop", "single"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--epsilon", nargs="+", default=["none"], help="'none' trains without DP")
+    args = parser.parse_args()
+    if args.measure:
+        runs = args.measure
+    elif args.out_root is None:
+        parser.error("give --out-root to train runs, or --measure RUN_DIR")
+    else:
+        runs = [
+            train_run(args.out_root, alignment, seed, None if epsilon == "none" else float(epsilon))
+            for epsilon in args.epsilon
+            for seed in args.seeds
+            for alignment in args.alignment
+        ]
+    measured = [measure(run) for run in runs]
+    print(json.dumps({"runs": measured, "summary": summarize(measured)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
