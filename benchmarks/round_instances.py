@@ -45,7 +45,8 @@ def measure(run_dir: Path) -> dict:
         for entry in entries
         if entry["kind"] in INSTANCES and (match := ROUND_OF_PURPOSE.match(entry["purpose"]))
     )
-    times = {entry["kind"]: entry["time"] for entry in entries if entry["kind"] in ("run_start", "run_end")}
+    ends = (LedgerKind.RUN_START, LedgerKind.RUN_END)
+    times = {entry["kind"]: entry["time"] for entry in entries if entry["kind"] in ends}
     counts = [per_round[r] for r in range(1, config["federation"]["rounds"] + 1)]
     return {
         "run_dir": str(run_dir),
@@ -56,7 +57,7 @@ def measure(run_dir: Path) -> dict:
         "distinct_prototypes": [metrics["clients"][c]["prototypes"]["distinct"] for c in sorted(metrics["clients"])],
         "instances_per_round": {"mean": float(np.mean(counts)), "min": min(counts), "max": max(counts)},
         "instances": sum(counts),
-        "wall_s": round(times["run_end"] - times["run_start"], 1),
+        "wall_s": round(times[LedgerKind.RUN_END] - times[LedgerKind.RUN_START], 1),
     }
 
 
