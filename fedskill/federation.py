@@ -109,7 +109,14 @@ RoundAggregation = Callable[
 """(server, clients' updates, FedAvg weights, settings, aggregator, round label) -> outcome."""
 
 
-def aggregate_in_stages(server, updates, weights, fed, aggregator, label) -> RoundOutcome:
+def aggregate_in_stages(
+    server: ServerState,
+    updates: Mapping[int, LocalUpdate],
+    weights: Mapping[int, float],
+    fed: FederationConfig,
+    aggregator: SumAggregator,
+    label: str,
+) -> RoundOutcome:
     """``federation.alignment: loop``: one instance for the weights, then the prototypes'
     own: one for their average, or one per clustering iteration until it converges."""
     # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
@@ -135,7 +142,14 @@ def aggregate_in_stages(server, updates, weights, fed, aggregator, label) -> Rou
     return RoundOutcome(shared, alignment.centroids, included, alignment.matched, False, alignment.iterations)
 
 
-def aggregate_in_one_instance(server, updates, weights, fed, aggregator, label) -> RoundOutcome:
+def aggregate_in_one_instance(
+    server: ServerState,
+    updates: Mapping[int, LocalUpdate],
+    weights: Mapping[int, float],
+    fed: FederationConfig,
+    aggregator: SumAggregator,
+    label: str,
+) -> RoundOutcome:
     """``federation.alignment: single``: the whole round in one aggregation instance.
 
     Each client uploads [n_c W_c | n_c | its prototypes' statistics] in one masked vector:
