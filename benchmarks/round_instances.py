@@ -8,6 +8,12 @@ epsilon, the mean over seeds and single's largest metric loss against loop.
     python benchmarks/round_instances.py --out-root runs/instances                 # seeds 0 1 2, no DP
     python benchmarks/round_instances.py --out-root R --seeds 0 --epsilon 8
     python benchmarks/round_instances.py --measure RUN_DIR [RUN_DIR ...]          # runs made elsewhere
+    python benchmarks/round_instances.py --time-aggregation                       # the aggregation alone
+
+--time-aggregation times, in one process, only what the setting changes: the first
+round's aggregation instances and the server's and clients' clustering work, from the
+same local updates (trained once), with secure aggregation, the two settings
+interleaved so that machine load affects both alike.
 
 Each run is `fedskill-secure train` with the default configuration except
 federation.alignment, --seed and --epsilon; a run whose metrics.json exists is measured,
@@ -17,10 +23,13 @@ not retrained. Run it alone on the machine: the wall times are the runs' own.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import re
 import subprocess
 import sys
+import tempfile
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -29,6 +38,11 @@ import yaml
 
 from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
+from fedskill.config import Config, override
+from fedskill.federation import federated_round
+from fedskill.recording import RunRecorder
+from fedskill.train import build_federation, build_local_training
+from privacy.secagg import SecureAggregator
 
 METRICS = ("jaccard", "mi_auc", "ma_auc")
 INSTANCES = (LedgerKind.SECAGG_INSTANCE, LedgerKind.PLAINTEXT_INSTANCE)
@@ -98,6 +112,31 @@ def summarize(runs: list[dict]) -> list[dict]:
     return summary
 
 
+def aggregation_seconds(alignments: list[str], repeats: int) -> dict:
+    """Per alignment: the best of ``repeats`` timings of round 1 with every client's local
+    update replaced by the one it computed once, and that round's instance count."""
+    base = Config()
+    federation = build_federation(base)
+    trainers = build_local_training(federation, base, RunRecorder(Path(tempfile.mkdtemp(prefix="bench-"))))
+    updates = {
+        c.id: trainers.trainers[c.id](federation.model, federation.server.shared, 0, lambda loss: None)
+        for c in federation.clients
+    }
+    replay = {c: (lambda model, shared, round_index, on_step, update=u: update) for c, u in updates.items()}
+    best: dict[str, dict] = {}
+    for _ in range(repeats):
+        for alignment in alignments:
+            config = override(base, {"federation.alignment": alignment})
+            server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
+            aggregator = SecureAggregator(roster=[c.id for c in clients], params=config.secagg.params())
+            start = time.perf_counter()
+            federated_round(0, server, clients, replay, federation.model, config, aggregator)
+            seconds = time.perf_counter() - start
+            if seconds < best.get(alignment, {}).get("seconds", float("inf")):
+                best[alignment] = {"seconds": round(seconds, 3), "instances": aggregator.instances}  # its own count
+    return best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--measure", nargs="+", type=Path, metavar="RUN_DIR", help="only measure these runs")
@@ -105,7 +144,12 @@ def main() -> None:
     parser.add_argument("--alignment", nargs="+", default=["loop", "single"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--epsilon", nargs="+", default=["none"], help="'none' trains without DP")
+    parser.add_argument("--time-aggregation", action="store_true", help="only time round 1's aggregation")
+    parser.add_argument("--repeats", type=int, default=5, help="timings per alignment (--time-aggregation)")
     args = parser.parse_args()
+    if args.time_aggregation:
+        print(json.dumps(aggregation_seconds(args.alignment, args.repeats), indent=1))
+        return
     if args.measure:
         runs = args.measure
     elif args.out_root is None:
