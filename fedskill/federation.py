@@ -6,7 +6,8 @@
     prototypes, either
       cluster: K-means / GMM on summed per-cluster statistics, then each client matches
                its own prototypes to its own clusters' centroids, locally;
-      average: averaged like W (the paper's FedSkill_Avg / FedSkill_Prox).
+      average: averaged like W (the paper's FedSkill_Avg / FedSkill_Prox);
+      none for a model kind without prototypes (the baselines bc and convbc).
 
 That is ``federation.alignment: loop``, with one aggregation instance per stage (and per
 clustering iteration). ``single`` packs the weights and one warm-started K-means step (or
@@ -27,7 +28,7 @@ import numpy as np
 
 from fedskill.client import Client, LocalUpdate
 from fedskill.config import Config, FederationConfig
-from fedskill.model import FedSkillModel
+from fedskill.model import ImitationModel
 from privacy.aggregation import AggregateResult, SumAggregator
 from privacy.clustering import GaussianMixtureClient, KMeansClient, secure_gmm, secure_kmeans
 from privacy.clustering.kmeans import KMeansState, kmeans_server_step
@@ -38,10 +39,10 @@ from privacy.clustering.protocol import aggregate_round, pack, start_run
 class ServerState:
     rounds_done: int
     shared: np.ndarray  # flat encoder + policy weights W^g
-    centroids: np.ndarray  # (K, h): last alignment's centroids, or the averaged prototypes
+    centroids: np.ndarray | None  # (K, h): last alignment's centroids, or the averaged prototypes; None: no prototypes
 
 
-LocalTrainer = Callable[[FedSkillModel, np.ndarray, int, Callable[[float], None]], LocalUpdate | None]
+LocalTrainer = Callable[[ImitationModel, np.ndarray, int, Callable[[float], None]], LocalUpdate | None]
 """(workspace model, W^g, round, on_step) -> the client's update, or None: nothing to send
 (a DP client whose budget would be exceeded)."""
 
@@ -96,7 +97,7 @@ class RoundOutcome:
     """What a round's aggregation instances give the server and the clients."""
 
     shared: np.ndarray  # the new W^g
-    centroids: np.ndarray  # (K, h): the server's new P^g
+    centroids: np.ndarray | None  # (K, h): the server's new P^g; None: the model has no prototypes
     included: tuple[int, ...]  # clients in the last instance's sum
     matched: dict[int, np.ndarray]  # client id -> its prototypes after the local match
     broadcast_prototypes: bool  # average: every client takes ``centroids`` as its prototypes
@@ -109,6 +110,29 @@ RoundAggregation = Callable[
 """(server, clients' updates, FedAvg weights, settings, aggregator, round label) -> outcome."""
 
 
+def prototype_inputs(
+    server: ServerState, updates: Mapping[int, LocalUpdate]
+) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """The clients' updated prototypes and the server's centroids, for a model with prototypes."""
+    if server.centroids is None:
+        raise ValueError("a prototype step needs the server's centroids; this model has no prototypes")
+    return {c: u.prototypes for c, u in updates.items() if u.prototypes is not None}, server.centroids
+
+
+def aggregate_weights_only(
+    server: ServerState,
+    updates: Mapping[int, LocalUpdate],
+    weights: Mapping[int, float],
+    fed: FederationConfig,
+    aggregator: SumAggregator,
+    label: str,
+) -> RoundOutcome:
+    """A model without prototypes (the baselines bc and convbc): the round is the weights'
+    one instance, under either ``federation.alignment``."""
+    shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
+    return RoundOutcome(shared, None, included, {}, False, 0)
+
+
 def aggregate_in_stages(
     server: ServerState,
     updates: Mapping[int, LocalUpdate],
@@ -119,6 +143,7 @@ def aggregate_in_stages(
 ) -> RoundOutcome:
     """``federation.alignment: loop``: one instance for the weights, then the prototypes'
     own: one for their average, or one per clustering iteration until it converges."""
+    prototypes, centroids = prototype_inputs(server, updates)
     # Server: W^g <- weighted mean of the clients' weights, from masked sums only.
     shared, included = weighted_mean(aggregator, {c: u.shared for c, u in updates.items()}, weights, f"{label}/weights")
 
@@ -126,14 +151,14 @@ def aggregate_in_stages(
     if fed.prototype_aggregation == "average":
         mean, included = weighted_mean(
             aggregator,
-            {c: updates[c].prototypes.ravel() for c in included},
+            {c: prototypes[c].ravel() for c in included},
             weights,
             f"{label}/prototypes",
         )
-        return RoundOutcome(shared, mean.reshape(server.centroids.shape), included, {}, True, 0)
+        return RoundOutcome(shared, mean.reshape(centroids.shape), included, {}, True, 0)
     alignment = ALIGNMENTS[fed.clustering](
-        server.centroids,
-        {c: updates[c].prototypes for c in included},
+        centroids,
+        {c: prototypes[c] for c in included},
         fed.match,
         aggregator,
         fed.clustering_max_iter,
@@ -159,23 +184,24 @@ def aggregate_in_one_instance(
     iteration. The server divides the sums, then runs the K-means server step (empty
     clusters re-placed from the sums); each client matches locally to the new centroids.
     """
+    prototypes, centroids = prototype_inputs(server, updates)
     n_weights = len(server.shared)
     if fed.prototype_aggregation == "average":
-        vectors = {c: np.concatenate([u.shared, u.prototypes.ravel()]) for c, u in updates.items()}
+        vectors = {c: np.concatenate([u.shared, prototypes[c].ravel()]) for c, u in updates.items()}
         mean, included = weighted_mean(aggregator, vectors, weights, f"{label}/weights+prototypes")
-        return RoundOutcome(mean[:n_weights], mean[n_weights:].reshape(server.centroids.shape), included, {}, True, 0)
+        return RoundOutcome(mean[:n_weights], mean[n_weights:].reshape(centroids.shape), included, {}, True, 0)
 
-    clients = [KMeansClient(c, u.prototypes, fed.match) for c, u in updates.items()]
-    start_run(clients, dim=server.centroids.shape[1])
+    clients = [KMeansClient(c, p, fed.match) for c, p in prototypes.items()]
+    start_run(clients, dim=centroids.shape[1])
 
     def upload(client: KMeansClient) -> np.ndarray:
         n_c = weights[client.client_id]
-        return pack(n_c * updates[client.client_id].shared, n_c, client.upload(server.centroids))
+        return pack(n_c * updates[client.client_id].shared, n_c, client.upload(centroids))
 
     aggregate = aggregate_round(clients, aggregator, upload, purpose=f"{label}/weights+kmeans")
     weighted_sum, total_weight = aggregate.sum[:n_weights], aggregate.sum[n_weights]
     statistics = AggregateResult(sum=aggregate.sum[n_weights + 1 :], included=aggregate.included)
-    step = kmeans_server_step(KMeansState(centroids=server.centroids, inertia=math.nan, converged=False), statistics)
+    step = kmeans_server_step(KMeansState(centroids=centroids, inertia=math.nan, converged=False), statistics)
     # Match runs on each client; memberships stay in its KMeansClient.
     matched = {c.client_id: c.match(step.centroids) for c in clients if c.active}
     return RoundOutcome(weighted_sum / total_weight, step.centroids, aggregate.included, matched, False, 1)
@@ -189,7 +215,7 @@ def federated_round(
     server: ServerState,
     clients: list[Client],
     trainers: Mapping[int, LocalTrainer],
-    model: FedSkillModel,
+    model: ImitationModel,
     config: Config,
     aggregator: SumAggregator,
     on_step: Callable[[float], None] = lambda loss: None,
@@ -213,12 +239,14 @@ def federated_round(
     if not updates:
         raise NoUploads("no client had an update to upload")
 
-    outcome = ROUND_AGGREGATIONS[fed.alignment](server, updates, weights, fed, aggregator, label)
+    # A model without prototypes has no prototype step.
+    aggregate = ROUND_AGGREGATIONS[fed.alignment] if model.has_prototypes else aggregate_weights_only
+    outcome = aggregate(server, updates, weights, fed, aggregator, label)
 
     # Commit.
     server.shared, server.centroids, server.rounds_done = outcome.shared, outcome.centroids, round_index + 1
     for client in clients:
-        if outcome.broadcast_prototypes:
+        if outcome.broadcast_prototypes and outcome.centroids is not None:
             client.prototypes = outcome.centroids.copy()
         else:
             client.prototypes = outcome.matched.get(client.id, client.prototypes)
