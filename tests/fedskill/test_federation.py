@@ -155,3 +155,27 @@ def test_a_single_mode_run_has_one_instance_per_round_and_passes_the_audit(dp, t
     assert main(["audit", str(run)]) == 0
     lines = capsys.readouterr().out.splitlines()[1:]
     assert [line.split()[0] for line in lines] == ["PASS"] * 5
+
+
+@pytest.mark.parametrize("alignment", ["loop", "single"])
+def test_a_model_without_prototypes_spends_one_instance_on_its_weights(alignment, one_thread):
+    config = config_from_dict(
+        {
+            "data": TINY["data"],
+            "model": {"kind": "bc"},
+            "federation": {"clients": 3, "rounds": 1, "batch_size": 64, "alignment": alignment},
+        }
+    )
+    federation = build_federation(config)
+    rng = np.random.default_rng(0)
+    updates = {
+        c.id: LocalUpdate(shared=rng.normal(size=federation.server.shared.shape), prototypes=None)
+        for c in federation.clients
+    }
+    trainers = {c.id: (lambda model, w, r, on_step, u=updates[c.id]: u) for c in federation.clients}
+    aggregator = CountingAggregator(PlaintextAggregator())
+    federated_round(0, federation.server, federation.clients, trainers, federation.model, config, aggregator)
+    assert aggregator.purposes == ["round1/weights"]
+    n = {c.id: c.fedavg_weight for c in federation.clients}
+    expected = sum(n[c] * u.shared for c, u in updates.items()) / sum(n.values())
+    np.testing.assert_allclose(federation.server.shared, expected, rtol=0, atol=1e-12)
