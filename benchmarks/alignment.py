@@ -7,13 +7,14 @@ the distinct training segments they were projected onto, and the local-model met
     python benchmarks/alignment.py --measure RUN_DIR [RUN_DIR ...]          # runs made elsewhere
 
 Each run is `fedskill-secure train` with the default configuration except
-federation.match, federation.clustering, --seed and --epsilon. Prints one JSON document.
+federation.match, federation.clustering, --seed and --epsilon, with one torch thread. Prints one JSON document.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -56,7 +57,9 @@ def train_run(out: Path, match: str, clustering: str, seed: int, epsilon: float 
     command += ["--no-progress", "--out", str(out / name)]
     if epsilon is not None:
         command += ["--epsilon", str(epsilon)]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    # One torch thread, as benchmarks/sepsis.py: the thread count changes the order of float
+    # sums, hence the digits of a DP run's metrics, so compared runs must share it.
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
     return out / name
 
 
