@@ -9,8 +9,12 @@ stage (broadcast to the last reply, plus closing the stage), each site's ClientA
 per stage, and the bytes of the protocol's messages to and from each site per stage
 (Flower's own framing not counted). Each stage pays the SuperNode's 3 s polling interval
 and a fresh ClientApp process (about 1.5 s to import flwr), so ``polling_floor_seconds``
-(3 s per stage) is reported next to the stage times. Flower's own SecAgg+ workflow on the
-same runtime is not measured yet.
+(3 s per stage) is reported next to the stage times.
+
+Then, on the same federation and the same site vectors, Flower's own SecAgg+ workflow
+(fedskill.deploy.secaggplus_reference) sums them: its run and ServerApp seconds and its
+largest error against the exact sum (SecAgg+ clips and quantizes each coordinate) are
+reported under ``flower_secaggplus``.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 
 from fedskill.deploy.inputs import create_sites
 from fedskill.deploy.local import LocalFederation
+from fedskill.deploy.secaggplus_reference import SECAGGPLUS_APP_DIR
 
 POLL_SECONDS = 3.0  # the SuperNode's polling interval (flwr 1.42)
 
@@ -53,6 +58,13 @@ def main() -> None:
                 },
                 timeout=10 * args.stage_timeout,
             )
+            reference = federation.run(
+                {"out-dir": str(root / "reference"), "sites": args.sites, "length": args.dim},
+                app_dir=SECAGGPLUS_APP_DIR,
+                timeout=10 * args.stage_timeout,
+            )
+        reference_result = json.loads((root / "reference" / "result.json").read_text())
+        reference_error = float(np.max(np.abs(np.load(root / "reference" / "sum.npy") - np.sum(inputs, axis=0))))
         result = json.loads((root / "out" / "result.json").read_text())
         error = float(np.max(np.abs(np.load(root / "out" / "sum.npy") - np.sum(inputs, axis=0))))
     stages = result["stages"]
@@ -72,6 +84,12 @@ def main() -> None:
                 "bytes_to_site": {label: stage["sent_bytes"] for label, stage in stages.items()},
                 "bytes_from_site": {label: stage["received_bytes"] for label, stage in stages.items()},
                 "nodes": result["nodes"],
+                "flower_secaggplus": {
+                    "status": reference.status,
+                    "max_abs_error": reference_error,
+                    "run_seconds": reference.seconds,
+                    "serverapp_seconds": reference_result["seconds"],
+                },
             },
             indent=2,
         )
