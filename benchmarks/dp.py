@@ -49,9 +49,10 @@ from fedskill.client import Client, LocalUpdate, local_update, round_generators
 from fedskill.config import Config, dp_loss_settings, override
 from fedskill.data.segments import trajectory_batch
 from fedskill.dp_client import PrivateTrainer, data_independent_loss, unit_losses
-from fedskill.federation import LocalTrainer, federated_round
+from fedskill.federation import federated_round
 from fedskill.losses import evidence_loss, last_step
 from fedskill.model import ContextualPolicy
+from fedskill.parties import LocalTrainer, SiteParty
 from fedskill.projection import Projection
 from fedskill.train import build_federation, evaluate, load_latest_checkpoint, prepare_run_dir, project_clients, train
 from fedskill.weights import get_shared_vector, set_shared_vector
@@ -215,12 +216,12 @@ def run_ablation(config: Config, evidence: str, batch_units: int) -> dict:
     """The federation's rounds, driven here (train() has no hook for another LocalUpdate)."""
     start = time.perf_counter()
     federation = build_federation(config)
-    trainers = {c.id: ablation_trainer(c, config, evidence, batch_units) for c in federation.clients}
+    sites = [
+        SiteParty(c, ablation_trainer(c, config, evidence, batch_units), federation.model) for c in federation.clients
+    ]
     aggregator = PlaintextAggregator()
     for round_index in range(config.federation.rounds):
-        federated_round(
-            round_index, federation.server, federation.clients, trainers, federation.model, config, aggregator
-        )
+        federated_round(round_index, federation.server, sites, config, aggregator)
     projections = project_clients(federation)
     return {
         "metrics": _average(evaluate(federation, projections)),

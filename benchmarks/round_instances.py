@@ -40,6 +40,7 @@ from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
 from fedskill.config import Config, override
 from fedskill.federation import federated_round
+from fedskill.parties import SiteParty
 from fedskill.recording import RunRecorder
 from fedskill.train import build_federation, build_local_training
 from privacy.secagg import SecureAggregator
@@ -117,10 +118,9 @@ def aggregation_seconds(alignments: list[str], repeats: int) -> dict:
     update replaced by the one it computed once, and that round's instance count."""
     base = Config()
     federation = build_federation(base)
-    trainers = build_local_training(federation, base, RunRecorder(Path(tempfile.mkdtemp(prefix="bench-"))))
+    local = build_local_training(federation, base, RunRecorder(Path(tempfile.mkdtemp(prefix="bench-"))))
     updates = {
-        c.id: trainers.trainers[c.id](federation.model, federation.server.shared, 0, lambda loss: None)
-        for c in federation.clients
+        site.id: site.trainer(federation.model, federation.server.shared, 0, lambda loss: None) for site in local.sites
     }
     replay = {c: (lambda model, shared, round_index, on_step, update=u: update) for c, u in updates.items()}
     best: dict[str, dict] = {}
@@ -128,9 +128,10 @@ def aggregation_seconds(alignments: list[str], repeats: int) -> dict:
         for alignment in alignments:
             config = override(base, {"federation.alignment": alignment})
             server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
+            sites = [SiteParty(c, replay[c.id], federation.model) for c in clients]
             aggregator = SecureAggregator(roster=[c.id for c in clients], params=config.secagg.params())
             start = time.perf_counter()
-            federated_round(0, server, clients, replay, federation.model, config, aggregator)
+            federated_round(0, server, sites, config, aggregator)
             seconds = time.perf_counter() - start
             if seconds < best.get(alignment, {}).get("seconds", float("inf")):
                 best[alignment] = {"seconds": round(seconds, 3), "instances": aggregator.instances}  # its own count

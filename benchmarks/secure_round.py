@@ -24,6 +24,7 @@ from typing import Callable
 from fedskill.config import Config, override
 from fedskill.federation import federated_round
 from fedskill.metrics import METRIC_NAMES
+from fedskill.parties import SiteParty
 from fedskill.recording import RunRecorder
 from fedskill.train import build_federation, build_local_training, prepare_run_dir, train
 from privacy.aggregation import PlaintextAggregator, SumAggregator
@@ -33,7 +34,7 @@ from privacy.secagg import SecureAggregator
 def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     federation = build_federation(config)
     recorder = RunRecorder(Path(tempfile.mkdtemp(prefix="bench-round-")))
-    trainers = build_local_training(federation, config, recorder).trainers
+    trainers = {site.id: site.trainer for site in build_local_training(federation, config, recorder).sites}
     aggregators: dict[str, Callable[[], SumAggregator]] = {
         "plaintext": PlaintextAggregator,
         "secure": lambda: SecureAggregator(roster=range(config.federation.clients), params=config.secagg.params()),
@@ -42,8 +43,9 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     for _ in range(repeats):  # interleaved, so machine load affects both alike
         for name, make in aggregators.items():
             server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
+            sites = [SiteParty(c, trainers[c.id], federation.model) for c in clients]
             start = time.perf_counter()
-            federated_round(0, server, clients, trainers, federation.model, config, make())
+            federated_round(0, server, sites, config, make())
             best[name] = min(best.get(name, float("inf")), time.perf_counter() - start)
     return {**best, "ratio": best["secure"] / best["plaintext"]}
 

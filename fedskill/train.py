@@ -59,9 +59,10 @@ from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
 from fedskill.dropout import DropoutInjector
 from fedskill.explain import plot_prototype_segments, prototype_counts
-from fedskill.federation import LocalTrainer, NoUploads, RoundReport, ServerState, federated_round
+from fedskill.federation import NoUploads, RoundReport, federated_round
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel, ImitationModel, build_model
+from fedskill.parties import ServerParty, SiteParty
 from fedskill.projection import Projection, project_prototypes
 from fedskill.recording import RunRecorder, git_commit, software_version
 from fedskill.training_curves import record_training_curves
@@ -97,7 +98,7 @@ class Federation:
     config: Config
     model: ImitationModel  # a workspace module of the kind model.kind: weights are loaded into it per client
     clients: list[Client]
-    server: ServerState
+    server: ServerParty
     source: SourceData  # the data drawn: its names, evaluation subset, exact references, notes
 
 
@@ -198,7 +199,7 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
         )
         for i, (train, validation, test) in enumerate(parts)
     ]
-    server = ServerState(rounds_done=0, shared=get_shared_vector(model), centroids=_initial_centroids(initial, config))
+    server = ServerParty(rounds_done=0, shared=get_shared_vector(model), centroids=_initial_centroids(initial, config))
     return Federation(config, model, clients, server, source)
 
 
@@ -492,9 +493,13 @@ def build_aggregator(config: Config, recorder: RunRecorder, dropouts: DropoutInj
 
 @dataclass
 class LocalTraining:
-    trainers: dict[int, LocalTrainer]  # what the round calls, per client
-    private: dict[int, PrivateTrainer]  # the DP trainers (empty for a non-private run)
+    sites: list[SiteParty]  # what the round calls, one per client, in client order
     steps_per_round: int  # local steps of all clients in one round, for the progress bar
+
+    @property
+    def private(self) -> dict[int, PrivateTrainer]:
+        """The DP trainers by client id (empty for a non-private run)."""
+        return {site.id: site.private for site in self.sites if site.private is not None}
 
 
 def privacy_declaration(config: Config) -> dict:
@@ -524,8 +529,7 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
     fed = config.federation
     if config.dp.epsilon is None:
         return LocalTraining(
-            trainers={c.id: partial(_plain_update, c, config) for c in federation.clients},
-            private={},
+            sites=[SiteParty(c, partial(_plain_update, c, config), federation.model) for c in federation.clients],
             steps_per_round=sum(
                 fed.local_epochs * -(-c.train_segments.n_segments // fed.batch_size) for c in federation.clients
             ),
@@ -535,11 +539,15 @@ def build_local_training(federation: Federation, config: Config, recorder: RunRe
     for client_id, trainer in private.items():
         _restore_accountant(client_id, trainer, recorder.client_dir(client_id) / ACCOUNTANT_FILE, spent)
     return LocalTraining(
-        trainers={
-            c: partial(_private_update, trainer, recorder.client_dir(c) / ACCOUNTANT_FILE)
-            for c, trainer in private.items()
-        },
-        private=private,
+        sites=[
+            SiteParty(
+                c,
+                partial(_private_update, private[c.id], recorder.client_dir(c.id) / ACCOUNTANT_FILE),
+                federation.model,
+                private=private[c.id],
+            )
+            for c in federation.clients
+        ],
         steps_per_round=sum(t.engine.plan.steps_per_round for t in private.values()),
     )
 
@@ -717,16 +725,7 @@ def _run_round(round_index, federation, local, config, aggregator, recorder, pro
             bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
 
         try:
-            report = federated_round(
-                round_index,
-                federation.server,
-                federation.clients,
-                local.trainers,
-                federation.model,
-                config,
-                aggregator,
-                on_step,
-            )
+            report = federated_round(round_index, federation.server, local.sites, config, aggregator, on_step)
         except (ThresholdError, NoUploads) as abort:
             # Nothing was committed: the next round starts from the last good state.
             federation.server.rounds_done = round_index + 1

@@ -11,6 +11,7 @@ from fedskill.cli import main
 from fedskill.client import LocalUpdate
 from fedskill.config import ConfigError, config_from_dict
 from fedskill.federation import federated_round
+from fedskill.parties import SiteParty
 from fedskill.train import build_federation, prepare_run_dir, train
 from privacy.aggregation import PlaintextAggregator
 from privacy.secagg import SecureAggregator
@@ -53,9 +54,10 @@ def _round(config, aggregator, seed=0):
         )
         for c in federation.clients
     }
-    trainers = {c.id: (lambda model, w, r, on_step, u=updates[c.id]: u) for c in federation.clients}
+    workspace = federation.model
+    sites = [SiteParty(c, lambda model, w, r, on_step, u=updates[c.id]: u, workspace) for c in federation.clients]
     start = federation.server.centroids.copy()
-    federated_round(0, federation.server, federation.clients, trainers, federation.model, config, aggregator)
+    federated_round(0, federation.server, sites, config, aggregator)
     return federation, updates, start, before
 
 
@@ -172,9 +174,10 @@ def test_a_model_without_prototypes_spends_one_instance_on_its_weights(alignment
         c.id: LocalUpdate(shared=rng.normal(size=federation.server.shared.shape), prototypes=None)
         for c in federation.clients
     }
-    trainers = {c.id: (lambda model, w, r, on_step, u=updates[c.id]: u) for c in federation.clients}
+    workspace = federation.model
+    sites = [SiteParty(c, lambda model, w, r, on_step, u=updates[c.id]: u, workspace) for c in federation.clients]
     aggregator = CountingAggregator(PlaintextAggregator())
-    federated_round(0, federation.server, federation.clients, trainers, federation.model, config, aggregator)
+    federated_round(0, federation.server, sites, config, aggregator)
     assert aggregator.purposes == ["round1/weights"]
     n = {c.id: c.fedavg_weight for c in federation.clients}
     expected = sum(n[c] * u.shared for c, u in updates.items()) / sum(n.values())
