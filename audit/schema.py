@@ -34,7 +34,7 @@ METRICS_TABLE_FILE = "metrics_table.txt"  # every client's rows of the end-of-ru
 LEDGER_FILE = "ledger.jsonl"  # the hash-chained privacy ledger (audit.ledger)
 SERVER_VIEW_DIR = "server_view"  # everything the server received, one JSON file per aggregation
 SERVER_VIEW_GLOB = "*.json"
-CHECKPOINTS_DIR = "checkpoints"  # server and client state after each completed round (tensors only)
+CHECKPOINTS_DIR = "checkpoints"  # the server's state after each completed round (tensors only); each site has its own
 CHECKPOINT_GLOB = "round_*.pt"
 DAMAGED_SUFFIX = ".damaged"  # a damaged checkpoint moved aside on resume; CHECKPOINT_GLOB no longer matches it
 DP_AUDIT_FILE = "dp_audit.json"  # the empirical DP audit's result (benchmarks/dp_audit.py)
@@ -75,6 +75,12 @@ def server_view_file(name: str) -> str:
 def checkpoint_name(rounds_done: int) -> str:
     """The checkpoint after ``rounds_done`` rounds, in ``CHECKPOINTS_DIR`` (matches ``CHECKPOINT_GLOB``)."""
     return f"round_{rounds_done:04d}.pt"
+
+
+def site_checkpoint_file(client: int | str, rounds_done: int) -> str:
+    """``clients/<id>/checkpoints/round_NNNN.pt``: the site's own state (its prototypes) after
+    ``rounds_done`` rounds, relative to the run directory."""
+    return client_file(client, f"{CHECKPOINTS_DIR}/{checkpoint_name(rounds_done)}")
 
 
 # -- the model ----------------------------------------------------------------------------

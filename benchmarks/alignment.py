@@ -23,16 +23,27 @@ import numpy as np
 import torch
 import yaml
 
-from audit.schema import CHECKPOINT_GLOB, CHECKPOINTS_DIR, CLIENTS_DIR, CONFIG_FILE, METRICS_FILE, PROJECTION_FILE
+from audit.schema import (
+    CHECKPOINT_GLOB,
+    CHECKPOINTS_DIR,
+    CLIENTS_DIR,
+    CONFIG_FILE,
+    METRICS_FILE,
+    PROJECTION_FILE,
+    site_checkpoint_file,
+)
 
 
 def measure(run_dir: Path) -> dict:
     """The alignment figures of one finished run, from its directory alone."""
     config = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
     checkpoint = sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))[-1]
-    prototypes = torch.load(checkpoint, weights_only=True)["client_prototypes"].numpy()
+    rounds = int(torch.load(checkpoint, weights_only=True)["rounds_done"])
     metrics = json.loads((run_dir / METRICS_FILE).read_text())
     clients = sorted(metrics["clients"], key=int)
+    prototypes = [
+        torch.load(run_dir / site_checkpoint_file(c, rounds), weights_only=True)["prototypes"].numpy() for c in clients
+    ]
     projected = [len(np.unique(np.load(run_dir / CLIENTS_DIR / c / PROJECTION_FILE)["segment_index"])) for c in clients]
     federation = config["federation"]
     return {

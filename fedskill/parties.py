@@ -33,11 +33,11 @@ statistics uploaded, by its own ``privacy.clustering`` client).
 
 In the simulation both parties still live in one process and share what follows, which a
 deployment gives each party separately: the run's one ledger and directory
-(``fedskill.recording.RunRecorder``), one checkpoint holding the server's state and every
-site's prototypes (``fedskill.train.save_checkpoint``), the secure aggregator holding
-every site's identity key (``privacy.secagg.SecureAggregator``), and one workspace model
-for all sites (a scratch module, overwritten in full with W^g and the site's prototypes
-before every use, so sharing it changes no result).
+(``fedskill.recording.RunRecorder``; the checkpoints are already split, the server's in
+``checkpoints/`` and each site's in its own directory, ``fedskill.train.save_checkpoint``),
+the secure aggregator holding every site's identity key (``privacy.secagg.SecureAggregator``),
+and one workspace model for all sites (a scratch module, overwritten in full with W^g and
+the site's prototypes before every use, so sharing it changes no result).
 """
 
 from __future__ import annotations

@@ -40,6 +40,7 @@ from audit.schema import (
     RunEndRecord,
     RunStartRecord,
     checkpoint_name,
+    site_checkpoint_file,
 )
 from fedskill.client import Client, LocalUpdate, local_update
 from fedskill.config import Config, ConfigError, config_to_dict, dp_model_settings, load_config, save_config
@@ -226,30 +227,36 @@ def write_data_names(run_dir: Path, metadata: SourceMetadata) -> None:
 # --- checkpoints -------------------------------------------------------------------------
 
 
-def _prototype_state(federation: Federation) -> dict[str, np.ndarray]:
-    """The prototype part of a checkpoint: the server's centroids and every client's
-    prototypes; nothing for a model kind without prototypes (its centroids are None)."""
-    centroids = federation.server.centroids
-    if centroids is None:
-        return {}
-    return {
-        "centroids": centroids,
-        "client_prototypes": np.stack([c.prototypes for c in federation.clients if c.prototypes is not None]),
-    }
+# The server's checkpoint holds the server's state only; each site's, in its own directory,
+# its prototypes (a model kind without prototypes gives a site nothing to checkpoint). A
+# DP site's accountant has its own file, written as soon as its steps are taken.
+SITE_PROTOTYPES = "prototypes"
+# Run directories from before the split held every site's prototypes in the server's file.
+LEGACY_CLIENT_PROTOTYPES = "client_prototypes"
 
 
-def save_checkpoint(run_dir: Path, federation: Federation) -> None:
-    state = {
-        "rounds_done": torch.tensor(federation.server.rounds_done),
-        "shared": torch.from_numpy(federation.server.shared),
-        **{name: torch.from_numpy(array) for name, array in _prototype_state(federation).items()},
-    }
-    directory = run_dir / CHECKPOINTS_DIR
-    directory.mkdir(exist_ok=True)
-    final = directory / checkpoint_name(federation.server.rounds_done)
+def _server_state(server: ServerParty) -> dict[str, np.ndarray]:
+    """The server's part of a checkpoint: W^g, and its centroids for a model with prototypes."""
+    return {"shared": server.shared, **({} if server.centroids is None else {"centroids": server.centroids})}
+
+
+def _save_tensors(final: Path, state: dict[str, torch.Tensor]) -> None:
+    final.parent.mkdir(parents=True, exist_ok=True)
     partial = final.with_suffix(".tmp")
     torch.save(state, partial)
     os.replace(partial, final)  # a crash mid-write never leaves a truncated checkpoint
+
+
+def save_checkpoint(run_dir: Path, federation: Federation) -> None:
+    """Every site's checkpoint, then the server's: a round's server checkpoint is written
+    only once all of its sites' are."""
+    rounds = federation.server.rounds_done
+    for client in federation.clients:
+        if client.prototypes is not None:
+            state = {"rounds_done": torch.tensor(rounds), SITE_PROTOTYPES: torch.from_numpy(client.prototypes)}
+            _save_tensors(run_dir / site_checkpoint_file(client.id, rounds), state)
+    server = {name: torch.from_numpy(array) for name, array in _server_state(federation.server).items()}
+    _save_tensors(run_dir / CHECKPOINTS_DIR / checkpoint_name(rounds), {"rounds_done": torch.tensor(rounds), **server})
 
 
 # What torch.load raises on a truncated, overwritten or foreign file (weights_only=True).
@@ -268,16 +275,26 @@ class DamagedCheckpoint(Exception):
     """A checkpoint that cannot be read, or whose tensors do not fit the run's federation."""
 
 
-def _checkpoint_layout(federation: Federation) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """Name -> (shape, dtype) of every tensor ``save_checkpoint`` writes for this federation."""
-    return {
-        "rounds_done": ((), torch.int64),
-        "shared": (federation.server.shared.shape, torch.float64),
-        **{name: (array.shape, torch.float64) for name, array in _prototype_state(federation).items()},
-    }
+Layout = dict[str, tuple[tuple[int, ...], torch.dtype]]  # tensor name -> (shape, dtype)
 
 
-def read_checkpoint(path: Path, federation: Federation) -> dict[str, torch.Tensor]:
+def _server_layout(federation: Federation) -> Layout:
+    """Every tensor ``save_checkpoint`` writes into the server's checkpoint for this federation."""
+    arrays = _server_state(federation.server)
+    return {"rounds_done": ((), torch.int64), **{name: (a.shape, torch.float64) for name, a in arrays.items()}}
+
+
+def _site_layout(prototype_shape: tuple[int, ...]) -> Layout:
+    return {"rounds_done": ((), torch.int64), SITE_PROTOTYPES: (prototype_shape, torch.float64)}
+
+
+def _prototype_shape(federation: Federation) -> tuple[int, ...] | None:
+    """(k, h), every site's; None for a model kind without prototypes."""
+    prototypes = federation.clients[0].prototypes
+    return None if prototypes is None else prototypes.shape
+
+
+def read_checkpoint(path: Path, layout: Layout) -> dict[str, torch.Tensor]:
     """The checkpoint's tensors, or :class:`DamagedCheckpoint` saying what is wrong with it."""
     try:
         state = torch.load(path, weights_only=True)
@@ -287,7 +304,7 @@ def read_checkpoint(path: Path, federation: Federation) -> dict[str, torch.Tenso
         raise DamagedCheckpoint(f"unreadable: {type(err).__name__}" + (f": {detail}" if detail else "")) from None
     if not isinstance(state, dict):
         raise DamagedCheckpoint(f"holds a {type(state).__name__}, not the named tensors of a checkpoint")
-    for name, (shape, dtype) in _checkpoint_layout(federation).items():
+    for name, (shape, dtype) in layout.items():
         tensor = state.get(name)
         if not isinstance(tensor, torch.Tensor):
             raise DamagedCheckpoint(f"has no {name} tensor")
@@ -300,24 +317,60 @@ def read_checkpoint(path: Path, federation: Federation) -> dict[str, torch.Tenso
     return state
 
 
-def load_latest_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Path, str]]:
-    """Load the newest intact checkpoint into ``federation`` (none: it stays at round 0).
+def _sites_prototypes(
+    run_dir: Path,
+    federation: Federation,
+    shape: tuple[int, ...],
+    server_path: Path,
+    server_state: dict[str, torch.Tensor],
+) -> list[np.ndarray] | tuple[Path, str]:
+    """Every site's prototypes from its checkpoint of the server checkpoint's round, or the
+    first problem: (the file to set aside, what is wrong). A missing site checkpoint makes
+    the server's incomplete, so the server's is the one set aside. A run directory from
+    before the per-site checkpoints has them all in the server's file."""
+    if LEGACY_CLIENT_PROTOTYPES in server_state:
+        legacy = server_state[LEGACY_CLIENT_PROTOTYPES]
+        expected = (len(federation.clients), *shape)
+        if (tuple(legacy.shape), legacy.dtype) != (expected, torch.float64):
+            return server_path, f"its {LEGACY_CLIENT_PROTOTYPES} is {legacy.dtype} of shape {tuple(legacy.shape)}"
+        return list(legacy.numpy())
+    prototypes = []
+    for client in federation.clients:
+        relative = site_checkpoint_file(client.id, int(server_state["rounds_done"]))
+        path = run_dir / relative
+        if not path.is_file():
+            return server_path, f"client {client.id}'s checkpoint {relative} is missing"
+        try:
+            prototypes.append(read_checkpoint(path, _site_layout(shape))[SITE_PROTOTYPES].numpy())
+        except DamagedCheckpoint as err:
+            return path, str(err)
+    return prototypes
 
-    Returns the newer checkpoints that are damaged, newest first, each with what is wrong
-    with it; they are left in place (:func:`set_aside` moves them)."""
+
+def load_latest_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[Path, str]]:
+    """Load the newest intact checkpoint (the server's and every site's of its round) into
+    ``federation`` (none: it stays at round 0).
+
+    Returns the newer checkpoint files that are damaged, newest first, each with what is
+    wrong with it; they are left in place (:func:`set_aside` moves them)."""
     damaged = []
+    shape = _prototype_shape(federation)
     for path in sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB), reverse=True):
         try:
-            state = read_checkpoint(path, federation)
+            state = read_checkpoint(path, _server_layout(federation))
         except DamagedCheckpoint as err:
             damaged.append((path, str(err)))
             continue
+        prototypes = [] if shape is None else _sites_prototypes(run_dir, federation, shape, path, state)
+        if isinstance(prototypes, tuple):
+            damaged.append(prototypes)
+            continue
         federation.server.rounds_done = int(state["rounds_done"])
         federation.server.shared = state["shared"].numpy()
-        if federation.model.has_prototypes:
+        if shape is not None:
             federation.server.centroids = state["centroids"].numpy()
-            for client, prototypes in zip(federation.clients, state["client_prototypes"].numpy()):
-                client.prototypes = prototypes
+            for client, own in zip(federation.clients, prototypes):
+                client.prototypes = own
         break
     return damaged
 

@@ -29,7 +29,14 @@ def _config(federation=None, secagg=None):
 
 
 def _checkpoints(run_dir: Path) -> list[dict]:
-    return [torch.load(p, weights_only=True) for p in sorted((run_dir / "checkpoints").glob("*.pt"))]
+    """Each round's checkpoint: the server's tensors, with every site's own prototypes (from
+    its directory) stacked in client order as ``site_prototypes``."""
+    rounds = []
+    for path in sorted((run_dir / "checkpoints").glob("*.pt")):
+        sites = sorted((run_dir / "clients").glob(f"*/checkpoints/{path.name}"), key=lambda p: int(p.parts[-3]))
+        own = [torch.load(site, weights_only=True)["prototypes"] for site in sites]
+        rounds.append({**torch.load(path, weights_only=True), "site_prototypes": torch.stack(own)})
+    return rounds
 
 
 @pytest.mark.parametrize("clustering", ["kmeans", "gmm"])
@@ -44,7 +51,7 @@ def test_secure_run_equals_plaintext_run_round_by_round(tmp_path, clustering):
     # The 64-bit encoding of 3 clients' values in [-1e6, 1e6] rounds each sum to 2^-41
     # per coordinate; training amplifies that a little, far below anything meaningful.
     for a, b in rounds:
-        for key in ("shared", "centroids", "client_prototypes"):
+        for key in ("shared", "centroids", "site_prototypes"):
             np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), rtol=0, atol=1e-7, err_msg=key)
     secure_avg = json.loads((tmp_path / "secure" / "metrics.json").read_text())["average"]
     plain_avg = json.loads((tmp_path / "plain" / "metrics.json").read_text())["average"]
@@ -66,7 +73,7 @@ def test_server_view_holds_no_individual_upload_prototype_or_membership(tmp_path
     run = prepare_run_dir(config, tmp_path / "run")
     train(config, run, progress=False)
     prototypes = [np.load(p)["prototypes"] for p in sorted((run / "clients").glob("*/projection.npz"))]
-    final = _checkpoints(run)[-1]["client_prototypes"].numpy()
+    final = _checkpoints(run)[-1]["site_prototypes"].numpy()
 
     views = [json.loads(p.read_text()) for p in sorted((run / "server_view").glob("*.json"))]
     assert views and all("plaintext" not in v for v in views)
@@ -131,4 +138,4 @@ def test_rounds_below_threshold_are_skipped_from_the_last_good_state(tmp_path):
     for before, after, entry in zip([None, *checkpoints], checkpoints, rounds):
         if entry["skipped"] and before is not None:
             assert torch.equal(before["shared"], after["shared"])
-            assert torch.equal(before["client_prototypes"], after["client_prototypes"])
+            assert torch.equal(before["site_prototypes"], after["site_prototypes"])

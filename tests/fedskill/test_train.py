@@ -22,7 +22,14 @@ from fedskill.data.splits import mean_action_label, split_trajectories
 from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.summary import format_table
-from fedskill.train import build_federation, client_trajectories, load_source, prepare_run_dir, train
+from fedskill.train import (
+    build_federation,
+    client_trajectories,
+    load_latest_checkpoint,
+    load_source,
+    prepare_run_dir,
+    train,
+)
 
 needs_mdp = pytest.mark.skipif(
     importlib.util.find_spec("icu_sepsis") is None,
@@ -104,6 +111,81 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, aggregation,
     a, b = _final_checkpoint(tmp_path / "a"), _final_checkpoint(interrupted)
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+# --- checkpoints: the server's and each site's ------------------------------------------
+
+TINY_RESUMABLE = {
+    "data": {"n_trajectories": 120},
+    "model": {"prototypes": 4},
+    "federation": {"clients": 3, "rounds": 3, "local_epochs": 1, "batch_size": 64, "clusters": 4},
+    "secagg": {"enabled": False},
+}
+
+
+class _Stop(Exception):
+    pass
+
+
+def _train_two_of_three_rounds(run: Path) -> Path:
+    config = config_from_dict(TINY_RESUMABLE)
+    prepare_run_dir(config, run)
+
+    def stop(report) -> None:
+        if report.round == 1:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        train(config, run, progress=False, on_round=stop)
+    return run
+
+
+def test_the_servers_checkpoint_holds_no_site_state_and_each_site_holds_its_own(tmp_path, one_thread):
+    run = _train_two_of_three_rounds(tmp_path / "run")
+    server = torch.load(run / "checkpoints" / "round_0002.pt", weights_only=True)
+    assert sorted(server) == ["centroids", "rounds_done", "shared"]
+    federation = build_federation(config_from_dict(TINY_RESUMABLE))
+    assert load_latest_checkpoint(run, federation) == []
+    assert federation.server.rounds_done == 2
+    np.testing.assert_array_equal(federation.server.shared, server["shared"].numpy())
+    for client in federation.clients:
+        own = torch.load(run / "clients" / str(client.id) / "checkpoints" / "round_0002.pt", weights_only=True)
+        assert sorted(own) == ["prototypes", "rounds_done"] and int(own["rounds_done"]) == 2
+        np.testing.assert_array_equal(client.prototypes, own["prototypes"].numpy())
+
+    # A run directory from before the split: every site's prototypes in the server's file.
+    legacy = tmp_path / "legacy"
+    (legacy / "checkpoints").mkdir(parents=True)
+    stacked = torch.from_numpy(np.stack([c.prototypes for c in federation.clients]))
+    torch.save({**server, "client_prototypes": stacked}, legacy / "checkpoints" / "round_0002.pt")
+    old = build_federation(config_from_dict(TINY_RESUMABLE))
+    assert load_latest_checkpoint(legacy, old) == []
+    for then, now in zip(old.clients, federation.clients):
+        np.testing.assert_array_equal(then.prototypes, now.prototypes)
+
+
+@pytest.mark.slow
+def test_a_round_missing_a_sites_checkpoint_is_set_aside_and_redone(tmp_path, capsys, one_thread):
+    config = config_from_dict(TINY_RESUMABLE)
+    straight = train(config, prepare_run_dir(config, tmp_path / "straight"), progress=False)
+    run = _train_two_of_three_rounds(tmp_path / "run")
+    (run / "clients" / "1" / "checkpoints" / "round_0002.pt").unlink()
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    out, err = capsys.readouterr()
+    server = run / "checkpoints" / "round_0002.pt"
+    assert err == (
+        f"warning: {server} is damaged (client 1's checkpoint clients/1/checkpoints/round_0002.pt is missing); "
+        "moved it aside to round_0002.pt.damaged\n"
+    )
+    assert f"resuming {run} after round 1 of 3" in out.splitlines()
+    assert json.loads((run / "metrics.json").read_text()) == straight
+    for client in range(3):
+        a, b = (
+            torch.load(r / "clients" / str(client) / "checkpoints" / "round_0003.pt", weights_only=True)
+            for r in (tmp_path / "straight", run)
+        )
+        assert torch.equal(a["prototypes"], b["prototypes"])
 
 
 # --- data sources ----------------------------------------------------------------------
