@@ -14,14 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 import yaml
+from cli_train import train_in_subprocess
 
 from audit.schema import (
     CHECKPOINT_GLOB,
@@ -64,13 +62,7 @@ def train_run(out: Path, match: str, clustering: str, seed: int, epsilon: float 
     name = f"{clustering}-{match}-seed{seed}-eps{epsilon or 'none'}"
     config = out / f"{name}.yaml"
     config.write_text(yaml.safe_dump({"federation": {"match": match, "clustering": clustering}}))
-    command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--seed", str(seed)]
-    command += ["--no-progress", "--out", str(out / name)]
-    if epsilon is not None:
-        command += ["--epsilon", str(epsilon)]
-    # One torch thread, as benchmarks/sepsis.py: the thread count changes the order of float
-    # sums, hence the digits of a DP run's metrics, so compared runs must share it.
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    train_in_subprocess(out / name, seed=seed, config=config, epsilon=epsilon)
     return out / name
 
 

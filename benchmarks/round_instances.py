@@ -26,8 +26,6 @@ import argparse
 import copy
 import json
 import re
-import subprocess
-import sys
 import tempfile
 import time
 from collections import Counter
@@ -35,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from cli_train import train_in_subprocess
 
 from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
@@ -83,11 +82,7 @@ def train_run(out: Path, alignment: str, seed: int, epsilon: float | None) -> Pa
     out.mkdir(parents=True, exist_ok=True)
     config = out / f"{alignment}.yaml"
     config.write_text(yaml.safe_dump({"federation": {"alignment": alignment}}))
-    command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--seed", str(seed)]
-    command += ["--no-progress", "--out", str(run_dir)]
-    if epsilon is not None:
-        command += ["--epsilon", str(epsilon)]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    train_in_subprocess(run_dir, seed=seed, config=config, epsilon=epsilon)
     return run_dir
 
 

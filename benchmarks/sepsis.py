@@ -24,10 +24,11 @@ import json
 import os
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from cli_train import train_in_subprocess
 
 from audit.schema import METRICS_FILE
 
@@ -43,18 +44,11 @@ def train_run(run_dir: Path, config: Path, seed: int, epsilon: str, rounds: int 
     """Trains one run unless its metrics exist; returns its time figures (None if not trained now)."""
     if (run_dir / METRICS_FILE).exists():
         return {"wall_s": None, "cpu_s": None, "load_average": None, "trained_now": False}
-    command = [sys.executable, "-m", "fedskill.cli", "train", "--config", str(config), "--seed", str(seed)]
-    command += ["--no-progress", "--out", str(run_dir)]
-    if epsilon != "none":
-        command += ["--epsilon", epsilon]
-    if rounds is not None:
-        command += ["--rounds", str(rounds)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    # One thread per run: torch's intra-op threads spin at barriers, and on a machine whose
-    # cores are shared with other jobs a descheduled thread stalls every operation.
-    environment = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, env=environment)
+    train_in_subprocess(
+        run_dir, seed=seed, config=config, epsilon=None if epsilon == "none" else float(epsilon), rounds=rounds
+    )
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
