@@ -30,18 +30,24 @@ from audit.schema import (
     PROJECTION_FILE,
     site_checkpoint_file,
 )
+from fedskill.train import LEGACY_CLIENT_PROTOTYPES, SITE_PROTOTYPES
 
 
 def measure(run_dir: Path) -> dict:
     """The alignment figures of one finished run, from its directory alone."""
     config = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
     checkpoint = sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))[-1]
-    rounds = int(torch.load(checkpoint, weights_only=True)["rounds_done"])
+    server = torch.load(checkpoint, weights_only=True)
     metrics = json.loads((run_dir / METRICS_FILE).read_text())
     clients = sorted(metrics["clients"], key=int)
-    prototypes = [
-        torch.load(run_dir / site_checkpoint_file(c, rounds), weights_only=True)["prototypes"].numpy() for c in clients
-    ]
+    if LEGACY_CLIENT_PROTOTYPES in server:  # a run from before the per-site checkpoints
+        prototypes = list(server[LEGACY_CLIENT_PROTOTYPES].numpy())
+    else:
+        rounds = int(server["rounds_done"])
+        prototypes = [
+            torch.load(run_dir / site_checkpoint_file(c, rounds), weights_only=True)[SITE_PROTOTYPES].numpy()
+            for c in clients
+        ]
     projected = [len(np.unique(np.load(run_dir / CLIENTS_DIR / c / PROJECTION_FILE)["segment_index"])) for c in clients]
     federation = config["federation"]
     return {
