@@ -1,6 +1,8 @@
-"""A small DP run, trained once per session and shared by the tests that only read it."""
+"""A small DP run, trained once per session and shared by the tests that only read it; the
+``needs_mdp`` marker's skip."""
 
 import copy
+import importlib.util
 
 import pytest
 
@@ -30,3 +32,8 @@ def small_dp_run(tmp_path_factory):
 def small_dp_raw() -> dict:
     """SMALL_DP as a fresh raw config dict, for tests that vary it."""
     return copy.deepcopy(SMALL_DP)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("needs_mdp") and importlib.util.find_spec("icu_sepsis") is None:
+        pytest.skip("icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt")

@@ -1,7 +1,6 @@
 """Config validation and the CLI's handling of user mistakes: one line, exit code 2."""
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 from typing import get_args
 
@@ -23,10 +22,7 @@ from fedskill.data import sepsis
 from fedskill.data.source import SOURCES
 from fedskill.model import ACTIVATIONS
 
-needs_mdp = pytest.mark.skipif(
-    importlib.util.find_spec("icu_sepsis") is None,
-    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
-)
+needs_mdp = pytest.mark.needs_mdp  # skipped without the MDP (conftest.py)
 
 ROOT = Path(__file__).resolve().parents[2]
 

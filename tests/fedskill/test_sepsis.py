@@ -43,10 +43,7 @@ ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "sepsis.yaml"
 REQUIREMENTS = ROOT / "requirements" / "sepsis.txt"
 # Every test that reads the MDP; without the wheel they say how to install it.
-needs_mdp = pytest.mark.skipif(
-    importlib.util.find_spec("icu_sepsis") is None,
-    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
-)
+needs_mdp = pytest.mark.needs_mdp  # skipped without the MDP (conftest.py)
 IV = ACTION_SPACES["iv"]
 # The live state where conditioning on survival moves the clinicians' IV-level distribution
 # most (level 1: 0.290 -> 0.259), so that rollouts from it can tell the two apart.

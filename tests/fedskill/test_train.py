@@ -2,7 +2,6 @@
 
 import dataclasses
 import importlib.metadata
-import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -31,10 +30,7 @@ from fedskill.train import (
     train,
 )
 
-needs_mdp = pytest.mark.skipif(
-    importlib.util.find_spec("icu_sepsis") is None,
-    reason="icu-sepsis is not installed: pip install --no-deps -r requirements/sepsis.txt",
-)
+needs_mdp = pytest.mark.needs_mdp  # skipped without the MDP (conftest.py)
 
 SMALL = {
     "data": {"n_trajectories": 600},
