@@ -1,0 +1,238 @@
+"""benchmarks/paper_tables.py: the Markdown rendered from a table's JSON, how an unfinished run
+is continued, and the --quick pipeline end to end (every cell, regenerable Markdown, a second
+invocation that trains nothing)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from audit.schema import CONFIG_FILE, METRICS_FILE
+from fedskill.config import save_config
+from fedskill.model import MODEL_KINDS
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+# The script imports its sibling cli_train by name, as it does when run from benchmarks/; by
+# path, because site-packages holds an unrelated top-level "benchmarks" package.
+sys.path.insert(0, str(BENCHMARKS))
+_spec = importlib.util.spec_from_file_location("paper_tables", BENCHMARKS / "paper_tables.py")
+assert _spec is not None and _spec.loader is not None
+paper_tables = importlib.util.module_from_spec(_spec)
+sys.modules["paper_tables"] = paper_tables  # its dataclasses look their module up there
+_spec.loader.exec_module(paper_tables)
+
+
+# -- the Markdown, from a small hand-made document ------------------------------------------
+
+
+def _summary(mean: float, std: float | None, n: int) -> dict:
+    return {"mean": mean, "std": std, "n": n}
+
+
+def _cell(kind: str, jaccard: tuple[float, float | None, int], unavailable: str | None = None) -> dict:
+    mean, std, n = jaccard
+    summary = {"jaccard": _summary(mean, std, n), "mi_auc": _summary(0.8, 0.001, n), "ma_auc": _summary(0.7, None, n)}
+    runs = [{"seed": s, "status": "done", "git_commits": ["abc"]} for s in range(n)]
+    runs += [{"seed": s, "status": "failed", "error": "boom"} for s in range(n, 5)] if unavailable is None else []
+    return {
+        "dataset": "sepsis",
+        "kind": kind,
+        "epsilon": None,
+        "unavailable": unavailable,
+        "runs": runs,
+        "seeds_done": n,
+        "summary": {} if unavailable else {"global": summary, "local": summary},
+        "wall_s": _summary(150.0, 3.0, n),
+        "cpu_s": _summary(140.0, 2.0, n),
+    }
+
+
+def _row(label: str, cell: str, average: str = "global", paper: tuple | None = None) -> dict:
+    return {
+        "label": label,
+        "aggregation": "FedAvg",
+        "cell": cell,
+        "average": average,
+        "group": "methods",
+        "paper": None if paper is None else dict(zip(("jaccard", "mi_auc", "ma_auc"), paper)),
+    }
+
+
+def _document() -> dict:
+    reference = {m: _summary(0.55, 0.0002, 5) for m in ("jaccard", "mi_auc", "ma_auc")}
+    return {
+        "table": "3",
+        "title": "Table 3: test",
+        "generated_by": "benchmarks/paper_tables.py",
+        "quick": False,
+        "seeds": [0, 1, 2, 3, 4],
+        "machine": {"cpu_count": 2, "architecture": "x86_64"},
+        "rows": [
+            _row("BC_Avg", "sepsis-bc", paper=("0.5263±0.0011", "0.7862±0.0004", "0.7640±0.0002")),
+            _row("GAIL_Avg", "sepsis-gail", paper=("0.5303±0.0012", "0.7887±0.0008", "0.7660±0.0005")),
+            _row("FedSkill", "sepsis-fedskill", "local", paper=("0.5511±0.0013", "0.8083±0.0015", "0.7858±0.0014")),
+        ],
+        "cells": {
+            "sepsis-bc": _cell("bc", (0.5, 0.01, 5)),
+            "sepsis-gail": _cell("gail", (0.0, None, 0), unavailable="model kind gail is missing"),
+            "sepsis-fedskill": _cell("fedskill", (0.52, 0.002, 2)),
+        },
+        "references": {"sepsis": {"window_bayes": {"label": "exact reference", "summary": reference}}},
+    }
+
+
+def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
+    text = paper_tables.render(_document())
+    lines = text.splitlines()
+    bc = next(line for line in lines if line.startswith("| BC_Avg |"))
+    assert "| 0.5000 ± 0.0100 | 0.5263 ± 0.0011 |" in bc and "| 0.7000 | 0.7640 ± 0.0002 |" in bc  # no std of one
+    assert "| 5/5 | 150 s (CPU 140 s) |" in bc
+    fedskill = next(line for line in lines if line.startswith("| FedSkill |"))
+    assert "| 0.5200 ± 0.0020 (2/5) | 0.5511 ± 0.0013 |" in fedskill and "| 2/5 |" in fedskill
+    assert "| GAIL_Avg | FedAvg | unavailable | 0.5303 ± 0.0012 |" in text
+    assert "| exact reference | — | 0.5500 ± 0.0002 | — |" in text
+    assert "data differ from ours" in text
+
+
+def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_baseline() -> None:
+    text = paper_tables.render(_document())
+    assert "- `sepsis-gail`: unavailable: model kind gail is missing" in text
+    assert "- `sepsis-fedskill`: 2/5 seeds; seed 2 failed (boom); seed 3 failed (boom); seed 4 failed (boom)" in text
+    # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure); the paper: 0.5511 against GAIL's 0.5303.
+    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 | 1 of 2 | +0.0208 | 1 of 3 |" in text
+    assert "`abc` (7 runs)" in text
+
+
+def test_a_changed_figure_changes_the_markdown() -> None:
+    document = _document()
+    before = paper_tables.render(document)
+    document["cells"]["sepsis-bc"]["summary"]["global"]["jaccard"]["mean"] = 0.6
+    after = paper_tables.render(document)
+    assert before != after and "| 0.6000 ± 0.0100 |" in after
+    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 | 2 of 2 |" in after
+
+
+def test_table_4_renders_its_rows_and_the_reference() -> None:
+    document = {**_document(), "table": "4", "title": "Table 4: test"}
+    document["rows"] = [_row("Based Model", "sepsis-fedskill", "local", paper=paper_tables.PAPER_TABLE4["Based Model"])]
+    text = paper_tables.render(document)
+    assert "| Based Model | FedAvg | 0.5200 ± 0.0020 (2/5) | 0.5520 ± 0.0019 |" in text
+    assert "| exact reference |" in text and "Where FedSkill stands" not in text
+
+
+# -- continuing an unfinished run ---------------------------------------------------------
+
+
+class RecordingRunner:
+    """Stands for the command line: records the arguments and trains nothing."""
+
+    def __init__(self) -> None:
+        self.calls: list[list[str]] = []
+
+    def __call__(self, arguments: list[str]) -> object:
+        self.calls.append(arguments)
+        return paper_tables.RunTimes(wall_s=1.0, cpu_s=0.5)
+
+
+def _quick_cell_config(seed: int = 0):
+    cell = next(row.cell for row in paper_tables.table3_rows(True) if row.cell.id == "gridworld-bc-fedavg")
+    return cell, paper_tables.resolve(cell, seed, True)
+
+
+def test_a_run_with_its_configuration_is_resumed(tmp_path: Path) -> None:
+    cell, config = _quick_cell_config()
+    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run.mkdir(parents=True)
+    save_config(config, run / CONFIG_FILE)
+    runner = RecordingRunner()
+    assert paper_tables.train_one(run, 0, config, runner) == "resumed"
+    assert runner.calls == [["train", "--resume", str(run), "--no-progress"]]
+    assert json.loads(paper_tables.timing_file(run).read_text())["how"] == "resumed"
+
+
+def test_a_directory_without_a_configuration_is_removed_and_trained_afresh(tmp_path: Path) -> None:
+    cell, config = _quick_cell_config()
+    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run.mkdir(parents=True)
+    (run / "leftover").write_text("x")
+    runner = RecordingRunner()
+    assert paper_tables.train_one(run, 0, config, runner) == "restarted"
+    assert not run.exists()  # the runner stands for training, which would create it
+    (arguments,) = runner.calls
+    assert arguments[:3] == ["train", "--seed", "0"] and arguments[arguments.index("--config") + 1] == str(
+        run.with_name("seed0.yaml")
+    )
+
+
+def test_a_run_made_with_another_configuration_is_refused(tmp_path: Path) -> None:
+    cell, config = _quick_cell_config()
+    _, other = _quick_cell_config(seed=1)
+    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run.mkdir(parents=True)
+    save_config(other, run / CONFIG_FILE)
+    runner = RecordingRunner()
+    with pytest.raises(paper_tables.StaleRun, match="seed is 1 there, 0 in the cell"):
+        paper_tables.train_one(run, 0, config, runner)
+    assert runner.calls == []
+
+
+# -- the --quick pipeline, end to end --------------------------------------------------------
+
+
+def _main(capsys: pytest.CaptureFixture[str], *args: object) -> dict:
+    capsys.readouterr()
+    assert paper_tables.main([str(arg) for arg in args]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.fixture(scope="module")
+def quick_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("paper-tables")
+
+
+@pytest.mark.slow
+def test_quick_trains_every_cell_and_writes_regenerable_tables(
+    quick_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    printed = _main(capsys, "--out-root", quick_root, "--quick")
+    results = quick_root / "results"
+    assert printed["results"] == str(results)
+    for table in paper_tables.TABLE_IDS:
+        document = json.loads((results / f"table{table}.json").read_text(encoding="utf-8"))
+        assert document == printed["tables"][table]
+        expected = {row.cell.id for row in paper_tables.TABLES[table](True)}
+        assert set(document["cells"]) == expected
+        for cell_id, cell in document["cells"].items():
+            if cell["kind"] not in MODEL_KINDS:
+                assert cell["unavailable"] and cell["seeds_done"] == 0, cell_id
+            elif cell["unavailable"] is None:
+                assert cell["seeds_done"] == 1 and cell["runs"][0]["git_commits"], cell_id
+                assert cell["runs"][0]["wall_s"] > 0 and cell["config"]["model"]["kind"] == cell["kind"]
+            else:  # only a source this machine lacks (the sepsis MDP) may refuse an available kind
+                assert cell["dataset"] == "sepsis" and importlib.util.find_spec("icu_sepsis") is None
+        kinds = {cell["kind"] for cell in document["cells"].values()}
+        assert set(document["unavailable_methods"]) == kinds - set(MODEL_KINDS)
+        assert (results / f"table{table}.md").read_text(encoding="utf-8") == paper_tables.render(document)
+    assert results.parent == quick_root  # never docs/results
+
+
+@pytest.mark.slow
+def test_a_second_quick_invocation_reads_every_run_and_trains_none(
+    quick_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if not (quick_root / "results" / "table3.json").exists():
+        _main(capsys, "--out-root", quick_root, "--quick")
+    markdown = {t: (quick_root / "results" / f"table{t}.md").read_text(encoding="utf-8") for t in ("3", "4")}
+    finished = sorted(quick_root.glob(f"*/seed0/{METRICS_FILE}"))
+    printed = _main(capsys, "--out-root", quick_root, "--quick")
+    assert printed["launched"] == {"trained": 0, "resumed": 0, "restarted": 0, "failed": 0}
+    assert printed["read"] == len(finished) > 0
+    for table, text in markdown.items():
+        assert (quick_root / "results" / f"table{table}.md").read_text(encoding="utf-8") == text
+    (quick_root / "results" / "table3.md").write_text("edited by hand\n", encoding="utf-8")
+    _main(capsys, "--out-root", quick_root, "--quick", "--render-only")
+    assert (quick_root / "results" / "table3.md").read_text(encoding="utf-8") == markdown["3"]
