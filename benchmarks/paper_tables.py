@@ -233,7 +233,7 @@ TABLE3_METHODS: tuple[Method, ...] = (
         ("global", "local"),
         DATASETS,
         "average",
-    ),  # fmt: skip
+    ),
     Method(
         "FedSkill_Prox",
         "fedskill-prox",
@@ -243,7 +243,7 @@ TABLE3_METHODS: tuple[Method, ...] = (
         ("global", "local"),
         DATASETS,
         "average",
-    ),  # fmt: skip
+    ),
     FEDSKILL,
 )
 
@@ -382,9 +382,8 @@ def read_run(run: Path, seed: int, config: Config) -> dict[str, Any]:
     rows = {"global": metrics["average"]["global"], "local": metrics["average"]["local"]}
     for name, _ in REFERENCES[config.data.source]:
         rows[name] = metrics[name]
-    commits = sorted(
-        {str(e["git_commit"]) for e in read_entries(run / LEDGER_FILE) if e["kind"] == LedgerKind.RUN_START}
-    )
+    starts = [entry for entry in read_entries(run / LEDGER_FILE) if entry["kind"] == LedgerKind.RUN_START]
+    commits = sorted({entry["git_commit"] or "unknown (not trained from a git checkout)" for entry in starts})
     timing = json.loads(timing_file(run).read_text()) if timing_file(run).is_file() else {}
     return {
         "seed": seed,
@@ -409,7 +408,9 @@ def spread(values: list[float]) -> dict[str, Any]:
     }
 
 
-def cell_document(cell: Cell, seeds: list[int], quick: bool, out_root: Path, errors: dict) -> dict[str, Any]:
+def cell_document(
+    cell: Cell, seeds: list[int], quick: bool, out_root: Path, errors: dict[tuple[str, int], str]
+) -> dict[str, Any]:
     reason = unavailable_reason(cell, seeds[0], quick)
     document: dict[str, Any] = {
         "dataset": cell.dataset,
@@ -813,8 +814,8 @@ def main(argv: list[str] | None = None) -> int:
     launched = {"trained": 0, "resumed": 0, "restarted": 0, "failed": 0}
 
     def write_all() -> dict[str, Any]:
-        return {table: write_table(table_document(table, seeds, args.quick, args.out_root, errors), results)
-                for table in tables}  # fmt: skip
+        documents = (table_document(table, seeds, args.quick, args.out_root, errors) for table in tables)
+        return {document["table"]: write_table(document, results) for document in documents}
 
     def train_task(task: Task) -> str:
         return train_one(run_dir(args.out_root, task.cell, task.seed), task.seed, task.config, runner)
