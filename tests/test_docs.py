@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # scripts (their docstrings and messages are what --help, errors and an IDE show).
 SCANNED = sorted(
     {ROOT / "README.md", ROOT / "Makefile", ROOT / "pyproject.toml"}
-    | set((ROOT / "docs").glob("*.md"))
+    | set((ROOT / "docs").rglob("*.md"))  # docs/results/ too
     | {
         path
         for top in ("fedskill", "privacy", "audit", "benchmarks", "configs")
@@ -44,7 +44,14 @@ def findings(path: Path) -> list[str]:
 
 def test_the_scan_covers_the_documents_and_the_packages() -> None:
     names = {path.relative_to(ROOT).as_posix() for path in SCANNED}
-    assert {"README.md", "docs/dp.md", "docs/secagg.md", "fedskill/config.py", "privacy/dp/calibration.py"} <= names
+    assert {
+        "README.md",
+        "docs/dp.md",
+        "docs/secagg.md",
+        "docs/results/README.md",
+        "fedskill/config.py",
+        "privacy/dp/calibration.py",
+    } <= names
     assert any(name.startswith("audit/") for name in names)
 
 
@@ -81,7 +88,7 @@ REPO_PATH = re.compile(r"`((?:README\.md|Makefile|(?:docs|fedskill|privacy|audit
 
 @pytest.mark.parametrize(
     "path",
-    [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))],
+    [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))],
     ids=lambda path: path.relative_to(ROOT).as_posix(),
 )
 def test_every_repository_path_a_document_names_exists(path: Path) -> None:
