@@ -98,10 +98,11 @@ class LedgerEntry:
 
     number: int  # 1-based, as an editor shows it
     entry: dict[str, Any]
+    file: str = LEDGER_FILE  # the ledger as findings name it: with its directory when an audit reads two
 
     @property
     def where(self) -> str:
-        return f"{LEDGER_FILE}:{self.number}"
+        return f"{self.file}:{self.number}"
 
     @property
     def kind(self) -> str | None:
@@ -146,25 +147,26 @@ class LedgerScan:
         return tuple(line for line in self.lines if isinstance(line, LedgerEntry))
 
 
-def scan_ledger(path: str | Path) -> LedgerScan:
-    """Classify every line. The writer ends each entry with a newline, so an unterminated
-    last line is the entry a crash interrupted, whatever it contains; it is set aside,
-    exactly as :class:`PrivacyLedger` drops it on resume."""
+def scan_ledger(path: str | Path, file: str = LEDGER_FILE) -> LedgerScan:
+    """Classify every line; ``file`` is how each entry's ``where`` names the ledger. The
+    writer ends each entry with a newline, so an unterminated last line is the entry a
+    crash interrupted, whatever it contains; it is set aside, exactly as
+    :class:`PrivacyLedger` drops it on resume."""
     data = Path(path).read_bytes() if Path(path).exists() else b""
     raw_lines = data.split(b"\n")
     torn = len(raw_lines) if raw_lines[-1] else None  # text after the last newline
-    lines = tuple(_parse_line(number, raw) for number, raw in enumerate(raw_lines[:-1], start=1))
+    lines = tuple(_parse_line(number, raw, file) for number, raw in enumerate(raw_lines[:-1], start=1))
     return LedgerScan(lines, torn)
 
 
-def _parse_line(number: int, raw: bytes) -> LedgerLine:
+def _parse_line(number: int, raw: bytes, file: str) -> LedgerLine:
     try:
         entry = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError):
         return UnreadableLine(number, "not valid JSON" if raw else "empty line")
     if not isinstance(entry, dict):
         return UnreadableLine(number, "not a JSON object")
-    return LedgerEntry(number, entry)
+    return LedgerEntry(number, entry, file)
 
 
 def read_entries(path: str | Path) -> Iterator[dict[str, Any]]:

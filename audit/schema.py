@@ -115,6 +115,32 @@ class LedgerKind(StrEnum):
 AFTER_RUN_KINDS = (LedgerKind.EXPLANATION,)
 
 
+class PartyRole(StrEnum):
+    """Whose ledger it is. A simulation's one ledger holds every party's entries; in a
+    deployed federation the server and each site keep their own (``docs/audit.md``)."""
+
+    SIMULATION = "simulation"
+    SERVER = "server"
+    SITE = "site"
+
+
+# The kinds each party's ledger may hold: check 1 reports any other, since the other checks
+# read each kind from the party that writes it and would never see it. Both open and close
+# their run; a site's entries name its client id (SITE_CLIENT_KINDS), the server's never do.
+SITE_CLIENT_KINDS = (LedgerKind.DP_ROUND, LedgerKind.PROJECTION, LedgerKind.EXPLANATION)
+PARTY_KINDS: dict[PartyRole, tuple[LedgerKind, ...]] = {
+    PartyRole.SIMULATION: tuple(LedgerKind),
+    PartyRole.SERVER: (
+        LedgerKind.RUN_START,
+        LedgerKind.SECAGG_INSTANCE,
+        LedgerKind.PLAINTEXT_INSTANCE,
+        LedgerKind.ROUND,
+        LedgerKind.RUN_END,
+    ),
+    PartyRole.SITE: (LedgerKind.RUN_START, LedgerKind.DECOMPOSABILITY_SELFTEST, *SITE_CLIENT_KINDS, LedgerKind.RUN_END),
+}
+
+
 @dataclass(frozen=True)
 class RunStartRecord:
     """The run's start: its envelope ``time`` is when the run began."""

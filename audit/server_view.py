@@ -56,7 +56,7 @@ class PlaintextUpload:
 
 @dataclass(frozen=True, eq=False)
 class InstanceView:
-    file: str  # relative to the run directory, e.g. "server_view/000003.json"
+    file: str  # relative to the run directory, e.g. "server_view/000003.json" (load_server_view's prefix first)
     instance: int
     purpose: str
     session: str | None  # hex; None in a plaintext file
@@ -80,10 +80,12 @@ class ServerViewFiles:
         return {view.file: view for view in self.instances}
 
 
-def load_server_view(run_dir: Path) -> ServerViewFiles:
+def load_server_view(run_dir: Path, prefix: str = "") -> ServerViewFiles:
+    """Every file of ``run_dir/server_view``; ``prefix`` starts each file's name as findings
+    give it (``InstanceView.file``): the directory, when an audit reads two."""
     instances, problems = [], []
     for path in sorted((run_dir / SERVER_VIEW_DIR).glob(SERVER_VIEW_GLOB)):
-        relative = server_view_file(path.name)
+        relative = prefix + server_view_file(path.name)
         try:
             instances.append(_parse_instance(relative, json.loads(path.read_bytes())))
         except json.JSONDecodeError as err:

@@ -83,7 +83,13 @@ def _parser() -> argparse.ArgumentParser:
     check = commands.add_parser(
         "audit", help="re-check a run's privacy claims from its directory (exit 0: all pass, 1: a check fails)"
     )
-    check.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    check.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a simulation's run directory, or a server's")
+    check.add_argument(
+        "--site",
+        type=Path,
+        metavar="SITE_DIR",
+        help="with a deployed server's directory: the site's own directory, audited against what the server published",
+    )
     report = commands.add_parser("report", help="write a run's privacy-budget report")
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     report.add_argument("--format", choices=FORMATS, default="md", help="md (default), html or json")
@@ -225,9 +231,14 @@ def resume_command(run_dir: Path) -> str:
 
 
 def _audit(args: argparse.Namespace) -> int:
-    """One line per check; exit 0 if all pass, 1 if any fails, 2 if RUN_DIR is not a run."""
-    run = open_run(args.run_dir)  # NotARunDir: main prints it and exits with EXIT_USAGE
-    print(f"audit of {run.path}")
+    """One line per check; exit 0 if all pass, 1 if any fails, 2 if RUN_DIR (or SITE_DIR) is not a run."""
+    run = open_run(args.run_dir, args.site)  # NotARunDir: main prints it and exits with EXIT_USAGE
+    if run.simulation:
+        print(f"audit of {run.server.path}")
+    elif run.site is None:
+        print(f"audit of the server's directory {run.server.path} (without --site: a site's own files are not read)")
+    else:
+        print(f"audit of the site's directory {run.site.path} against the server's {run.server.path}")
     results = run_checks(run)
     for result in results:
         print(format_line(result))

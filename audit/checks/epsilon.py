@@ -1,27 +1,36 @@
 """Check 2: each client's epsilon, recomputed with dp_accounting, is within the target and
-matches what the ledger reports (the recomputation itself: ``audit.epsilon``)."""
+matches what the ledger reports (the recomputation itself: ``audit.epsilon``).
+
+Everything it recomputes is the site's (its ledger's dp_round entries, under its run_start's
+declaration); the server's round entries say whose uploads were released. In a deployed
+federation the site's declaration must also agree with the server's wherever both state a
+value: a site that trained under another target or unit than the federation announced
+makes a claim nobody else checked."""
 
 from __future__ import annotations
 
 from ..epsilon import ABS_TOL, REL_TOL, TARGET_SLACK, Recomputed, Spend, recompute, spends_by_client, tolerance
 from ..findings import Finding, Verdict
-from ..run_dir import Run, included
-from ..schema import LEDGER_FILE, LedgerKind
+from ..run_dir import Party, Run, included
+from ..schema import LedgerKind
 from .declared import declared_privacy, not_private
 
 
 def check_epsilon(run: Run) -> Verdict:
-    declared = declared_privacy(run)
+    site = run.audited_site()
+    declared = declared_privacy(site)
     if isinstance(declared, Finding):
         return Verdict.fail([declared])
-    rounds = run.entries(LedgerKind.DP_ROUND)
-    if not run.is_private and not rounds:
-        return Verdict.ok(not_private(declared))
+    disagreements = _declarations_differ(run, site)
+    rounds = site.entries(LedgerKind.DP_ROUND)
+    if not site.is_private and not rounds:
+        return Verdict.from_findings(disagreements, not_private(declared))
     by_client, findings = spends_by_client(rounds)
+    findings = disagreements + findings
     summaries = []
     for client, spends in by_client.items():
         recomputed = recompute(spends)
-        findings += _spend_findings(run, recomputed)
+        findings += _spend_findings(site, recomputed)
         final = recomputed[-1]
         summaries.append(
             f"client {client}: {final.spend.reported:.3f} reported ({final.spend.accountant}) vs "
@@ -29,9 +38,9 @@ def check_epsilon(run: Run) -> Verdict:
             + ("" if final.reference_name == "PLD" else f" ({final.pld:.3f} PLD)")
             + f" at delta {final.spend.delta:g}"
         )
-    findings += _unaccounted_uploads(run, by_client)
+    findings += _unaccounted_uploads(run, site, by_client)
     if not by_client and not findings:
-        findings.append(Finding(LEDGER_FILE, f"a private run with no {LedgerKind.DP_ROUND} entry"))
+        findings.append(Finding(site.ledger_file, f"a private run with no {LedgerKind.DP_ROUND} entry"))
     targets = sorted({spend.target for spends in by_client.values() for spend in spends})
     return Verdict.from_findings(
         findings,
@@ -40,7 +49,29 @@ def check_epsilon(run: Run) -> Verdict:
     )
 
 
-def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Finding]:
+def _declarations_differ(run: Run, site: Party) -> list[Finding]:
+    """The site's privacy block against the server's, value by value where both state one
+    (a null is no statement, except the unit's: null there declares a non-private run). In a
+    simulation both are the one run_start, which agrees with itself."""
+    server_start, site_start = run.server.run_start, site.run_start
+    if server_start is None or site_start is None or site is run.server:
+        return []  # a missing run_start is check 1's finding (and declared_privacy's)
+    theirs, ours = run.server.privacy, site.privacy
+    stated = [name for name in ours if name in theirs and ours[name] is not None and theirs[name] is not None]
+    differ = [name for name in stated if ours[name] != theirs[name]]
+    if (ours.get("unit") is None) != (theirs.get("unit") is None):
+        differ.insert(0, "unit")
+    return [
+        Finding(
+            site_start.where,
+            f"privacy.{name} is {ours.get(name)!r}, but the server's {LedgerKind.RUN_START} "
+            f"({server_start.where}) declares {theirs.get(name)!r}",
+        )
+        for name in differ
+    ]
+
+
+def _spend_findings(site: Party, recomputed: tuple[Recomputed, ...]) -> list[Finding]:
     findings = []
     steps_so_far = 0
     for result in recomputed:
@@ -54,7 +85,7 @@ def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Findin
                 )
             )
         for name, value in (("target_epsilon", spend.target), ("delta", spend.delta)):
-            declared = run.privacy.get(name)
+            declared = site.privacy.get(name)
             if declared is not None and value != declared:
                 findings.append(
                     Finding(spend.where, f"{label}: {name} {value} differs from {LedgerKind.RUN_START}'s {declared}")
@@ -75,15 +106,16 @@ def _spend_findings(run: Run, recomputed: tuple[Recomputed, ...]) -> list[Findin
     return findings
 
 
-def _unaccounted_uploads(run: Run, by_client: dict[int, tuple[Spend, ...]]) -> list[Finding]:
-    """In a private run, every upload in a released aggregate must come from accounted training."""
-    if not run.is_private:
+def _unaccounted_uploads(run: Run, site: Party, by_client: dict[int, tuple[Spend, ...]]) -> list[Finding]:
+    """In a private run, every upload in a released aggregate must come from accounted
+    training: each of the site's, by the server's round entries."""
+    if not site.is_private:
         return []
     trained = {(s.client, s.round) for spends in by_client.values() for s in spends if not s.skipped}
     findings = []
-    for line in run.entries(LedgerKind.ROUND):
+    for line in run.server.entries(LedgerKind.ROUND):
         number = line.field("round", int)
-        for client in included(line):
+        for client in filter(run.covers, included(line)):
             if (client, number) not in trained:
                 findings.append(
                     Finding(

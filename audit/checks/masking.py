@@ -4,6 +4,10 @@ Every message in the server's view is parsed from its raw bytes; every masked in
 look uniform (``audit.uniformity``); only sums of two or more clients may be decoded; no
 client's self-mask and mask-key shares may both be revealed; and the ledger and the
 server's view must tell the same story about every aggregation.
+
+All of that is the server's directory. A site's audit adds its own inputs: every sum the
+server decoded over it holds a masked input labelled with its id, so the judgement of the
+masked inputs covered the site's (in a simulation, every client's).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from ..uniformity import ALPHA, assess
 
 def check_masking(run: Run) -> Verdict:
     findings = []
-    start = run.run_start
+    start = run.server.run_start
     if start is not None and start.entry.get("secagg") is False:
         findings.append(Finding(start.where, f"secure aggregation was off ({LedgerKind.RUN_START}.secagg is false)"))
     findings += _instances_recorded(run)
@@ -30,24 +34,53 @@ def check_masking(run: Run) -> Verdict:
         view_findings, view_masked = _judge_instance(view)
         findings += view_findings
         masked += view_masked
+    own = ""
+    if run.site is not None:
+        site_findings, site_masked = _site_inputs(run)
+        findings += site_findings
+        if not run.simulation:
+            own = f"; the site's (client {', '.join(map(str, sorted(run.site.clients)))}) {site_masked} among them"
     return Verdict.from_findings(
         findings,
         f"{len(run.server_view.instances)} instances: {masked} masked inputs parsed from their bytes and uniform "
-        f"(alpha {ALPHA:g} per test), only sums of two or more clients decoded, "
+        f"(alpha {ALPHA:g} per test){own}, only sums of two or more clients decoded, "
         "no client's self-mask and mask-key shares both revealed",
     )
+
+
+def _site_inputs(run: Run) -> tuple[list[Finding], int]:
+    """Findings for sums decoded over one of the site's clients without its masked input in
+    the view (its input then reached the server in some form nobody judged), and how many
+    of its masked inputs the view holds. A plaintext instance is already a finding."""
+    names = (MaskedInput.__name__, MaskedInput.TYPE.name)
+    findings, masked = [], 0
+    for view in run.server_view.instances:
+        if view.plaintext:
+            continue
+        for client in filter(run.covers, view.included):
+            own = [m for m in view.messages if m.sender == client and m.type_name in names]
+            masked += len(own)
+            if not own:
+                findings.append(
+                    Finding(
+                        f"{view.file}: included",
+                        f"the sum was decoded over client {client}, but the view holds no masked input from it: "
+                        "how its input reached the server cannot be checked",
+                    )
+                )
+    return findings, masked
 
 
 def _instances_recorded(run: Run) -> list[Finding]:
     """The ledger and server_view/ must tell the same story about every aggregation."""
     findings = [
         Finding(line.where, "plaintext aggregation: the server held every upload of this instance in the clear")
-        for line in run.entries(LedgerKind.PLAINTEXT_INSTANCE)
+        for line in run.server.entries(LedgerKind.PLAINTEXT_INSTANCE)
     ]
     views = run.server_view.by_file()
     rounds_with_instances = set()
-    for line in run.entries(LedgerKind.SECAGG_INSTANCE):
-        file = server_view_file(line.field("server_view", str))
+    for line in run.server.entries(LedgerKind.SECAGG_INSTANCE):
+        file = run.server.location(server_view_file(line.field("server_view", str)))
         if line.entry.get("completed"):
             rounds_with_instances.add(line.field("round", int))
         view = views.get(file)
@@ -57,7 +90,7 @@ def _instances_recorded(run: Run) -> list[Finding]:
             )
         elif (view.purpose, view.session) != (line.entry.get("purpose"), line.entry.get("session")):
             findings.append(Finding(line.where, f"purpose/session differ from those in {file}"))
-    for line in run.entries(LedgerKind.ROUND):
+    for line in run.server.entries(LedgerKind.ROUND):
         number = line.field("round", int)
         if included(line) and number not in rounds_with_instances:
             findings.append(

@@ -7,22 +7,24 @@ from typing import Any
 
 from ..findings import Finding, Verdict
 from ..run_dir import Run
-from ..schema import LEDGER_FILE, LedgerKind
+from ..schema import LedgerKind
 from .declared import declared_privacy, not_private
 
 
 def check_selftest(run: Run) -> Verdict:
-    declared = declared_privacy(run)
+    site = run.audited_site()  # the self-test runs where the training does
+    declared = declared_privacy(site)
     if isinstance(declared, Finding):
         return Verdict.fail([declared])
-    if not run.is_private:
+    if not site.is_private:
         return Verdict.ok(not_private(declared))
-    tests = run.entries(LedgerKind.DECOMPOSABILITY_SELFTEST)
+    tests = site.entries(LedgerKind.DECOMPOSABILITY_SELFTEST)
     if not tests:
         return Verdict.fail(
-            [Finding(LEDGER_FILE, f"a private run with no {LedgerKind.DECOMPOSABILITY_SELFTEST} entry")]
+            [Finding(site.ledger_file, f"a private run with no {LedgerKind.DECOMPOSABILITY_SELFTEST} entry")]
         )
-    first_training = next(iter(run.entries(LedgerKind.DP_ROUND, LedgerKind.ROUND)), None)
+    # Before its own ledger's first training entry: line numbers compare within one ledger.
+    first_training = next(iter(site.entries(LedgerKind.DP_ROUND, LedgerKind.ROUND)), None)
     findings = []
     for line in tests:
         if not line.field("passed", bool):

@@ -1,4 +1,7 @@
-"""Gathering a report's facts from a run: the ledger, the recomputation and the audit verdicts."""
+"""Gathering a report's facts from a run: the ledger, the recomputation and the audit verdicts.
+
+The report reads a simulation's run directory, where one ledger holds every party's
+entries; a deployed federation's parties are audited with ``fedskill-secure audit`` instead."""
 
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ from ..checks import run_checks
 from ..epsilon import PLD_DISCRETIZATION, Recomputed, recompute, spends_by_client
 from ..findings import AuditDataError
 from ..ledger import LedgerEntry, verify_chain
-from ..run_dir import Run, included, load_projection
+from ..run_dir import NotARunDir, Party, Run, included, load_projection
 from ..schema import DP_AUDIT_FILE, LedgerKind
 from .model import (
     CheckVerdict,
@@ -35,22 +38,28 @@ SETTINGS = ("threshold", "graph", "bits", "clip", "frac_bits")  # SecAggInstance
 
 
 def build_report(run: Run) -> PrivacyReport:
+    if not run.simulation:
+        raise NotARunDir(
+            f"{run.server.path} is a deployed server's directory: `report` reads a simulation's run directory; "
+            "audit a deployed site with `audit SERVER_DIR --site SITE_DIR`"
+        )
     results = run_checks(run)
-    privacy = run.privacy
-    by_client, _ = spends_by_client(run.entries(LedgerKind.DP_ROUND))  # unreadable entries: check 2's findings
+    run_dir = run.server  # in a simulation, the one party that holds every entry
+    privacy = run_dir.privacy
+    by_client, _ = spends_by_client(run_dir.entries(LedgerKind.DP_ROUND))  # unreadable entries: check 2's findings
     recomputed = {client: recompute(spends) for client, spends in by_client.items()}
     trainer_accountants = sorted({spend.accountant for spends in by_client.values() for spend in spends})
-    clients = _client_budgets(run, recomputed)
-    start = run.run_start.entry if run.run_start else {}
+    clients = _client_budgets(run_dir, recomputed)
+    start = run_dir.run_start.entry if run_dir.run_start else {}
     settings = _settings(start.get("config"))
     report = PrivacyReport(
-        run_dir=str(run.path),
+        run_dir=str(run_dir.path),
         started=_utc(start.get("time")),
         software_version=start.get("software_version"),
         git_commit=start.get("git_commit"),
-        private=run.is_private,
-        model_kind=run.model_kind,
-        has_prototypes=run.has_prototypes,
+        private=run_dir.is_private,
+        model_kind=run_dir.model_kind,
+        has_prototypes=run_dir.has_prototypes,
         privacy_unit=privacy.get("unit"),
         adjacency=privacy.get("adjacency"),
         public_units=privacy.get("public_units"),
@@ -60,18 +69,18 @@ def build_report(run: Run) -> PrivacyReport:
             [f"trainer: {name}" for name in trainer_accountants]
             + ([_audit_accountant(recomputed)] if recomputed else [])
         ),
-        sampling=privacy.get("sampling", "Poisson") if run.is_private else None,
-        ledger_head=verify_chain(run.ledger).head,
+        sampling=privacy.get("sampling", "Poisson") if run_dir.is_private else None,
+        ledger_head=verify_chain(run_dir.ledger).head,
         settings=settings,
-        rounds_run=len(_recorded(run.entries(LedgerKind.ROUND), "round", int)),
+        rounds_run=len(_recorded(run_dir.entries(LedgerKind.ROUND), "round", int)),
         clients=clients,
-        secagg=_secagg_summary(run, settings),
+        secagg=_secagg_summary(run_dir, settings),
         verdicts=tuple(
             CheckVerdict(r.number, r.name, r.title, r.passed, r.verdict.reason, tuple(map(str, r.verdict.findings)))
             for r in results
         ),
         statement=(),  # worded from the facts above, next
-        empirical_audit=empirical_audit(run, clients),
+        empirical_audit=empirical_audit(run_dir, clients),
     )
     return dataclasses.replace(report, statement=statement(report))
 
@@ -123,14 +132,14 @@ def _audit_accountant(recomputed: dict[int, tuple[Recomputed, ...]]) -> str:
     )
 
 
-def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> tuple[ClientBudget, ...]:
+def _client_budgets(run_dir: Party, recomputed: dict[int, tuple[Recomputed, ...]]) -> tuple[ClientBudget, ...]:
     rounds: dict[int, list[int | None]] = {}
-    for line in run.entries(LedgerKind.ROUND):
+    for line in run_dir.entries(LedgerKind.ROUND):
         for client in included(line):
             rounds.setdefault(client, []).append(line.entry.get("round"))
     # One declared size for every site (dp.public_units, or derived from the configuration).
-    public_units = run.privacy.get("public_units")
-    projected = _projected_segments(run)
+    public_units = run_dir.privacy.get("public_units")
+    projected = _projected_segments(run_dir)
     budgets = []
     for client in sorted(rounds.keys() | recomputed.keys()):
         taken = tuple(rounds.get(client, ()))
@@ -161,29 +170,29 @@ def _client_budgets(run: Run, recomputed: dict[int, tuple[Recomputed, ...]]) -> 
     return tuple(budgets)
 
 
-def _projected_segments(run: Run) -> dict[int, int]:
+def _projected_segments(run_dir: Party) -> dict[int, int]:
     """Per client, how many distinct training segments its projection became: what its
     prototypes.png draws. A file check 3 cannot read is left out (check 3 reports it)."""
     counts = {}
-    for line in run.entries(LedgerKind.PROJECTION):
+    for line in run_dir.entries(LedgerKind.PROJECTION):
         try:
             client, relative = line.field("client", int), line.field("file", str)
-            arrays = load_projection(run.client_file(relative, line.where), relative)
+            arrays = load_projection(run_dir.file(relative, line.where), relative)
         except AuditDataError:
             continue
         counts[client] = len(np.unique(arrays["segment_index"]))
     return counts
 
 
-def empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, ...]:
+def empirical_audit(run_dir: Party, clients: tuple[ClientBudget, ...]) -> tuple[str, ...]:
     """Each client's measured epsilon lower bound from the run's dp_audit.json (written by
     benchmarks/dp_audit.py) next to its claimed epsilon, or how to produce the file."""
-    if not run.is_private:
+    if not run_dir.is_private:
         return ()
-    path = run.path / DP_AUDIT_FILE
+    path = run_dir.path / DP_AUDIT_FILE
     if not path.is_file():
         return (
-            f"Empirical audit: not run. `python benchmarks/dp_audit.py {run.path}` (from the repository root) "
+            f"Empirical audit: not run. `python benchmarks/dp_audit.py {run_dir.path}` (from the repository root) "
             f"measures a lower bound on each client's epsilon with a white-box canary and writes {DP_AUDIT_FILE}.",
         )
     try:
@@ -217,8 +226,8 @@ def empirical_audit(run: Run, clients: tuple[ClientBudget, ...]) -> tuple[str, .
     return tuple(lines)
 
 
-def _secagg_summary(run: Run, settings: RunSettings) -> SecAggSummary:
-    instances = run.entries(LedgerKind.SECAGG_INSTANCE)
+def _secagg_summary(run_dir: Party, settings: RunSettings) -> SecAggSummary:
+    instances = run_dir.entries(LedgerKind.SECAGG_INSTANCE)
     dropouts = {stage: 0 for stage in STAGE_LABELS}
     survived = {stage: 0 for stage in STAGE_LABELS}
     aborted, clip_events = [], 0
@@ -234,7 +243,7 @@ def _secagg_summary(run: Run, settings: RunSettings) -> SecAggSummary:
         setting = ", ".join(f"{name} {entry[name]}" for name in SETTINGS if entry.get(name) is not None)
         used[setting] = None
         clip_events += _count(entry.get("clip_events"))
-    start = run.run_start
+    start = run_dir.run_start
     return SecAggSummary(
         enabled=None if start is None else start.entry.get("secagg"),
         federation_size=settings.clients,
@@ -242,13 +251,13 @@ def _secagg_summary(run: Run, settings: RunSettings) -> SecAggSummary:
         graphs=_recorded(instances, "graph", str),
         floor=_floor(settings),
         instances=len(instances),
-        plaintext_instances=len(run.entries(LedgerKind.PLAINTEXT_INSTANCE)),
+        plaintext_instances=len(run_dir.entries(LedgerKind.PLAINTEXT_INSTANCE)),
         completed=sum(1 for line in instances if line.entry.get("completed")),
         aborted=tuple(aborted),
         dropouts=tuple(StageDropouts(stage, dropouts[stage], survived[stage]) for stage in dropouts),
         aborted_rounds=tuple(
             f"round {line.entry.get('round')} ({line.where}): {line.entry.get('reason')}"
-            for line in run.entries(LedgerKind.ROUND)
+            for line in run_dir.entries(LedgerKind.ROUND)
             if line.entry.get("skipped")
         ),
         clip_events=clip_events,
