@@ -90,6 +90,8 @@ def load_server_view(run_dir: Path, prefix: str = "") -> ServerViewFiles:
             instances.append(_parse_instance(relative, json.loads(path.read_bytes())))
         except json.JSONDecodeError as err:
             problems.append(Finding(relative, f"not valid JSON ({err.msg}, line {err.lineno})"))
+        except UnicodeDecodeError:  # json.loads reads bytes as UTF-8 text; these are not
+            problems.append(Finding(relative, "not valid JSON (not UTF-8 text)"))
         except AuditDataError as err:
             problems.append(err.finding)
     return ServerViewFiles(tuple(instances), tuple(problems))

@@ -6,8 +6,9 @@ The secure-aggregation transcripts are real: every instance is run with
 accountant, so an untouched private run passes every check; each test then damages a
 copy in one way.
 
-Fixtures: ``private_run`` and ``plaintext_run`` (fresh copies of session-wide templates)
-and ``files`` (:class:`RunFiles`, helpers to read and rewrite a run's files).
+Fixtures: ``private_run`` and ``plaintext_run`` (fresh copies of session-wide templates),
+``files`` (:class:`RunFiles`, helpers to read and rewrite a run's files) and ``deployed``
+(the private run split into a deployed federation's directories by :func:`deploy`).
 """
 
 from __future__ import annotations
@@ -26,8 +27,11 @@ import pytest
 
 from audit.ledger import GENESIS, PrivacyLedger, canonical, entry_hash, read_entries
 from audit.schema import (
+    CHECKPOINTS_DIR,
     CLIENTS_DIR,
     CONFIG_FILE,
+    DATA_FILE,
+    ENVELOPE_FIELDS,
     LEDGER_FILE,
     PROJECTION_FILE,
     SERVER_VIEW_DIR,
@@ -326,3 +330,74 @@ def plaintext_run(plaintext_template, tmp_path) -> Path:
 @pytest.fixture
 def files() -> type[RunFiles]:
     return RunFiles
+
+
+# -- the deployed layout ------------------------------------------------------------------
+
+# Who writes each kind in a deployed federation, spelled here independently of
+# audit.schema.PARTY_KINDS so that the tests check that table instead of repeating it.
+SERVER_ENTRY_KINDS = ("run_start", "secagg_instance", "plaintext_instance", "round", "run_end")
+SITE_ENTRY_KINDS = ("run_start", "decomposability_selftest", "dp_round", "projection", "explanation", "run_end")
+SERVER_COPIED = (CONFIG_FILE, DATA_FILE, CHECKPOINTS_DIR, SERVER_VIEW_DIR)  # what the server's directory holds
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """A simulation's run split the way a deployed federation writes it: ``OUT/server/``
+    and ``OUT/sites/site-<i>/``, each with its own ledger."""
+
+    out: Path
+
+    @property
+    def server(self) -> Path:
+        return self.out / "server"
+
+    def site(self, client: int) -> Path:
+        return self.out / "sites" / f"site-{client}"
+
+
+def deploy(run: Path, out: Path) -> Deployment:
+    """Split ``run``: the server's files and entries into OUT/server/, each client's
+    directory (moved) and entries into OUT/sites/site-<i>/, each ledger re-chained with
+    ``PrivacyLedger``, a projection's ``file`` made relative to its site's directory."""
+    deployment = Deployment(out)
+    deployment.server.mkdir(parents=True)
+    for name in SERVER_COPIED:
+        source = run / name
+        if source.is_dir():
+            shutil.copytree(source, deployment.server / name)
+        elif source.is_file():
+            shutil.copy(source, deployment.server / name)
+    entries = list(read_entries(run / LEDGER_FILE))
+    _write_ledger(deployment.server / LEDGER_FILE, [e for e in entries if e["kind"] in SERVER_ENTRY_KINDS])
+    for directory in sorted((run / CLIENTS_DIR).iterdir()):
+        client = int(directory.name)
+        site = deployment.site(client)
+        site.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(directory, site)
+        own = []
+        for entry in entries:
+            if entry["kind"] not in SITE_ENTRY_KINDS or entry.get("client", client) != client:
+                continue
+            if "file" in entry:  # relative to the site's directory, no longer to the run's
+                entry = {**entry, "file": Path(entry["file"]).relative_to(directory.relative_to(run)).as_posix()}
+            own.append(entry)
+        _write_ledger(site / LEDGER_FILE, own)
+    return deployment
+
+
+def _write_ledger(path: Path, entries: list[dict]) -> None:
+    ledger = PrivacyLedger(path)
+    for entry in entries:
+        ledger.append(entry["kind"], **{k: v for k, v in entry.items() if k not in ENVELOPE_FIELDS})
+
+
+@pytest.fixture(scope="session")
+def deployed_template(private_template, tmp_path_factory) -> Deployment:
+    return deploy(private_template, tmp_path_factory.mktemp("deployed") / "out")
+
+
+@pytest.fixture
+def deployed(deployed_template, tmp_path) -> Deployment:
+    """A fresh copy of the private run, deployed."""
+    return Deployment(Path(shutil.copytree(deployed_template.out, tmp_path / "out")))
