@@ -39,11 +39,11 @@ def check_masking(run: Run) -> Verdict:
         site_findings, site_masked = _site_inputs(run)
         findings += site_findings
         if not run.simulation:
-            own = f"; the site's (client {', '.join(map(str, sorted(run.site.clients)))}) {site_masked} among them"
+            own = f" ({site_masked} of them the site's, client {', '.join(map(str, sorted(run.site.clients)))})"
     return Verdict.from_findings(
         findings,
-        f"{len(run.server_view.instances)} instances: {masked} masked inputs parsed from their bytes and uniform "
-        f"(alpha {ALPHA:g} per test){own}, only sums of two or more clients decoded, "
+        f"{len(run.server_view.instances)} instances: {masked} masked inputs{own} parsed from their bytes and uniform "
+        f"(alpha {ALPHA:g} per test), only sums of two or more clients decoded, "
         "no client's self-mask and mask-key shares both revealed",
     )
 

@@ -44,7 +44,8 @@ def test_each_site_audited_against_the_server_passes_every_check(deployed, clien
     assert reasons["epsilon"].count("client ") == 1
     assert reasons["projection"].startswith("1 clients projected once each after the last round (3)")
     assert "and every file of the server's directory (" in reasons["projection"]
-    assert f"the site's (client {client}) " in reasons["masking"]
+    own = 5 if client == 2 else 6  # one per instance, but client 2 dropped out of one
+    assert f" masked inputs ({own} of them the site's, client {client}) parsed" in reasons["masking"]
 
 
 @pytest.mark.parametrize("party", ["server", "site"])
