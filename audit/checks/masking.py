@@ -39,7 +39,8 @@ def check_masking(run: Run) -> Verdict:
         site_findings, site_masked = _site_inputs(run)
         findings += site_findings
         if not run.simulation:
-            own = f" ({site_masked} of them the site's, client {', '.join(map(str, sorted(run.site.clients)))})"
+            ids = ", ".join(map(str, sorted(run.site.clients))) or "none named in its ledger"
+            own = f" ({site_masked} of them the site's, client {ids})"
     return Verdict.from_findings(
         findings,
         f"{len(run.server_view.instances)} instances: {masked} masked inputs{own} parsed from their bytes and uniform "

@@ -102,6 +102,13 @@ def _projection_schedule(
     by_client: dict[int, list[LedgerEntry]] = defaultdict(list)
     for line in projections:
         by_client[line.field("client", int)].append(line)
+    if not run.simulation and not projections and last_round is not None:
+        # A site's own entries are what name its client id; without a projection (and, in a
+        # non-private run, without dp_round entries) it names none, and is a participant the
+        # loop below cannot see.
+        findings.append(
+            Finding(site.ledger_file, f"no {LedgerKind.PROJECTION} entry, but the run's model has prototypes")
+        )
     for client in sorted(_participants(run, site) | by_client.keys()):
         lines = by_client.get(client, [])
         if not lines:

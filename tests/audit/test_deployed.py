@@ -275,3 +275,13 @@ def test_a_planted_message_is_also_found_where_the_view_is_parsed(deployed):
     findings = _findings(check_projection(open_run(deployed.server, site)))
     label = f"client 0's projected prototype 2 ({site}/{PROJECTION_FILE})"
     assert f"{path}: messages[0]: bytes from offset 40 are {label} as float64" in findings
+
+
+def test_a_site_ledger_without_its_projection_fails_check_3(deployed, files):
+    """Without a projection (and, non-private, without dp_round entries) a site's ledger names
+    no client id: the missing projection must still be found."""
+    site = deployed.site(0)
+    files.rechain(site, lambda entries: [e for e in entries if e["kind"] not in ("projection", "dp_round")])
+    assert _findings(check_projection(open_run(deployed.server, site))) == [
+        f"{site}/{LEDGER_FILE}: no projection entry, but the run's model has prototypes"
+    ]
