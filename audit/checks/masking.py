@@ -5,9 +5,9 @@ look uniform (``audit.uniformity``); only sums of two or more clients may be dec
 client's self-mask and mask-key shares may both be revealed; and the ledger and the
 server's view must tell the same story about every aggregation.
 
-All of that is the server's directory. A site's audit adds its own inputs: every sum the
-server decoded over it holds a masked input labelled with its id, so the judgement of the
-masked inputs covered the site's (in a simulation, every client's).
+All of that is the server's directory. A deployed site's audit adds its own inputs: every
+sum the server decoded over it holds a masked input labelled with its id, so the judgement
+of the masked inputs covered the site's. Only a deployed site's audit checks this.
 """
 
 from __future__ import annotations
@@ -35,12 +35,11 @@ def check_masking(run: Run) -> Verdict:
         findings += view_findings
         masked += view_masked
     own = ""
-    if run.site is not None:
+    if run.site is not None and not run.simulation:
         site_findings, site_masked = _site_inputs(run)
         findings += site_findings
-        if not run.simulation:
-            ids = ", ".join(map(str, sorted(run.site.clients))) or "none named in its ledger"
-            own = f" ({site_masked} of them the site's, client {ids})"
+        ids = ", ".join(map(str, sorted(run.site.clients))) or "none named in its ledger"
+        own = f" ({site_masked} of them the site's, client {ids})"
     return Verdict.from_findings(
         findings,
         f"{len(run.server_view.instances)} instances: {masked} masked inputs{own} parsed from their bytes and uniform "
