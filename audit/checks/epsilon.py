@@ -9,6 +9,8 @@ makes a claim nobody else checked."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from ..epsilon import ABS_TOL, REL_TOL, TARGET_SLACK, Recomputed, Spend, recompute, spends_by_client, tolerance
 from ..findings import Finding, Verdict
 from ..run_dir import Party, Run, included
@@ -49,26 +51,42 @@ def check_epsilon(run: Run) -> Verdict:
     )
 
 
+# Where run_start declares what the accounting depends on: the privacy block, and the dp
+# section of the configuration it was made from (the clipping norm, the batch plan).
+DECLARATIONS = (("privacy",), ("config", "dp"))
+
+
 def _declarations_differ(run: Run, site: Party) -> list[Finding]:
-    """The site's privacy block against the server's, value by value where both state one
-    (a null is no statement, except the unit's: null there declares a non-private run). In a
-    simulation both are the one run_start, which agrees with itself."""
+    """The site's declarations against the server's, value by value where both state one (a
+    null is no statement, except privacy.unit's: null there declares a non-private run). In
+    a simulation both are the one run_start, which agrees with itself."""
     server_start, site_start = run.server.run_start, site.run_start
     if server_start is None or site_start is None or site is run.server:
         return []  # a missing run_start is check 1's finding (and declared_privacy's)
-    theirs, ours = run.server.privacy, site.privacy
-    stated = [name for name in ours if name in theirs and ours[name] is not None and theirs[name] is not None]
-    differ = [name for name in stated if ours[name] != theirs[name]]
-    if (ours.get("unit") is None) != (theirs.get("unit") is None):
-        differ.insert(0, "unit")
-    return [
-        Finding(
-            site_start.where,
-            f"privacy.{name} is {ours.get(name)!r}, but the server's {LedgerKind.RUN_START} "
-            f"({server_start.where}) declares {theirs.get(name)!r}",
-        )
-        for name in differ
-    ]
+    findings = []
+    for path in DECLARATIONS:
+        theirs, ours = _block(server_start.entry, path), _block(site_start.entry, path)
+        stated = [name for name in ours if name in theirs and ours[name] is not None and theirs[name] is not None]
+        differ = [name for name in stated if ours[name] != theirs[name]]
+        if path == ("privacy",) and (ours.get("unit") is None) != (theirs.get("unit") is None):
+            differ.insert(0, "unit")
+        findings += [
+            Finding(
+                site_start.where,
+                f"{'.'.join(path)}.{name} is {ours.get(name)!r}, but the server's {LedgerKind.RUN_START} "
+                f"({server_start.where}) declares {theirs.get(name)!r}",
+            )
+            for name in differ
+        ]
+    return findings
+
+
+def _block(entry: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
+    """``entry[path[0]][path[1]]...``, or {} where a level is missing or not an object."""
+    block: Any = entry
+    for key in path:
+        block = block.get(key) if isinstance(block, dict) else None
+    return block if isinstance(block, dict) else {}
 
 
 def _spend_findings(site: Party, recomputed: tuple[Recomputed, ...]) -> list[Finding]:

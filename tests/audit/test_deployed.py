@@ -285,3 +285,32 @@ def test_a_site_ledger_without_its_projection_fails_check_3(deployed, files):
     assert _findings(check_projection(open_run(deployed.server, site))) == [
         f"{site}/{LEDGER_FILE}: no projection entry, but the run's model has prototypes"
     ]
+
+
+def test_a_site_clipping_at_another_norm_than_the_server_declares_fails_check_2(deployed, files):
+    def clip_at_2(entries):
+        entries[0]["config"]["dp"]["max_grad_norm"] = 2.0
+        return entries
+
+    files.rechain(deployed.server, clip_at_2)
+    site = deployed.site(1)
+    assert _findings(check_epsilon(open_run(deployed.server, site))) == [
+        f"{site}/{LEDGER_FILE}:1: config.dp.max_grad_norm is 1.0, but the server's run_start "
+        f"({deployed.server}/{LEDGER_FILE}:1) declares 2.0"
+    ]
+
+
+def test_a_site_that_trained_without_dp_in_a_private_federation_fails_check_2(deployed, files):
+    """A null unit is a statement: the site declares a non-private run, the server a private one."""
+
+    def not_private(entries):
+        entries[0]["privacy"] = {name: None for name in entries[0]["privacy"]}
+        return [e for e in entries if e["kind"] not in ("dp_round", "decomposability_selftest")]
+
+    site = deployed.site(0)
+    files.rechain(site, not_private)
+    findings = _findings(check_epsilon(open_run(deployed.server, site)))
+    assert findings == [
+        f"{site}/{LEDGER_FILE}:1: privacy.unit is None, but the server's run_start "
+        f"({deployed.server}/{LEDGER_FILE}:1) declares 'trajectory'"
+    ]
