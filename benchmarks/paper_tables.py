@@ -2,7 +2,8 @@
 
     python benchmarks/paper_tables.py --out-root runs/paper-tables [--table 3|4|all]
         [--dataset gridworld|sepsis|all] [--seeds 0 1 2 3 4] [--methods bc convbc fedskill ...]
-        [--jobs N] [--quick] [--render-only]
+        [--jobs N] [--quick]
+    python benchmarks/paper_tables.py --render-only
 
 Every cell of a table is one configuration: a dataset's configuration file
 (configs/gridworld.yaml, configs/sepsis.yaml, whose values were chosen on the validation
@@ -766,7 +767,7 @@ def outcomes(tasks: list[Task], train_task: Callable[[Task], str], jobs: int) ->
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out-root", type=Path, required=True, help="where the run directories go")
+    parser.add_argument("--out-root", type=Path, help="where the run directories go (not read by --render-only)")
     parser.add_argument("--table", choices=(*TABLE_IDS, "all"), default="all")
     parser.add_argument("--dataset", choices=(*DATASETS, "all"), default="all", help="the datasets to train")
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
@@ -780,6 +781,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.out_root is None and (args.quick or not args.render_only):
+        parser.error("--out-root is required (--render-only alone reads docs/results)")
     if args.jobs < 1:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
     if any(seed < 0 for seed in args.seeds) or len(set(args.seeds)) != len(args.seeds):
