@@ -7,7 +7,8 @@ Each run is ``fedskill-secure train --config configs/sepsis.yaml --seed S`` (and
 ``--epsilon E`` unless E is ``none``), one after the other in a subprocess with one torch
 thread (OMP_NUM_THREADS=1), each in its own run directory under --out-root; a run directory
 that already holds a metrics.json is measured, not trained again, so an interrupted
-benchmark resumes. ``--seed`` sets the cohort, the split and the model's initialisation.
+benchmark resumes. ``--seed`` sets how the stays are dealt to the clients, the model's initialisation
+and the training order; the cohort and its split are ``data.seed``'s (0 in the config).
 
 Per run: the average over the clients of the local (projected) model's Jaccard, MI-AUC and
 MA-AUC, the reference row (oracle = window-Bayes: the survival-conditioned Bayes
