@@ -33,7 +33,7 @@ from fedskill.parties import RoundOutcome, ServerParty, SiteParty
 from privacy.aggregation import AggregateResult, SumAggregator
 from privacy.clustering import GaussianMixtureClient, KMeansClient, secure_gmm, secure_kmeans
 from privacy.clustering.kmeans import KMeansState, kmeans_server_step
-from privacy.clustering.protocol import MatchRule, aggregate_round, start_run
+from privacy.clustering.protocol import MatchRule, start_run
 
 
 class NoUploads(Exception):
@@ -132,38 +132,84 @@ def aggregate_in_stages(
     return RoundOutcome(shared, alignment.centroids, included, alignment.match_to, False, alignment.iterations)
 
 
+# The single instance's purpose, by what the prototypes contribute to it (None: no prototypes).
+SINGLE_PURPOSES = {"average": "weights+prototypes", "cluster": "weights+kmeans", None: "weights"}
+
+
+def single_purpose(fed: FederationConfig, has_prototypes: bool) -> str:
+    """What a single-instance round's aggregation is for, as its purpose names it."""
+    return SINGLE_PURPOSES[fed.prototype_aggregation if has_prototypes else None]
+
+
+def join_single_round(site: SiteParty, fed: FederationConfig, centroids: np.ndarray | None) -> None:
+    """With K-means (``prototype_aggregation: cluster``), the site joins the round's one-step
+    run on its updated prototypes; the run stays with it until it matches
+    (``SiteParty.end_round``)."""
+    if centroids is not None and fed.prototype_aggregation == "cluster":
+        start_run([site.join_clustering(KMeansClient, fed.match)], dim=centroids.shape[1])
+
+
+def single_round_upload(site: SiteParty, fed: FederationConfig, centroids: np.ndarray | None) -> np.ndarray:
+    """A site's side of a single-instance round, after its ``local_update``: its one upload.
+
+    [n_c W_c | n_c] for a model without prototypes (``centroids`` None); [n_c W_c | n_c P_c |
+    n_c] for ``prototype_aggregation: average``; otherwise [n_c W_c | n_c | the statistics of
+    one Lloyd step of its updated prototypes against ``centroids``, the server's P^g broadcast
+    at the start of the round (a warm start)]."""
+    join_single_round(site, fed, centroids)
+    if centroids is None:
+        return site.upload_weights()
+    if fed.prototype_aggregation == "average":
+        return site.upload_weights_and_prototypes()
+    return site.upload_weights_and_kmeans(centroids)
+
+
+def single_round_outcome(
+    fed: FederationConfig, shared: np.ndarray, centroids: np.ndarray | None, included: tuple[int, ...]
+) -> RoundOutcome:
+    """The outcome of a single-instance round with these new W^g and P^g: what the server
+    commits and what each site needs to commit its side (a site rebuilds it from the
+    server's message)."""
+    if centroids is None:
+        return RoundOutcome(shared, None, included, None, False, 0)
+    if fed.prototype_aggregation == "average":
+        return RoundOutcome(shared, centroids, included, None, True, 0)
+    return RoundOutcome(shared, centroids, included, centroids, False, 1)
+
+
+def finish_single_round(server: ServerParty, fed: FederationConfig, aggregate: AggregateResult) -> RoundOutcome:
+    """The server's side of a single-instance round, from the sum of the sites'
+    ``single_round_upload`` vectors: divide the sums, and for K-means take the server step
+    (empty clusters re-placed from the sums)."""
+    n_weights = len(server.shared)
+    if server.centroids is None:
+        return single_round_outcome(fed, aggregate.sum[:-1] / aggregate.sum[-1], None, aggregate.included)
+    centroids = server.centroids
+    if fed.prototype_aggregation == "average":
+        mean = aggregate.sum[:-1] / aggregate.sum[-1]
+        prototypes = mean[n_weights:].reshape(centroids.shape)
+        return single_round_outcome(fed, mean[:n_weights], prototypes, aggregate.included)
+    weighted_sum, total_weight = aggregate.sum[:n_weights], aggregate.sum[n_weights]
+    statistics = AggregateResult(sum=aggregate.sum[n_weights + 1 :], included=aggregate.included)
+    step = kmeans_server_step(KMeansState(centroids=centroids, inertia=math.nan, converged=False), statistics)
+    return single_round_outcome(fed, weighted_sum / total_weight, step.centroids, aggregate.included)
+
+
 def aggregate_in_one_instance(
     server: ServerParty, sites: Sequence[SiteParty], fed: FederationConfig, aggregator: SumAggregator, label: str
 ) -> RoundOutcome:
     """``federation.alignment: single``: the whole round in one aggregation instance.
 
-    Each site uploads [n_c W_c | n_c | its prototypes' statistics] in one masked vector:
-    for average, n_c P_c; for K-means, the statistics of one Lloyd step against the
-    centroids broadcast at the start of the round (the previous round's: a warm start),
-    computed on its prototypes after its local update, exactly as in the loop's first
-    iteration. The server divides the sums, then runs the K-means server step (empty
-    clusters re-placed from the sums); each site matches locally to the new centroids.
-    """
+    Each site uploads its ``single_round_upload`` in one masked vector; the server finishes
+    the round from the sum (``finish_single_round``); each site in the sum matches locally
+    to the new centroids. A deployment calls the same two functions on either side of its
+    network (``fedskill.deploy.train_app``)."""
     centroids = server_centroids(server)
-    n_weights = len(server.shared)
-    if fed.prototype_aggregation == "average":
-        uploads = {s.id: s.upload_weights_and_prototypes() for s in sites}
-        mean, included = weighted_mean(aggregator, uploads, f"{label}/weights+prototypes")
-        return RoundOutcome(mean[:n_weights], mean[n_weights:].reshape(centroids.shape), included, None, True, 0)
-
-    clients = {site.id: site.join_clustering(KMeansClient, fed.match) for site in sites}
-    start_run(list(clients.values()), dim=centroids.shape[1])
-    by_id = {site.id: site for site in sites}
-    aggregate = aggregate_round(
-        list(clients.values()),
-        aggregator,
-        lambda client: by_id[client.client_id].upload_weights_and_kmeans(centroids),
-        purpose=f"{label}/weights+kmeans",
-    )
-    weighted_sum, total_weight = aggregate.sum[:n_weights], aggregate.sum[n_weights]
-    statistics = AggregateResult(sum=aggregate.sum[n_weights + 1 :], included=aggregate.included)
-    step = kmeans_server_step(KMeansState(centroids=centroids, inertia=math.nan, converged=False), statistics)
-    return RoundOutcome(weighted_sum / total_weight, step.centroids, aggregate.included, step.centroids, False, 1)
+    uploads = {site.id: single_round_upload(site, fed, centroids) for site in sites}
+    aggregate = aggregator.aggregate(uploads, purpose=f"{label}/{single_purpose(fed, True)}")
+    for site in sites:
+        site.leave_clustering_unless_in(aggregate.included)
+    return finish_single_round(server, fed, aggregate)
 
 
 ROUND_AGGREGATIONS: dict[str, RoundAggregation] = {"loop": aggregate_in_stages, "single": aggregate_in_one_instance}

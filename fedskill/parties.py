@@ -160,6 +160,17 @@ class SiteParty:
         n_c = self.client.fedavg_weight
         return pack(n_c * self._trained().shared, n_c, self._clustering.upload(centroids))
 
+    def leave_clustering_unless_in(self, included: tuple[int, ...]) -> None:
+        """This site's statistics are missing from the clustering's sum (it dropped out): it
+        leaves the run, and keeps its pre-round prototypes at ``end_round``."""
+        if self._clustering is not None and self.id not in included:
+            self._clustering.drop_out()
+
+    def restore_update(self, update: LocalUpdate) -> None:
+        """Take back this round's update, saved at the site between two processes of a
+        deployment, so that the round can be committed as if it had never left memory."""
+        self._update, self._clustering = update, None
+
     def end_round(self, outcome: RoundOutcome) -> None:
         """Commit the round: take the averaged prototypes, or match its own to the final
         clusters if its statistics were in the clustering's sum; otherwise keep the

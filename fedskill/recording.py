@@ -160,16 +160,10 @@ class RunRecorder:
         directory.mkdir(parents=True, exist_ok=True)
         return directory
 
-    def projection(self, client: int, projection: Projection, windows: np.ndarray, after_round: int) -> None:
-        """Written to the client's own directory; only its size goes into the ledger.
-        ``after_round``: the last round's number (from 1)."""
-        np.savez(
-            self.client_dir(client) / PROJECTION_FILE,
-            prototypes=projection.prototypes,
-            segment_index=projection.segment_index,
-            segment_windows=windows,
-            representations=projection.prototypes,
-        )
+    def projection(self, client: int, projection: Projection, after_round: int) -> None:
+        """The ledger entry of a projection written to the client's own directory
+        (``write_projection``); only its size goes into the ledger. ``after_round``: the
+        last round's number (from 1)."""
         self.ledger.append_record(
             ProjectionRecord(
                 client=client,
@@ -178,3 +172,15 @@ class RunRecorder:
                 file=client_file(client, PROJECTION_FILE),
             )
         )
+
+
+def write_projection(directory: Path, projection: Projection, windows: np.ndarray) -> None:
+    """``PROJECTION_FILE`` in a client's own directory: its projected prototypes and the
+    training segments they were projected onto."""
+    np.savez(
+        directory / PROJECTION_FILE,
+        prototypes=projection.prototypes,
+        segment_index=projection.segment_index,
+        segment_windows=windows,
+        representations=projection.prototypes,
+    )

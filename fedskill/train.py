@@ -17,7 +17,7 @@ import zipfile
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -54,7 +54,7 @@ from fedskill.data.splits import (
     partition,
     split_trajectories,
 )
-from fedskill.data.types import SourceData, SourceMetadata, Trajectory
+from fedskill.data.types import ReferencePredictor, SourceData, SourceMetadata, Trajectory
 from fedskill.data.windows import scored_steps
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
@@ -65,7 +65,7 @@ from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import FedSkillModel, ImitationModel, build_model
 from fedskill.parties import ServerParty, SiteParty
 from fedskill.projection import Projection, project_prototypes
-from fedskill.recording import RunRecorder, git_commit, software_version
+from fedskill.recording import RunRecorder, git_commit, software_version, write_projection
 from fedskill.training_curves import record_training_curves
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator, SumAggregator
@@ -180,28 +180,45 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
                 f"client {i}'s {len(test)} test trajectories include none of those the metrics are "
                 f"computed on ({meta.evaluation_subset}); ask the source for more trajectories"
             )
-    m = config.data.segment_length
+    model = new_model(config, meta)
+    initial = initial_prototypes(model)
+    clients = [make_client(i, part, config, meta, initial) for i, part in enumerate(parts)]
+    return Federation(config, model, clients, initial_server(model, config), source)
+
+
+def new_model(config: Config, metadata: SourceMetadata) -> ImitationModel:
+    """The run's initial model, the same for the server and every site: it depends only on
+    the configuration (its seed) and the data's public metadata."""
     torch.manual_seed(config.seed)
-    model = build_model(dp_model_settings(config), m, meta.n_features, meta.n_actions)
-    # Round 0 starts every client, and the clustering, from the server's initial P^g (none
-    # for a model kind without prototypes).
-    initial = None if model.prototypes is None else model.prototypes.detach().double().numpy()
+    return build_model(dp_model_settings(config), config.data.segment_length, metadata.n_features, metadata.n_actions)
+
+
+def initial_prototypes(model: ImitationModel) -> np.ndarray | None:
+    """Round 0 starts every client, and the clustering, from the initial model's prototypes
+    (none for a model kind without prototypes)."""
+    return None if model.prototypes is None else model.prototypes.detach().double().numpy()
+
+
+def make_client(i: int, part: Parts, config: Config, metadata: SourceMetadata, initial: np.ndarray | None) -> Client:
+    """Client ``i`` of the run, on its training, validation and test trajectories ``part``."""
+    train, validation, test = part
     # A DP run weights every site by its public size: the true count is not DP.
     public_weight = float(public_units(config)) if config.dp.epsilon is not None else None
-    clients = [
-        Client(
-            id=i,
-            train_trajectories=train,
-            test_trajectories=test,
-            train_segments=segment_trajectories(train, m),
-            prototypes=None if initial is None else initial.copy(),
-            fedavg_weight=public_weight or float(len(train)),
-            validation_trajectories=meta.evaluated(validation),  # scored like the test part
-        )
-        for i, (train, validation, test) in enumerate(parts)
-    ]
-    server = ServerParty(rounds_done=0, shared=get_shared_vector(model), centroids=_initial_centroids(initial, config))
-    return Federation(config, model, clients, server, source)
+    return Client(
+        id=i,
+        train_trajectories=train,
+        test_trajectories=test,
+        train_segments=segment_trajectories(train, config.data.segment_length),
+        prototypes=None if initial is None else initial.copy(),
+        fedavg_weight=public_weight or float(len(train)),
+        validation_trajectories=metadata.evaluated(validation),  # scored like the test part
+    )
+
+
+def initial_server(model: ImitationModel, config: Config) -> ServerParty:
+    """The server before round 1: the initial model's W^g and P^g."""
+    initial = initial_prototypes(model)
+    return ServerParty(rounds_done=0, shared=get_shared_vector(model), centroids=_initial_centroids(initial, config))
 
 
 def _initial_centroids(initial: np.ndarray | None, config: Config) -> np.ndarray | None:
@@ -247,16 +264,26 @@ def _save_tensors(final: Path, state: dict[str, torch.Tensor]) -> None:
     os.replace(partial, final)  # a crash mid-write never leaves a truncated checkpoint
 
 
+def save_site_checkpoint(path: Path, rounds_done: int, prototypes: np.ndarray) -> None:
+    """A site's own checkpoint: its prototypes after ``rounds_done`` rounds."""
+    _save_tensors(path, {"rounds_done": torch.tensor(rounds_done), SITE_PROTOTYPES: torch.from_numpy(prototypes)})
+
+
+def save_server_checkpoint(run_dir: Path, server: ServerParty) -> None:
+    """The server's checkpoint, ``checkpoints/round_NNNN.pt``: its rounds, W^g and P^g."""
+    rounds = server.rounds_done
+    tensors = {name: torch.from_numpy(array) for name, array in _server_state(server).items()}
+    _save_tensors(run_dir / CHECKPOINTS_DIR / checkpoint_name(rounds), {"rounds_done": torch.tensor(rounds), **tensors})
+
+
 def save_checkpoint(run_dir: Path, federation: Federation) -> None:
     """Every site's checkpoint, then the server's: a round's server checkpoint is written
     only once all of its sites' are."""
     rounds = federation.server.rounds_done
     for client in federation.clients:
         if client.prototypes is not None:
-            state = {"rounds_done": torch.tensor(rounds), SITE_PROTOTYPES: torch.from_numpy(client.prototypes)}
-            _save_tensors(run_dir / site_checkpoint_file(client.id, rounds), state)
-    server = {name: torch.from_numpy(array) for name, array in _server_state(federation.server).items()}
-    _save_tensors(run_dir / CHECKPOINTS_DIR / checkpoint_name(rounds), {"rounds_done": torch.tensor(rounds), **server})
+            save_site_checkpoint(run_dir / site_checkpoint_file(client.id, rounds), rounds, client.prototypes)
+    save_server_checkpoint(run_dir, federation.server)
 
 
 # What torch.load raises on a truncated, overwritten or foreign file (weights_only=True).
@@ -432,43 +459,68 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
     distinct, and how many are used after projection; and its data: its training and test
     trajectory counts and the share of its training steps taking each action.
     """
-    config, model, server = federation.config, federation.model, federation.server
-    m = config.data.segment_length
-    n_actions = federation.source.metadata.n_actions
-    clients: dict[str, dict[str, dict]] = {}
-    # The rows scored alike: the models' Global and Local, and the references.
-    references = federation.source.references
-    rows = ("global", "local", *(reference.name for reference in references))
-    scores: dict[str, list[dict[str, float]]] = {row: [] for row in rows}
-    for client in federation.clients:
-        evaluated = federation.source.metadata.evaluated(client.test_trajectories)
-        windows, actions = scored_steps(evaluated, m)
-        global_metrics = _model_metrics(model, server.shared, client.prototypes, windows, actions)
-        if client.prototypes is None:  # a model kind without prototypes: no projection, one model
-            local_metrics, counts = global_metrics, {}
-        else:
-            projection = projections[client.id]
-            local_metrics = _model_metrics(model, server.shared, projection.prototypes, windows, actions)
-            counts = {"prototypes": prototype_counts(client.prototypes, projection).as_dict()}
-        clients[str(client.id)] = {
-            "global": global_metrics,
-            "local": local_metrics,
-            **counts,
-            # The client's own description of its data: in its metrics, never in an upload.
-            "data": {
-                "train_trajectories": len(client.train_trajectories),
-                "test_trajectories": len(client.test_trajectories),
-                "action_share": action_share(client.train_trajectories, n_actions),
-            },
-        }
-        scores["global"].append(global_metrics)
-        scores["local"].append(local_metrics)
-        for reference in references:
-            scores[reference.name].append(action_metrics(actions, reference.predict(evaluated, m)))
+    config, meta = federation.config, federation.source.metadata
+    rows = {
+        str(client.id): evaluate_client(
+            federation.model, federation.server.shared, client, projections.get(client.id), config, meta
+        )
+        for client in federation.clients
+    }
+    references = [reference_scores(federation.source.references, client, config, meta) for client in federation.clients]
+    return summarize_metrics(rows, references)
+
+
+def evaluate_client(
+    model: ImitationModel,
+    shared: np.ndarray,
+    client: Client,
+    projection: Projection | None,
+    config: Config,
+    metadata: SourceMetadata,
+) -> dict:
+    """One client's rows of ``evaluate``, computed from its own data alone: at its site in a
+    deployment. ``projection`` is None for a model kind without prototypes."""
+    evaluated = metadata.evaluated(client.test_trajectories)
+    windows, actions = scored_steps(evaluated, config.data.segment_length)
+    global_metrics = _model_metrics(model, shared, client.prototypes, windows, actions)
+    if client.prototypes is None:  # a model kind without prototypes: no projection, one model
+        local_metrics, counts = global_metrics, {}
+    elif projection is None:
+        raise ValueError(f"client {client.id} has prototypes but no projection to evaluate")
+    else:
+        local_metrics = _model_metrics(model, shared, projection.prototypes, windows, actions)
+        counts = {"prototypes": prototype_counts(client.prototypes, projection).as_dict()}
     return {
-        "average": {kind: mean_metrics(scores[kind]) for kind in ("global", "local")},
-        "clients": clients,
-        **{reference.name: mean_metrics(scores[reference.name]) for reference in references},
+        "global": global_metrics,
+        "local": local_metrics,
+        **counts,
+        # The client's own description of its data: in its metrics, never in an upload.
+        "data": {
+            "train_trajectories": len(client.train_trajectories),
+            "test_trajectories": len(client.test_trajectories),
+            "action_share": action_share(client.train_trajectories, metadata.n_actions),
+        },
+    }
+
+
+def reference_scores(
+    references: Sequence[ReferencePredictor], client: Client, config: Config, metadata: SourceMetadata
+) -> dict[str, dict[str, float]]:
+    """Each reference's metrics on exactly the steps ``evaluate_client`` scores the client's models on."""
+    evaluated = metadata.evaluated(client.test_trajectories)
+    m = config.data.segment_length
+    _windows, actions = scored_steps(evaluated, m)
+    return {reference.name: action_metrics(actions, reference.predict(evaluated, m)) for reference in references}
+
+
+def summarize_metrics(rows: Mapping[str, dict], references: Sequence[Mapping[str, dict[str, float]]]) -> dict:
+    """metrics.json from every client's rows (client id -> ``evaluate_client``) and each
+    client's reference scores: the clients' average Global and Local, and each reference's."""
+    names = list(references[0]) if references else []
+    return {
+        "average": {kind: mean_metrics([row[kind] for row in rows.values()]) for kind in ("global", "local")},
+        "clients": dict(rows),
+        **{name: mean_metrics([scores[name] for scores in references]) for name in names},
     }
 
 
@@ -579,30 +631,27 @@ def privacy_declaration(config: Config) -> dict:
 
 
 def build_local_training(federation: Federation, config: Config, recorder: RunRecorder) -> LocalTraining:
-    fed = config.federation
+    spent = _ledger_steps(recorder) if config.dp.epsilon is not None else {}
+    sites = [
+        site_party(c, config, federation.model, recorder.client_dir(c.id) / ACCOUNTANT_FILE, spent.get(c.id, 0))
+        for c in federation.clients
+    ]
     if config.dp.epsilon is None:
-        return LocalTraining(
-            sites=[SiteParty(c, partial(_plain_update, c, config), federation.model) for c in federation.clients],
-            steps_per_round=sum(
-                fed.local_epochs * -(-c.train_segments.n_segments // fed.batch_size) for c in federation.clients
-            ),
-        )
-    private = {c.id: PrivateTrainer(c, config) for c in federation.clients}
-    spent = _ledger_steps(recorder)
-    for client_id, trainer in private.items():
-        _restore_accountant(client_id, trainer, recorder.client_dir(client_id) / ACCOUNTANT_FILE, spent)
-    return LocalTraining(
-        sites=[
-            SiteParty(
-                c,
-                partial(_private_update, private[c.id], recorder.client_dir(c.id) / ACCOUNTANT_FILE),
-                federation.model,
-                private=private[c.id],
-            )
-            for c in federation.clients
-        ],
-        steps_per_round=sum(t.engine.plan.steps_per_round for t in private.values()),
-    )
+        fed = config.federation
+        steps = sum(fed.local_epochs * -(-c.train_segments.n_segments // fed.batch_size) for c in federation.clients)
+    else:
+        steps = sum(site.private.engine.plan.steps_per_round for site in sites if site.private is not None)
+    return LocalTraining(sites=sites, steps_per_round=steps)
+
+
+def site_party(client: Client, config: Config, model: ImitationModel, accountant_file: Path, spent: int) -> SiteParty:
+    """One site's party: plain local training, or DP-SGD with its accountant continued from
+    ``accountant_file`` (``spent``: its DP-SGD steps so far, as its ledger records them)."""
+    if config.dp.epsilon is None:
+        return SiteParty(client, partial(_plain_update, client, config), model)
+    private = PrivateTrainer(client, config)
+    _restore_accountant(client.id, private, accountant_file, spent)
+    return SiteParty(client, partial(_private_update, private, accountant_file), model, private=private)
 
 
 def _ledger_steps(recorder: RunRecorder) -> dict[int, int]:
@@ -612,10 +661,10 @@ def _ledger_steps(recorder: RunRecorder) -> dict[int, int]:
     }
 
 
-def _restore_accountant(client_id: int, trainer: PrivateTrainer, state_file: Path, spent: dict[int, int]) -> None:
+def _restore_accountant(client_id: int, trainer: PrivateTrainer, state_file: Path, recorded: int) -> None:
     """On resume the accountant continues; it never restarts, and never from less than
-    the ledger says was spent (a missing or older state file would hide earlier steps)."""
-    recorded = spent.get(client_id, 0)
+    the ``recorded`` steps the ledger says were spent (a missing or older state file would
+    hide earlier steps)."""
     if not state_file.exists():
         if recorded:
             raise RunDirError(
@@ -822,15 +871,22 @@ def _project(federation: Federation, recorder: RunRecorder) -> dict[int, Project
         if client.id in recorded:
             continue
         projection = projections[client.id]
-        last_steps = client.train_segments.step_mask.sum(1) - 1
-        windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
-        plot_prototype_segments(
-            windows,
-            projection,
-            federation.source.metadata,
-            recorder.client_dir(client.id) / PROTOTYPES_PLOT_FILE,
-            f"client {client.id}: projected prototypes (share of its training segments)",
-        )
+        write_projection_files(recorder.client_dir(client.id), client, projection, federation.source.metadata)
         # The ledger entry last: a recorded projection has all its files.
-        recorder.projection(client.id, projection, windows, after_round=federation.config.federation.rounds)
+        recorder.projection(client.id, projection, after_round=federation.config.federation.rounds)
     return projections
+
+
+def write_projection_files(directory: Path, client: Client, projection: Projection, metadata: SourceMetadata) -> None:
+    """A client's projection outputs in its own ``directory``: the projection's arrays
+    (``PROJECTION_FILE``) and their picture (``PROTOTYPES_PLOT_FILE``)."""
+    last_steps = client.train_segments.step_mask.sum(1) - 1
+    windows = client.train_segments.windows[projection.segment_index, last_steps[projection.segment_index]]
+    plot_prototype_segments(
+        windows,
+        projection,
+        metadata,
+        directory / PROTOTYPES_PLOT_FILE,
+        f"client {client.id}: projected prototypes (share of its training segments)",
+    )
+    write_projection(directory, projection, windows)

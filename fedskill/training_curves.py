@@ -98,11 +98,19 @@ def record_training_curves(
     """Append every client's point after round ``round_index`` (from 0, as train.py counts)
     to its own file, ``clients/<id>/training_curves.jsonl``."""
     for client in clients:
-        point = curve_point(model, shared, client, config, round_index + 1)
-        path = run_dir / client_file(client.id, TRAINING_CURVES_FILE)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "a") as handle:
-            handle.write(json.dumps(asdict(point)) + "\n")
+        append_curve_point(
+            model, shared, client, config, round_index, run_dir / client_file(client.id, TRAINING_CURVES_FILE)
+        )
+
+
+def append_curve_point(
+    model: ImitationModel, shared: np.ndarray, client: Client, config: Config, round_index: int, path: Path
+) -> None:
+    """Append the client's point after round ``round_index`` (from 0) to its file ``path``."""
+    point = curve_point(model, shared, client, config, round_index + 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        handle.write(json.dumps(asdict(point)) + "\n")
 
 
 def read_training_curves(path: Path) -> list[CurvePoint]:
