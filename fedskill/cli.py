@@ -14,7 +14,7 @@ from pathlib import Path
 
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
-from fedskill.config import ConfigError, load_config, override
+from fedskill.config import Config, ConfigError, load_config, override
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
@@ -36,7 +36,9 @@ from privacy.dp.record import adjacency_statement, public_statement
 
 EXIT_USAGE = 2
 EXIT_AUDIT_FAILED = 1  # `audit`: some check failed
+EXIT_FAILED = 1  # `train --engine flower`: a process of the federation failed
 EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports a process it interrupted
+ENGINES = ("simulation", "flower")
 # The sources `data export` writes: every source but the files themselves.
 EXPORTABLE_SOURCES = tuple(sorted(name for name in SOURCES if name != "files"))
 
@@ -80,6 +82,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, help="run directory (default: runs/<timestamp>)")
     run.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue an interrupted run")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="simulation",
+        help="simulation (default): every party in this process; flower: the server and each site as separate "
+        "processes on Flower's deployment runtime, on this machine (docs/deployment.md)",
+    )
     check = commands.add_parser(
         "audit", help="re-check a run's privacy claims from its directory (exit 0: all pass, 1: a check fails)"
     )
@@ -127,7 +136,31 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _configured(args: argparse.Namespace) -> Config:
+    """The configuration of a new run: the config file, then the flags."""
+    return override(
+        load_config(args.config),
+        {
+            "data.source": "files" if args.data else None,
+            # Absolute: the run's config.yaml then reads the same files from anywhere (--resume).
+            "data.paths": [str(path.absolute()) for path in args.data] if args.data else None,
+            "federation.rounds": args.rounds,
+            "federation.clients": args.clients,
+            "federation.dropout_rate": args.dropout_rate,
+            "seed": args.seed,
+            "model.kind": args.model,
+            "secagg.enabled": False if args.no_secagg else None,
+            "dp.epsilon": args.epsilon,
+            "dp.delta": args.delta,
+            "dp.max_grad_norm": args.max_grad_norm,
+            "dp.privacy_unit": args.privacy_unit,
+        },
+    )
+
+
 def _train(args: argparse.Namespace) -> int:
+    if args.engine == "flower":
+        return _train_flower(args)
     if args.resume is not None:
         given = [
             args.config,
@@ -149,24 +182,7 @@ def _train(args: argparse.Namespace) -> int:
         config = resume_run_dir(run_dir)
         federation = None  # train builds it once it has checked the run directory
     else:
-        config = override(
-            load_config(args.config),
-            {
-                "data.source": "files" if args.data else None,
-                # Absolute: the run's config.yaml then reads the same files from anywhere (--resume).
-                "data.paths": [str(path.absolute()) for path in args.data] if args.data else None,
-                "federation.rounds": args.rounds,
-                "federation.clients": args.clients,
-                "federation.dropout_rate": args.dropout_rate,
-                "seed": args.seed,
-                "model.kind": args.model,
-                "secagg.enabled": False if args.no_secagg else None,
-                "dp.epsilon": args.epsilon,
-                "dp.delta": args.delta,
-                "dp.max_grad_norm": args.max_grad_norm,
-                "dp.privacy_unit": args.privacy_unit,
-            },
-        )
+        config = _configured(args)
         # The data is read and checked before the run directory exists: a bad file writes nothing.
         federation = build_federation(config)
         try:
@@ -187,6 +203,15 @@ def _train(args: argparse.Namespace) -> int:
         print(f"interrupted {where}; resume with: {resume_command(run_dir)}", file=sys.stderr)
         return EXIT_INTERRUPTED
     print(format_table(metrics, run_dir, config.model.kind))
+    _print_privacy(metrics, config)
+    print(f"\nrun directory: {run_dir}")
+    tool, run = self_command(), shlex.quote(str(run_dir))
+    print(f"audit it:      {tool} audit {run}")
+    print(f"report on it:  {tool} report {run} --format html --out {shlex.quote(str(run_dir / 'report.html'))}")
+    return 0
+
+
+def _print_privacy(metrics: dict, config: Config) -> None:
     if "privacy" in metrics:
         unit = config.dp.privacy_unit
         weaker = " (weaker than one trajectory: a stay spans several segments)" if unit == "segment" else ""
@@ -202,11 +227,56 @@ def _train(args: argparse.Namespace) -> int:
             )
     else:
         print("\nno differential privacy (use --epsilon): the released aggregates are not DP")
-    print(f"\nrun directory: {run_dir}")
-    tool, run = self_command(), shlex.quote(str(run_dir))
-    print(f"audit it:      {tool} audit {run}")
-    print(f"report on it:  {tool} report {run} --format html --out {shlex.quote(str(run_dir / 'report.html'))}")
+
+
+def _train_flower(args: argparse.Namespace) -> int:
+    """``train --engine flower``: every party a separate process on Flower's runtime, here."""
+    refused = {
+        "--resume": args.resume is not None,
+        "--no-secagg": args.no_secagg,
+        "--dropout-rate": args.dropout_rate is not None,
+    }
+    for flag, given in refused.items():
+        if given:
+            raise ConfigError(f"{flag} is for --engine simulation; --engine flower {FLOWER_REFUSALS[flag]}")
+    config = _configured(args)
+    if not config.secagg.enabled:
+        raise ConfigError(f"secagg.enabled false: --engine flower {FLOWER_REFUSALS['--no-secagg']}")
+    if config.federation.dropout_rate:
+        raise ConfigError(f"federation.dropout_rate: --engine flower {FLOWER_REFUSALS['--dropout-rate']}")
+    if config.federation.alignment != "single":
+        config = override(config, {"federation.alignment": "single"})
+        print("federation.alignment: single (--engine flower runs each round in one secure aggregation instance)")
+    from fedskill.deploy.launch import prepare_flower_run, run_flower  # Flower: imported only for this engine
+    from fedskill.deploy.local import FederationError
+
+    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    run = prepare_flower_run(config, out)
+    rounds = config.federation.rounds
+    print(f"run directory: {out} (the server's: {run.server_dir}; the sites': {out / 'sites'})")
+
+    def on_round(line: dict) -> None:
+        included = line["included"]
+        sites = "skipped" if included is None else f"sites {', '.join(map(str, included))} in the sum"
+        print(f"round {line['round']}/{rounds}: {sites}, {line['seconds']:.1f} s", flush=True)
+
+    try:
+        metrics = run_flower(run, on_round)
+    except FederationError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    print(format_table(metrics, out, config.model.kind))
+    _print_privacy(metrics, config)
+    print(f"\nrun directory: {out}")
     return 0
+
+
+# Why --engine flower refuses a simulation-only setting.
+FLOWER_REFUSALS = {
+    "--resume": "does not resume a run; start a new one with a new --out",
+    "--no-secagg": "aggregates with secure aggregation only",
+    "--dropout-rate": "has real dropouts (a site that does not answer in time); drop the simulated ones",
+}
 
 
 def self_command() -> str:

@@ -118,6 +118,11 @@ class SiteParty:
         self._clustering = None
         return self._update is not None
 
+    @property
+    def update(self) -> LocalUpdate:
+        """This round's update, after a ``local_update`` that returned True; it stays at the site."""
+        return self._trained()
+
     def _trained(self) -> LocalUpdate:
         if self._update is None:
             raise ValueError(f"site {self.id} has no update to upload this round")

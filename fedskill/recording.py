@@ -16,7 +16,7 @@ import importlib.metadata
 import json
 import subprocess
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping, Protocol
 
 import numpy as np
 
@@ -36,8 +36,9 @@ from audit.schema import (
 from fedskill.projection import Projection
 from privacy.aggregation import AggregateResult
 from privacy.secagg import SecAggError
+from privacy.secagg.encoding import FixedPoint
+from privacy.secagg.graph import Graph
 from privacy.secagg.messages import decode
-from privacy.secagg.simulation import SimulationResult
 
 DISTRIBUTION = "fedskill-secure"
 
@@ -70,6 +71,31 @@ def git_commit() -> str | None:
     return head if Path(top).resolve() == source_root else None
 
 
+class SecureInstance(Protocol):
+    """What the server's record of a completed secure aggregation instance reads: a
+    ``SimulationResult`` in the simulation, the server's own account in a deployment
+    (``fedskill.deploy.train_app``)."""
+
+    @property
+    def sum(self) -> np.ndarray: ...
+    @property
+    def included(self) -> tuple[int, ...]: ...  # protocol indices
+    @property
+    def clip_events(self) -> tuple[int, ...]: ...
+    @property
+    def server_view(self) -> Iterable[bytes]: ...
+    @property
+    def session_id(self) -> bytes: ...
+    @property
+    def encoding(self) -> FixedPoint: ...
+    @property
+    def threshold(self) -> int: ...
+    @property
+    def graph(self) -> Graph: ...
+    @property
+    def responded(self) -> Mapping[str, tuple[int, ...]]: ...
+
+
 class RunRecorder:
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
@@ -90,8 +116,9 @@ class RunRecorder:
         self._instance += 1
         return name
 
-    def secure_instance(self, purpose: str, ids: tuple[int, ...], result: SimulationResult) -> None:
-        """``SecureAggregator``'s on_instance hook: protocol indices are mapped back to ids."""
+    def secure_instance(self, purpose: str, ids: tuple[int, ...], result: SecureInstance) -> None:
+        """``SecureAggregator``'s on_instance hook (or a deployed server's record of its own
+        instance): protocol indices are mapped back to ids."""
         messages = []
         for raw in result.server_view:
             entry: dict[str, Any] = {

@@ -174,23 +174,28 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
     if parts is None:
         parts = client_trajectories(source, config)
     meta = source.metadata
-    for i, (_train, _validation, test) in enumerate(parts):
-        if not meta.evaluated(test):
-            raise ConfigError(
-                f"client {i}'s {len(test)} test trajectories include none of those the metrics are "
-                f"computed on ({meta.evaluation_subset}); ask the source for more trajectories"
-            )
-    model = new_model(config, meta)
+    check_evaluated(parts, meta)
+    model = new_model(config, meta.n_features, meta.n_actions)
     initial = initial_prototypes(model)
     clients = [make_client(i, part, config, meta, initial) for i, part in enumerate(parts)]
     return Federation(config, model, clients, initial_server(model, config), source)
 
 
-def new_model(config: Config, metadata: SourceMetadata) -> ImitationModel:
+def check_evaluated(parts: Sequence[Parts], metadata: SourceMetadata) -> None:
+    """Refuse clients none of whose test trajectories the metrics are computed on."""
+    for i, (_train, _validation, test) in enumerate(parts):
+        if not metadata.evaluated(test):
+            raise ConfigError(
+                f"client {i}'s {len(test)} test trajectories include none of those the metrics are "
+                f"computed on ({metadata.evaluation_subset}); ask the source for more trajectories"
+            )
+
+
+def new_model(config: Config, n_features: int, n_actions: int) -> ImitationModel:
     """The run's initial model, the same for the server and every site: it depends only on
-    the configuration (its seed) and the data's public metadata."""
+    the configuration (its seed) and the data's public shape."""
     torch.manual_seed(config.seed)
-    return build_model(dp_model_settings(config), config.data.segment_length, metadata.n_features, metadata.n_actions)
+    return build_model(dp_model_settings(config), config.data.segment_length, n_features, n_actions)
 
 
 def initial_prototypes(model: ImitationModel) -> np.ndarray | None:
@@ -344,6 +349,11 @@ def read_checkpoint(path: Path, layout: Layout) -> dict[str, torch.Tensor]:
     return state
 
 
+def read_site_checkpoint(path: Path, prototype_shape: tuple[int, ...]) -> np.ndarray:
+    """A site's prototypes from its checkpoint ``path`` (:class:`DamagedCheckpoint` if it cannot be used)."""
+    return read_checkpoint(path, _site_layout(prototype_shape))[SITE_PROTOTYPES].numpy()
+
+
 def _sites_prototypes(
     run_dir: Path,
     federation: Federation,
@@ -466,7 +476,10 @@ def evaluate(federation: Federation, projections: dict[int, Projection]) -> dict
         )
         for client in federation.clients
     }
-    references = [reference_scores(federation.source.references, client, config, meta) for client in federation.clients]
+    references = [
+        reference_scores(federation.source.references, client.test_trajectories, config, meta)
+        for client in federation.clients
+    ]
     return summarize_metrics(rows, references)
 
 
@@ -504,10 +517,11 @@ def evaluate_client(
 
 
 def reference_scores(
-    references: Sequence[ReferencePredictor], client: Client, config: Config, metadata: SourceMetadata
+    references: Sequence[ReferencePredictor], test: Sequence[Trajectory], config: Config, metadata: SourceMetadata
 ) -> dict[str, dict[str, float]]:
-    """Each reference's metrics on exactly the steps ``evaluate_client`` scores the client's models on."""
-    evaluated = metadata.evaluated(client.test_trajectories)
+    """Each reference's metrics on exactly the steps ``evaluate_client`` scores a client's
+    models on, of its ``test`` trajectories."""
+    evaluated = metadata.evaluated(test)
     m = config.data.segment_length
     _windows, actions = scored_steps(evaluated, m)
     return {reference.name: action_metrics(actions, reference.predict(evaluated, m)) for reference in references}

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -42,12 +42,13 @@ from flwr.app import ConfigRecord, Context, Message, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.serverapp import Grid, ServerApp
 
-from privacy.secagg import SecAggError, SecAggParams, ServerView, ThresholdError
+from privacy.secagg import ParticipationLog, SecAggError, SecAggParams, ServerView, ThresholdError
 from privacy.secagg.client import Client
 from privacy.secagg.config import SessionConfig
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import check_vector
 from privacy.secagg.errors import ConfigurationError
+from privacy.secagg.participation import UnmaskGuard
 from privacy.secagg.server import Server
 from privacy.secagg.simulation import new_session, rounding_generator
 from privacy.secagg.snapshot import decode_config, encode_config, restore_client, snapshot_client
@@ -127,6 +128,7 @@ class StageRecord:
     sent: dict[int, int] = field(default_factory=dict)  # node -> bytes of the server's message to it
     received: dict[int, int] = field(default_factory=dict)  # node -> bytes of its reply
     client_seconds: dict[int, float] = field(default_factory=dict)  # node -> its ClientApp's seconds
+    clip_events: dict[int, int] = field(default_factory=dict)  # node -> coordinates it clipped (MaskedInput)
     failed: dict[int, str] = field(default_factory=dict)  # node -> why it dropped (error reply, refusal)
     accepted: tuple[int, ...] = ()  # client indices whose message the server accepted
 
@@ -145,6 +147,19 @@ def _by_node(values: dict[int, Any]) -> dict[str, Any]:
     return {str(node): value for node, value in sorted(values.items())}
 
 
+@dataclass(frozen=True)
+class Opening:
+    """How AdvertiseKeys is opened: by its own ``query.secagg`` message (the default), or
+    inside another message that carries ``records`` along and whose reply carries the
+    AdvertiseKeys (a training round's train message, :mod:`fedskill.deploy.training`: one
+    stage fewer per round). ``timeout``: seconds to wait for its replies (None: the
+    instance's stage timeout)."""
+
+    message_type: str = ACTION
+    records: Mapping[str, ConfigRecord] = field(default_factory=dict)
+    timeout: float | None = None
+
+
 class InstanceDriver:
     """Steps one :class:`Server` through the stages, as broadcasts and replies over ``grid``."""
 
@@ -156,24 +171,35 @@ class InstanceDriver:
         self.node_of: dict[int, int] = {}  # client index -> node id, fixed by its signed advertised keys
         self.stages: dict[str, StageRecord] = {}
 
-    def run(self, nodes: Iterable[int]) -> None:
-        """Run all stages; raises :class:`ThresholdError` if the instance must abort (nothing revealed)."""
-        opening = dict.fromkeys(nodes, {"config": encode_config(self.config)})
-        for stage in Stage:
-            downloads = self._stage(stage, opening)
-            opening = {self.node_of[client]: {"message": raw} for client, raw in downloads.items()}
+    def run(self, nodes: Iterable[int], purpose: str | None = None, opening: Opening = Opening()) -> None:
+        """Run all stages; raises :class:`ThresholdError` if the instance must abort (nothing revealed).
 
-    def _stage(self, stage: Stage, opening: dict[int, dict[str, Any]]) -> dict[int, bytes]:
+        ``purpose``, if given, names the instance to the sites that keep a participation
+        log (:class:`~privacy.secagg.ParticipationLog`): each then helps unmask it for one
+        survivor set only, across restarts. ``opening`` says how AdvertiseKeys is opened."""
+        first: dict[str, Any] = {"config": encode_config(self.config)}
+        contents = dict.fromkeys(nodes, first if purpose is None else {**first, "purpose": purpose})
+        for stage in Stage:
+            downloads = self._stage(stage, contents, opening if stage is Stage.ADVERTISE else Opening())
+            contents = {self.node_of[client]: {"message": raw} for client, raw in downloads.items()}
+
+    def _stage(self, stage: Stage, contents: dict[int, dict[str, Any]], opening: Opening) -> dict[int, bytes]:
         record = StageRecord()
         self.stages[stage.label] = record
-        _progress(self.settings.out_dir, stage.label, sorted(opening))
+        _progress(self.settings.out_dir, stage.label, sorted(contents))
         started = time.perf_counter()
-        timeout = self.settings.stage_timeout
+        timeout = opening.timeout or self.settings.stage_timeout
         messages = [
-            self.grid.create_message(_content(content), ACTION, node, stage.label, ttl=timeout)
-            for node, content in opening.items()
+            self.grid.create_message(
+                RecordDict({RECORD: ConfigRecord(content), **opening.records}),
+                opening.message_type,
+                node,
+                stage.label,
+                ttl=timeout,
+            )
+            for node, content in contents.items()
         ]
-        for node, content in opening.items():
+        for node, content in contents.items():
             record.sent[node] = sum(map(len, content.values()))
         index_of = {node: client for client, node in self.node_of.items()}
         for reply in self.grid.send_and_receive(messages, timeout=timeout):
@@ -181,10 +207,15 @@ class InstanceDriver:
             if reply.has_error():
                 record.failed[node] = f"error reply {reply.error.code}: {reply.error.reason}"
                 continue
+            if RECORD not in reply.content.config_records:  # a site with nothing to aggregate this time
+                record.failed[node] = "no secure aggregation reply"
+                continue
             answer = reply.content.config_records[RECORD]
             raw = _bytes(answer, "message")
             record.received[node] = len(raw)
             record.client_seconds[node] = _number(answer, "seconds")
+            if "clip_events" in answer:
+                record.clip_events[node] = int(_number(answer, "clip_events"))
             try:
                 sender = index_of[node] if stage is not Stage.ADVERTISE else read_header(raw)[0].sender
                 if stage is Stage.ADVERTISE and sender in self.node_of:
@@ -254,29 +285,67 @@ def _progress(out_dir: Path, label: str, nodes: list[int]) -> None:
 
 @client_app.query("secagg")
 def client_answer(message: Message, context: Context) -> Message:
-    """Answer one stage with the site's own client, restored from and saved to ``context.state``."""
+    """Answer one stage with the site's input vector, ``input.npy`` (:mod:`fedskill.deploy.inputs`)."""
+    return answer_stage(message, context, lambda site: load_input(site.path))
+
+
+def answer_stage(
+    message: Message,
+    context: Context,
+    read_input: Callable[[Site], np.ndarray],
+    participation: Callable[[Site], ParticipationLog] | None = None,
+) -> Message:
+    """Answer one stage with the site's own client, restored from and saved to ``context.state``.
+
+    ``read_input`` reads the site's input vector from its directory. ``participation``, if
+    given, opens the site's participation log: before it answers Unmask, the site checks
+    (and records) that it helps unmask the instance's purpose for this survivor set only.
+    """
     started = time.perf_counter()
     site = load_site(Path(str(context.node_config[SITE_DIR_KEY])))
     request = message.content.config_records[RECORD]
     if "config" in request:  # AdvertiseKeys is opened by the instance's configuration
         raw_config = _bytes(request, "config")
+        purpose = str(request.get("purpose", ""))
         config = decode_config(raw_config)
         roster_path = Path(str(context.node_config[ROSTER_KEY]))
         index = client_index(config, read_roster(roster_path), site, str(roster_path))
-        client = Client(config, index, site.identity, _input(site, config), rounding_generator(None, index))
+        guard = _guard(site, config, purpose, participation)
+        client = Client(
+            config, index, site.identity, _input(site, config, read_input), rounding_generator(None, index), guard
+        )
         reply = client.advertise_keys()
     else:  # a later stage: the configuration this site accepted at AdvertiseKeys, and its state since
         saved = context.state.config_records[RECORD]
-        raw_config, index = _bytes(saved, "config"), int(_number(saved, "index"))
+        raw_config, index, purpose = _bytes(saved, "config"), int(_number(saved, "index")), str(saved["purpose"])
         config = decode_config(raw_config)
-        data = _input(site, config)
+        data = _input(site, config, read_input)
         client = restore_client(
-            _bytes(saved, "client"), config, index, site.identity, data, rounding_generator(None, index)
+            _bytes(saved, "client"),
+            config,
+            index,
+            site.identity,
+            data,
+            rounding_generator(None, index),
+            _guard(site, config, purpose, participation),
         )
         reply = client.handle(_bytes(request, "message"))
-    context.state[RECORD] = ConfigRecord({"config": raw_config, "index": index, "client": snapshot_client(client)})
+    context.state[RECORD] = ConfigRecord(
+        {"config": raw_config, "index": index, "purpose": purpose, "client": snapshot_client(client)}
+    )
     answer = ConfigRecord({"message": reply, "seconds": time.perf_counter() - started})
+    if client.report is not None:  # it masked its input in this stage: how many coordinates it clipped
+        answer["clip_events"] = client.report.clip_events
     return Message(RecordDict({RECORD: answer}), reply_to=message)
+
+
+def _guard(
+    site: Site, config: SessionConfig, purpose: str, participation: Callable[[Site], ParticipationLog] | None
+) -> UnmaskGuard | None:
+    """The site's participation check for this instance; the roster's order is the client ids'."""
+    if participation is None or not purpose:
+        return None
+    return UnmaskGuard(participation(site), purpose, tuple(range(len(config.roster))))
 
 
 def client_index(config: SessionConfig, roster: Roster, site: Site, where: str = "roster") -> int:
@@ -303,12 +372,8 @@ def client_index(config: SessionConfig, roster: Roster, site: Site, where: str =
     return position_of(roster, site.entry, where)
 
 
-def _input(site: Site, config: SessionConfig) -> np.ndarray:
-    return check_vector(load_input(site.path), config.length)
-
-
-def _content(values: dict[str, Any]) -> RecordDict:
-    return RecordDict({RECORD: ConfigRecord(values)})
+def _input(site: Site, config: SessionConfig, read_input: Callable[[Site], np.ndarray]) -> np.ndarray:
+    return check_vector(read_input(site), config.length)
 
 
 def _number(record: ConfigRecord, key: str) -> float:

@@ -68,8 +68,8 @@ class Site:
 
 def init_site(site_dir: Path, data: Path, name: str | None = None) -> Site:
     """Create a site directory with a fresh identity; refuses, writing nothing, an existing
-    non-empty ``site_dir``, a missing ``data`` path or a bad ``name`` (default: the
-    directory's name)."""
+    ``site_dir`` that holds anything but ``data``, a missing ``data`` path or a bad ``name``
+    (default: the directory's name)."""
     name = site_dir.absolute().name if name is None else name
     if not NAME_PATTERN.fullmatch(name):
         raise SiteError(f"site name {name!r} is not {NAME_RULE}; choose one with --name")
@@ -77,7 +77,8 @@ def init_site(site_dir: Path, data: Path, name: str | None = None) -> Site:
         raise SiteError(f"--data {data}: no such file or directory")
     if site_dir.exists() and not site_dir.is_dir():
         raise SiteError(f"--out {site_dir} exists and is not a directory")
-    if site_dir.is_dir() and any(site_dir.iterdir()):
+    # The one entry a new site directory may already hold is its data (`data` inside it).
+    if site_dir.is_dir() and any(entry.resolve() != data.resolve() for entry in site_dir.iterdir()):
         raise SiteError(f"--out {site_dir} exists and is not empty; a site directory is made once, in a new directory")
     # Imported here, not above: fedskill.recording pulls in the audit package and with it
     # torch, and a site's ClientApp process (fedskill.deploy.secagg_app) loads its site
