@@ -83,24 +83,12 @@ class ServerSettings:
 
     @classmethod
     def from_run_config(cls, run_config: dict[str, Any]) -> "ServerSettings":
-        def path(key: str) -> Path:
-            value = str(run_config.get(key, ""))
-            if not value:
-                raise ConfigurationError(f"run config {key!r} must name a path")
-            return Path(value)
-
-        def positive(key: str) -> float:
-            value = float(run_config[key])
-            if not value > 0:
-                raise ConfigurationError(f"run config {key!r} must be positive, not {value}")
-            return value
-
         return cls(
-            out_dir=path("out-dir"),
-            roster=path("roster"),
-            length=int(positive("length")),
-            stage_timeout=positive("stage-timeout"),
-            nodes_timeout=positive("nodes-timeout"),
+            out_dir=run_config_path(run_config, "out-dir"),
+            roster=run_config_path(run_config, "roster"),
+            length=int(run_config_positive(run_config, "length")),
+            stage_timeout=run_config_positive(run_config, "stage-timeout"),
+            nodes_timeout=run_config_positive(run_config, "nodes-timeout"),
             params=SecAggParams(
                 threshold=_threshold(run_config["threshold"]),
                 graph=str(run_config["graph"]),
@@ -108,6 +96,20 @@ class ServerSettings:
                 bits=int(run_config["bits"]),
             ),
         )
+
+
+def run_config_path(run_config: dict[str, Any], key: str) -> Path:
+    value = str(run_config.get(key, ""))
+    if not value:
+        raise ConfigurationError(f"run config {key!r} must name a path")
+    return Path(value)
+
+
+def run_config_positive(run_config: dict[str, Any], key: str) -> float:
+    value = float(run_config[key])
+    if not value > 0:
+        raise ConfigurationError(f"run config {key!r} must be positive, not {value}")
+    return value
 
 
 def _threshold(value: Any) -> int | float:

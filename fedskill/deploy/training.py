@@ -100,12 +100,21 @@ from privacy.clustering import KMeansClient
 from privacy.secagg import ParticipationLog, ServerView, ThresholdError
 from privacy.secagg.constants import Stage
 from privacy.secagg.encoding import FixedPoint
-from privacy.secagg.errors import ConfigurationError
 from privacy.secagg.graph import Graph
 from privacy.secagg.simulation import new_session
 
 from .roster import position_of, read_roster
-from .secagg_app import ROSTER_KEY, SITE_DIR_KEY, InstanceDriver, Opening, ServerSettings, answer_stage, wait_for_nodes
+from .secagg_app import (
+    ROSTER_KEY,
+    SITE_DIR_KEY,
+    InstanceDriver,
+    Opening,
+    ServerSettings,
+    answer_stage,
+    run_config_path,
+    run_config_positive,
+    wait_for_nodes,
+)
 from .site import Site, load_site
 from .site_data import read_site_data
 from .train_app import ROUND_FILES
@@ -171,21 +180,12 @@ class TrainSettings:
 
     @classmethod
     def from_run_config(cls, run_config: dict[str, Any]) -> "TrainSettings":
-        def positive(key: str) -> float:
-            value = float(run_config[key])
-            if not value > 0:
-                raise ConfigurationError(f"run config {key!r} must be positive, not {value}")
-            return value
-
-        for key in ("out-dir", "roster"):
-            if not str(run_config.get(key, "")):
-                raise ConfigurationError(f"run config {key!r} must name a path")
         return cls(
-            run_dir=Path(str(run_config["out-dir"])),
-            roster=Path(str(run_config["roster"])),
-            train_timeout=positive("train-timeout"),
-            stage_timeout=positive("stage-timeout"),
-            nodes_timeout=positive("nodes-timeout"),
+            run_dir=run_config_path(run_config, "out-dir"),
+            roster=run_config_path(run_config, "roster"),
+            train_timeout=run_config_positive(run_config, "train-timeout"),
+            stage_timeout=run_config_positive(run_config, "stage-timeout"),
+            nodes_timeout=run_config_positive(run_config, "nodes-timeout"),
         )
 
 
