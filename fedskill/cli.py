@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -136,6 +137,24 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _new_run_options(args: argparse.Namespace) -> list:
+    """The options that configure a new run (None: not given); ``--resume`` takes none of them."""
+    return [
+        args.config,
+        args.data,
+        args.rounds,
+        args.clients,
+        args.seed,
+        args.model,
+        args.out,
+        args.dropout_rate,
+        args.epsilon,
+        args.delta,
+        args.max_grad_norm,
+        args.privacy_unit,
+    ]
+
+
 def _configured(args: argparse.Namespace) -> Config:
     """The configuration of a new run: the config file, then the flags."""
     return override(
@@ -162,21 +181,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.engine == "flower":
         return _train_flower(args)
     if args.resume is not None:
-        given = [
-            args.config,
-            args.data,
-            args.rounds,
-            args.clients,
-            args.seed,
-            args.model,
-            args.out,
-            args.dropout_rate,
-            args.epsilon,
-            args.delta,
-            args.max_grad_norm,
-            args.privacy_unit,
-        ]
-        if any(value is not None for value in given) or args.no_secagg:
+        if any(value is not None for value in _new_run_options(args)) or args.no_secagg:
             raise ConfigError("--resume takes the run's own config; drop the other options")
         run_dir = args.resume
         config = resume_run_dir(run_dir)
@@ -231,27 +236,30 @@ def _print_privacy(metrics: dict, config: Config) -> None:
 
 def _train_flower(args: argparse.Namespace) -> int:
     """``train --engine flower``: every party a separate process on Flower's runtime, here."""
-    refused = {
-        "--resume": args.resume is not None,
-        "--no-secagg": args.no_secagg,
-        "--dropout-rate": args.dropout_rate is not None,
-    }
+    refused = {"--no-secagg": args.no_secagg, "--dropout-rate": args.dropout_rate is not None}
     for flag, given in refused.items():
         if given:
             raise ConfigError(f"{flag} is for --engine simulation; --engine flower {FLOWER_REFUSALS[flag]}")
-    config = _configured(args)
-    if not config.secagg.enabled:
-        raise ConfigError(f"secagg.enabled false: --engine flower {FLOWER_REFUSALS['--no-secagg']}")
-    if config.federation.dropout_rate:
-        raise ConfigError(f"federation.dropout_rate: --engine flower {FLOWER_REFUSALS['--dropout-rate']}")
-    if config.federation.alignment != "single":
-        config = override(config, {"federation.alignment": "single"})
-        print("federation.alignment: single (--engine flower runs each round in one secure aggregation instance)")
-    from fedskill.deploy.launch import prepare_flower_run, run_flower  # Flower: imported only for this engine
+    from fedskill.deploy.launch import prepare_flower_run, resume_flower_run, run_flower  # Flower: this engine only
     from fedskill.deploy.local import FederationError
 
-    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-    run = prepare_flower_run(config, out)
+    if args.resume is not None:
+        if any(value is not None for value in _new_run_options(args)):
+            raise ConfigError("--resume takes the run's own config; drop the other options")
+        run = resume_flower_run(args.resume)
+        config, out = run.config, args.resume
+        print(f"resuming {out}")
+    else:
+        config = _configured(args)
+        if not config.secagg.enabled:
+            raise ConfigError(f"secagg.enabled false: --engine flower {FLOWER_REFUSALS['--no-secagg']}")
+        if config.federation.dropout_rate:
+            raise ConfigError(f"federation.dropout_rate: --engine flower {FLOWER_REFUSALS['--dropout-rate']}")
+        if config.federation.alignment != "single":
+            config = override(config, {"federation.alignment": "single"})
+            print("federation.alignment: single (--engine flower runs each round in one secure aggregation instance)")
+        out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        run = prepare_flower_run(config, out)
     rounds = config.federation.rounds
     print(f"run directory: {out} (the server's: {run.server_dir}; the sites': {out / 'sites'})")
 
@@ -260,20 +268,31 @@ def _train_flower(args: argparse.Namespace) -> int:
         sites = "skipped" if included is None else f"sites {', '.join(map(str, included))} in the sum"
         print(f"round {line['round']}/{rounds}: {sites}, {line['seconds']:.1f} s", flush=True)
 
+    # A `kill` (SIGTERM) ends the federation's processes as Ctrl-C does, not only this one.
+    previous_handler = signal.signal(signal.SIGTERM, _interrupt)
     try:
         metrics = run_flower(run, on_round)
     except FederationError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_FAILED
+    except KeyboardInterrupt:
+        resume = f"{self_command()} train --engine flower --resume {shlex.quote(str(out))}"
+        print(f"interrupted; resume with: {resume}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     print(format_table(metrics, out, config.model.kind))
     _print_privacy(metrics, config)
     print(f"\nrun directory: {out}")
     return 0
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 # Why --engine flower refuses a simulation-only setting.
 FLOWER_REFUSALS = {
-    "--resume": "does not resume a run; start a new one with a new --out",
     "--no-secagg": "aggregates with secure aggregation only",
     "--dropout-rate": "has real dropouts (a site that does not answer in time); drop the simulated ones",
 }

@@ -310,9 +310,9 @@ class DamagedCheckpoint(Exception):
 Layout = dict[str, tuple[tuple[int, ...], torch.dtype]]  # tensor name -> (shape, dtype)
 
 
-def _server_layout(federation: Federation) -> Layout:
-    """Every tensor ``save_checkpoint`` writes into the server's checkpoint for this federation."""
-    arrays = _server_state(federation.server)
+def _server_layout(server: ServerParty) -> Layout:
+    """Every tensor ``save_server_checkpoint`` writes into the server's checkpoint."""
+    arrays = _server_state(server)
     return {"rounds_done": ((), torch.int64), **{name: (a.shape, torch.float64) for name, a in arrays.items()}}
 
 
@@ -347,6 +347,19 @@ def read_checkpoint(path: Path, layout: Layout) -> dict[str, torch.Tensor]:
     if path.name != checkpoint_name(int(state["rounds_done"])):
         raise DamagedCheckpoint(f"holds the state after {int(state['rounds_done'])} rounds, not what its name says")
     return state
+
+
+def restore_server(run_dir: Path, server: ServerParty) -> None:
+    """Load the server's newest checkpoint in ``run_dir`` into ``server`` (none: it stays at
+    round 0); :class:`DamagedCheckpoint` if it cannot be used. The server's own state only:
+    a deployment's sites restore theirs from their own checkpoints."""
+    newest = sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))
+    if not newest:
+        return
+    state = read_checkpoint(newest[-1], _server_layout(server))
+    server.rounds_done, server.shared = int(state["rounds_done"]), state["shared"].numpy()
+    if server.centroids is not None:
+        server.centroids = state["centroids"].numpy()
 
 
 def read_site_checkpoint(path: Path, prototype_shape: tuple[int, ...]) -> np.ndarray:
@@ -394,7 +407,7 @@ def load_latest_checkpoint(run_dir: Path, federation: Federation) -> list[tuple[
     shape = _prototype_shape(federation)
     for path in sorted((run_dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB), reverse=True):
         try:
-            state = read_checkpoint(path, _server_layout(federation))
+            state = read_checkpoint(path, _server_layout(federation.server))
         except DamagedCheckpoint as err:
             damaged.append((path, str(err)))
             continue

@@ -14,7 +14,9 @@ exactly as the simulation does (``fedskill.train.client_trajectories``), then la
 
 starts a :class:`~fedskill.deploy.local.LocalFederation` over the site directories, runs
 the training app (``train_app_dir``, :mod:`fedskill.deploy.train_app`) and ends every
-process it started, on success, error or Ctrl-C. ``OUT/metrics.json`` is then assembled
+process it started, on success, error or Ctrl-C. ``--resume OUT`` (:func:`resume_flower_run`)
+starts the federation again over the same directories: the server carries on after its
+last checkpoint, and each site from its own. ``OUT/metrics.json`` is then assembled
 from the sites' own metrics files, in the simulation's shape; the data's reference rows
 (``oracle``, ``window_bayes``: exact predictors of the generating process, no party's
 model) are computed here, where the source was drawn.
@@ -29,8 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from audit.schema import METRICS_FILE
-from fedskill.config import Config
+from audit.schema import CONFIG_FILE, METRICS_FILE
+from fedskill.config import Config, load_config
 from fedskill.data.types import SourceData
 from fedskill.deploy.local import LocalFederation
 from fedskill.deploy.roster import build_roster, write_roster
@@ -42,6 +44,7 @@ from fedskill.train import (
     RunDirError,
     check_evaluated,
     client_trajectories,
+    finished_rounds,
     load_source,
     prepare_run_dir,
     reference_scores,
@@ -101,6 +104,25 @@ def prepare_flower_run(config: Config, out: Path) -> FlowerRun:
     return run
 
 
+def resume_flower_run(out: Path) -> FlowerRun:
+    """The unfinished run laid out in ``out``, to carry on: its configuration from the
+    server's directory, the data drawn and split again exactly as before (the launcher's
+    reference rows need each site's test split); reads, never writes."""
+    server_dir = out / SERVER_DIR
+    if not (server_dir / CONFIG_FILE).is_file():
+        raise RunDirError(f"{out} is not a run directory of --engine flower (no {SERVER_DIR}/{CONFIG_FILE})")
+    finished = finished_rounds(server_dir)
+    if finished is not None:
+        raise RunDirError(f"run already finished at round {finished}; nothing to do")
+    config = load_config(server_dir / CONFIG_FILE)
+    source = load_source(config)
+    run = FlowerRun(out, config, source, client_trajectories(source, config))
+    missing = [str(site) for site in run.site_dirs if not site.is_dir()]
+    if missing or not run.roster.is_file():
+        raise RunDirError(f"{out}: missing {', '.join(missing) or run.roster}; it is not a complete flower run")
+    return run
+
+
 def run_flower(
     run: FlowerRun,
     on_round: Callable[[dict[str, Any]], None] = lambda line: None,
@@ -115,9 +137,9 @@ def run_flower(
     # Every stage of every round may take its whole timeout; the finish stage once more.
     timeout = (rounds + 1) * (train_timeout + 5 * stage_timeout) + 300.0
     done = threading.Event()
-    follower = threading.Thread(
-        target=_follow, args=(run.server_dir / RUNTIME_DIR / ROUNDS_LOG, on_round, done), daemon=True
-    )
+    log = run.server_dir / RUNTIME_DIR / ROUNDS_LOG
+    earlier = _complete_lines(log)  # a resumed run's rounds before the restart
+    follower = threading.Thread(target=_follow, args=(log, len(earlier), on_round, done), daemon=True)
     with LocalFederation(run.site_dirs, run.roster, run.out / WORK_DIR) as federation:
         follower.start()
         try:
@@ -139,13 +161,17 @@ def run_flower(
     return metrics
 
 
-def _follow(log: Path, on_round: Callable[[dict[str, Any]], None], done: threading.Event) -> None:
-    """Pass on each complete line of ``log`` as it appears, until ``done`` (then the rest)."""
-    seen = 0
+def _complete_lines(log: Path) -> list[str]:
+    lines = log.read_text().splitlines(keepends=True) if log.exists() else []
+    return [line for line in lines if line.endswith("\n")]
+
+
+def _follow(log: Path, seen: int, on_round: Callable[[dict[str, Any]], None], done: threading.Event) -> None:
+    """Pass on each complete line of ``log`` after the first ``seen`` as it appears, until
+    ``done`` (then the rest)."""
     while True:
         finished = done.wait(0.5)
-        lines = log.read_text().splitlines(keepends=True) if log.exists() else []
-        complete = [line for line in lines if line.endswith("\n")]
+        complete = _complete_lines(log)
         for line in complete[seen:]:
             on_round(json.loads(line))
         seen = len(complete)

@@ -117,6 +117,8 @@ class LocalFederation:
         """Start the SuperLink, then the SuperNodes; return once every one accepts connections."""
         self.logs.mkdir(parents=True, exist_ok=True)
         self.flwr_home.mkdir(parents=True, exist_ok=True)
+        # A work directory used before (a resumed run) keeps its earlier commands' output files.
+        self._cli_calls = len(list(self.logs.glob("flwr-cli-*.out")))
         port = free_port()
         (self.flwr_home / "config.toml").write_text(
             f'[superlink]\ndefault = "{CONNECTION}"\n\n[superlink.{CONNECTION}]\n'

@@ -88,6 +88,7 @@ from fedskill.train import (
     new_model,
     privacy_declaration,
     read_site_checkpoint,
+    restore_server,
     save_server_checkpoint,
     save_site_checkpoint,
     site_party,
@@ -225,6 +226,7 @@ class TrainingServer:
         names = json.loads((settings.run_dir / DATA_FILE).read_text())
         model = new_model(self.config, len(names["features"]), len(names["actions"]))
         self.server = initial_server(model, self.config)
+        restore_server(settings.run_dir, self.server)  # a restarted server carries on after its last checkpoint
         self.keys = list(read_roster(settings.roster).public_keys().values())
         self.recorder = RunRecorder(settings.run_dir)
         self.runtime_dir = settings.run_dir / RUNTIME_DIR
@@ -232,18 +234,20 @@ class TrainingServer:
 
     def run(self) -> None:
         config = self.config
-        self.recorder.ledger.append_record(
-            RunStartRecord(
-                config=config_to_dict(config),
-                secagg=True,
-                privacy=privacy_declaration(config),
-                software_version=software_version(),
-                git_commit=git_commit(),
+        entries = list(read_entries(self.recorder.ledger.path))
+        if not entries:
+            self.recorder.ledger.append_record(
+                RunStartRecord(
+                    config=config_to_dict(config),
+                    secagg=True,
+                    privacy=privacy_declaration(config),
+                    software_version=software_version(),
+                    git_commit=git_commit(),
+                )
             )
-        )
         nodes = wait_for_nodes(self.grid, len(self.keys), self.settings.nodes_timeout)
-        previous: tuple[int, ...] | None = None
-        for round_index in range(config.federation.rounds):
+        previous = _outcome_of(entries, self.server.rounds_done)
+        for round_index in range(self.server.rounds_done, config.federation.rounds):
             started = time.perf_counter()
             self.recorder.round = round_index
             outcome, stages, reason = self._round(nodes, round_index, previous)
@@ -329,6 +333,15 @@ class TrainingServer:
         line = {"round": round_index + 1, "included": None if included is None else list(included)}
         with (self.runtime_dir / ROUNDS_LOG).open("a") as log:
             log.write(json.dumps({**line, "seconds": seconds, "stages": stages}) + "\n")
+
+
+def _outcome_of(entries: list[dict[str, Any]], round_number: int) -> tuple[int, ...] | None:
+    """The sites in round ``round_number``'s sum, as the server's ledger's last entry for it
+    records them; None if it was skipped, or there is none (round 0: the run's start)."""
+    rounds = [e for e in entries if e["kind"] == LedgerKind.ROUND and e["round"] == round_number]
+    if not rounds or rounds[-1]["skipped"]:
+        return None
+    return tuple(rounds[-1]["included"])
 
 
 def _seconds(driver: InstanceDriver) -> dict[str, float]:

@@ -53,7 +53,6 @@ def test_a_used_out_directory_is_refused_and_left_alone(tmp_path):
     [
         (["--no-secagg"], "--no-secagg is for --engine simulation"),
         (["--dropout-rate", "0.1"], "--dropout-rate is for --engine simulation"),
-        (["--resume", "somewhere"], "--resume is for --engine simulation"),
         (["--config", "gmm.yaml"], "federation.clustering gmm needs federation.alignment: loop"),
     ],
 )
@@ -77,3 +76,16 @@ def test_the_launchers_layout_is_json_and_npz_only(tmp_path):
                 assert all(arrays[name].dtype != object for name in arrays.files)
         else:
             json.loads(path.read_text())
+
+
+def test_the_flower_engine_resumes_only_a_flower_run_and_only_with_its_own_config(run_cli, tmp_path):
+    (tmp_path / "somewhere").mkdir()
+    result = run_cli("train", "--engine", "flower", "--resume", tmp_path / "somewhere")
+    assert (result.returncode, result.stderr.count("\n")) == (2, 1)
+    assert "is not a run directory of --engine flower" in result.stderr
+    result = run_cli("train", "--engine", "flower", "--resume", tmp_path / "somewhere", "--rounds", "3")
+    assert (result.returncode, result.stderr) == (
+        2,
+        "error: --resume takes the run's own config; drop the other options\n",
+    )
+    assert list((tmp_path / "somewhere").iterdir()) == []
