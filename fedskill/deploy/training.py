@@ -418,7 +418,7 @@ class SiteRun:
         )
 
     def start(self) -> None:
-        """Round 1 only: the site's run_start (and a DP site's self-test) in its own ledger."""
+        """Once, at the site's first message: its run_start (and a DP site's self-test) in its own ledger."""
         if any(read_entries(self.ledger.path)):
             return
         save_config(self.config, self.dir / CONFIG_FILE)
@@ -474,7 +474,8 @@ class SiteRun:
         if self.party.private is not None:
             metrics["privacy"] = {"epsilon": self.party.private.epsilon, "delta": self.party.private.delta}
         (self.dir / METRICS_FILE).write_text(json.dumps({"client": self.client.id, **metrics}, indent=2))
-        self.ledger.append_record(RunEndRecord(rounds_done=self.fed.rounds))
+        if not any(e["kind"] == LedgerKind.RUN_END for e in read_entries(self.ledger.path)):  # finished once
+            self.ledger.append_record(RunEndRecord(rounds_done=self.fed.rounds))
 
 
 def _round(request: ConfigRecord) -> int:
