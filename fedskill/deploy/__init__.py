@@ -1,6 +1,6 @@
 """Running sites apart: each site's own directory and identity, the roster of their public
-keys, and one secure aggregation instance with the server and every site as separate
-processes on Flower's deployment runtime.
+keys, and one secure aggregation instance, or a whole training run, with the server and
+every site as separate processes on Flower's deployment runtime.
 
 - :mod:`fedskill.deploy.site`: ``fedskill-secure site init``'s site directory; the one
   place a site's private key is read (:func:`~fedskill.deploy.site.load_site`).
@@ -13,6 +13,11 @@ processes on Flower's deployment runtime.
   Flower app directory.
 - :mod:`fedskill.deploy.local`: a whole federation on one machine, a SuperLink and one
   SuperNode per site as subprocesses.
+- :mod:`fedskill.deploy.train_app` and :mod:`fedskill.deploy.training`: FedSkill training
+  over the same runtime (``train --engine flower``); ``train_app_dir/`` is its Flower app
+  directory; :mod:`fedskill.deploy.site_data` is a site's data in its directory, and
+  :mod:`fedskill.deploy.launch` lays out and runs a whole training federation on one
+  machine.
 
 ``docs/deployment.md`` describes them for the people who run a site.
 """
