@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from audit.schema import CONFIG_FILE, METRICS_FILE
-from fedskill.config import Config, load_config
+from fedskill.config import Config, load_config, save_config
 from fedskill.data.types import SourceData
 from fedskill.deploy.local import LocalFederation
 from fedskill.deploy.roster import build_roster, write_roster
@@ -100,6 +100,7 @@ def prepare_flower_run(config: Config, out: Path) -> FlowerRun:
         data_dir.mkdir(parents=True)
         write_site_data(data_dir, part, source.metadata)
         init_site(site_dir, data_dir.absolute(), name=f"site-{i}")
+        save_config(config, site_dir / CONFIG_FILE)  # the configuration this site agrees to train under
     write_roster(build_roster(public_entry_file(site) for site in run.site_dirs), run.roster)
     return run
 

@@ -67,7 +67,7 @@ from audit.schema import (
     checkpoint_name,
 )
 from fedskill.client import LocalUpdate
-from fedskill.config import Config, config_from_dict, config_to_dict, load_config, save_config
+from fedskill.config import Config, config_from_dict, config_to_dict, load_config
 from fedskill.dp_selftest import decomposability_selftest
 from fedskill.federation import (
     finish_single_round,
@@ -116,7 +116,7 @@ from .secagg_app import (
     run_config_positive,
     wait_for_nodes,
 )
-from .site import Site, load_site
+from .site import Site, SiteError, load_site
 from .site_data import read_site_data
 from .train_app import ROUND_FILES
 
@@ -357,13 +357,45 @@ def server_main(grid: Grid, context: Context) -> None:
 # -- the site -----------------------------------------------------------------------------
 
 
+def _differing_keys(ours: Any, theirs: Any, prefix: str = "") -> list[str]:
+    """The dotted keys at which two configuration dictionaries differ."""
+    if not (isinstance(ours, dict) and isinstance(theirs, dict)):
+        return [] if ours == theirs else [prefix.rstrip(".") or "(the whole configuration)"]
+    return [
+        key
+        for name in sorted(set(ours) | set(theirs))
+        for key in _differing_keys(ours.get(name), theirs.get(name), f"{prefix}{name}.")
+    ]
+
+
+def agreed_config(sent: Config, site_dir: Path) -> Config:
+    """The server's configuration, if it is exactly the one the site agreed to (its own
+    ``config.yaml``): a server must not be able to change what a site trains under, least
+    of all its privacy settings."""
+    own_file = site_dir / CONFIG_FILE
+    if not own_file.is_file():
+        raise SiteError(
+            f"{own_file} is missing: a site trains only under the configuration it agreed to; "
+            "put the federation's config.yaml there"
+        )
+    differing = _differing_keys(config_to_dict(load_config(own_file)), config_to_dict(sent))
+    if differing:
+        raise SiteError(
+            f"the server's configuration differs from this site's {own_file} at {', '.join(differing)}; "
+            "refusing to train under it"
+        )
+    return sent
+
+
 class SiteRun:
     """One site's side of the run in one ClientApp process, rebuilt from its directory and
     the server's message: its client (its own data), its party and its ledger."""
 
     def __init__(self, site: Site, roster: Path, request: ConfigRecord) -> None:
         self.site, self.dir = site, site.path
-        self.config = config_from_dict(yaml.safe_load(str(request["config"])), "the server's configuration")
+        self.config = agreed_config(
+            config_from_dict(yaml.safe_load(str(request["config"])), "the server's configuration"), site.path
+        )
         self.fed = self.config.federation
         parts, self.metadata = read_site_data(Path(site.record.data))
         self.model = new_model(self.config, self.metadata.n_features, self.metadata.n_actions)
@@ -421,7 +453,6 @@ class SiteRun:
         """Once, at the site's first message: its run_start (and a DP site's self-test) in its own ledger."""
         if any(read_entries(self.ledger.path)):
             return
-        save_config(self.config, self.dir / CONFIG_FILE)
         self.ledger.append_record(
             RunStartRecord(
                 config=config_to_dict(self.config),
