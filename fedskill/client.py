@@ -15,11 +15,12 @@ from typing import Callable
 import numpy as np
 import torch
 
+from fedskill.adversarial import AdversarialStep
 from fedskill.config import Config
-from fedskill.data.segments import SegmentSet, shuffled_segment_batches
-from fedskill.data.types import Trajectory
+from fedskill.data.segments import SegmentSet, UnitBatch, shuffled_segment_batches
+from fedskill.data.types import Dynamics, Trajectory
 from fedskill.losses import fedskill_loss
-from fedskill.model import ImitationModel
+from fedskill.model import GAILModel, ImitationModel
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 
 
@@ -35,6 +36,8 @@ class Client:
     fedavg_weight: float
     # Scored after every round for the site's training curves (fedskill.training_curves), never trained on.
     validation_trajectories: list[Trajectory] = field(default_factory=list)
+    # The source's world, public, for the adversarial kinds' rollouts; None: the source has none.
+    dynamics: Dynamics | None = None
 
 
 @dataclass(frozen=True)
@@ -57,18 +60,19 @@ def local_update(
     round_index: int,
     on_step: Callable[[float], None] = lambda loss: None,
 ) -> LocalUpdate:
-    """E local epochs of Adam on L (plus FedProx's mu/2 ||w - W||^2 when selected)."""
+    """E local epochs of Adam on L (plus FedProx's mu/2 ||w - W||^2 when selected); for
+    the adversarial kinds, L is the step of ``fedskill.adversarial``."""
     rng = round_generators(config.seed, round_index, client.id)
     set_shared_vector(model, global_shared)
     model.load_prototypes(client.prototypes)
     anchor = [p.detach().clone() for p in shared_parameters(model)]
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.federation.lr)
+    optimizer = torch.optim.Adam(model.parameter_groups(config.federation.lr))
     proximal = config.federation.mu if config.federation.algorithm == "fedprox" else 0.0
+    segments, batch_loss = _objective(client, model, config, rng)
     model.train()
     for _ in range(config.federation.local_epochs):
-        for batch in shuffled_segment_batches(client.train_segments, config.federation.batch_size, rng):
-            output = model(batch.windows)
-            loss = fedskill_loss(output, batch, model.prototypes, config.loss).total
+        for batch in shuffled_segment_batches(segments, config.federation.batch_size, rng):
+            loss = batch_loss(batch)
             if proximal:
                 loss = loss + proximal / 2 * sum((p - a).pow(2).sum() for p, a in zip(shared_parameters(model), anchor))
             optimizer.zero_grad()
@@ -76,3 +80,28 @@ def local_update(
             optimizer.step()
             on_step(loss.item())
     return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
+
+
+def _objective(
+    client: Client, model: ImitationModel, config: Config, rng: np.random.Generator
+) -> tuple[SegmentSet, Callable[[UnitBatch], torch.Tensor]]:
+    """The segments a local epoch runs over, and the loss of one batch of them: the
+    losses of paper section 3.2.4, or the adversarial step of GAIL and ACIL."""
+    if not isinstance(model, GAILModel):
+
+        def imitation(batch: UnitBatch) -> torch.Tensor:
+            return fedskill_loss(model(batch.windows), batch, model.prototypes, config.loss).total
+
+        return client.train_segments, imitation
+    if client.dynamics is None:
+        raise ValueError(f"{type(model).__name__} needs the source's dynamics; client {client.id} has none")
+    step = AdversarialStep.of(
+        model,
+        client.train_trajectories,
+        client.train_segments,
+        client.dynamics,
+        config.model,
+        config.data.segment_length,
+        rng,
+    )
+    return step.expert, step.loss

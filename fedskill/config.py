@@ -24,7 +24,7 @@ from fedskill.data.sepsis import DEFAULT_MAX_STEPS as SEPSIS_MAX_STEPS
 from fedskill.data.sepsis import DEFAULT_N_TRAJECTORIES as SEPSIS_N_TRAJECTORIES
 from fedskill.data.sepsis import SepsisActions
 from fedskill.data.source import SOURCES
-from fedskill.data.types import SourceUnavailable
+from fedskill.data.types import SourceOffer, SourceUnavailable
 from privacy.clustering import MatchRule
 from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, default_delta, least_epsilon
 from privacy.secagg import SecAggParams
@@ -92,8 +92,25 @@ Activation = Literal["relu", "tanh"]
 
 
 # The names of fedskill.model.MODEL_KINDS (a test keeps the two equal): FedSkill, and the
-# paper's baselines behaviour cloning and ConvBC (docs/fedskill.md, "Model kinds").
-ModelKind = Literal["fedskill", "bc", "convbc"]
+# paper's baselines behaviour cloning, ConvBC, GAIL and ACIL (docs/fedskill.md, "Model kinds").
+ModelKind = Literal["fedskill", "bc", "convbc", "gail", "acil"]
+
+# What a model kind needs from data.source beyond trajectories (``DataSource.offers``): the
+# adversarial baselines play their policy in the source's world, and ACIL learns from its
+# negative trajectories too (fedskill.adversarial).
+MODEL_NEEDS: dict[ModelKind, tuple[SourceOffer, ...]] = {"gail": ("dynamics",), "acil": ("dynamics", "negatives")}
+# Why, and what to use instead, as the error says it: "{kind}" stands for the model kind,
+# "{flag}" for how the user set it (--model or 'model.kind').
+MISSING_OFFER: dict[SourceOffer, str] = {
+    "dynamics": (
+        "{kind} plays its policy in the source's dynamics, and this source has none (recorded trajectories "
+        "only); use {flag} bc or convbc with these data, or a simulated source (gridworld, sepsis)"
+    ),
+    "negatives": (
+        "{kind} also learns from negative trajectories (stays that ended in death), and this source has none, "
+        "as in the paper; use {flag} gail with it"
+    ),
+}
 
 
 # The names of fedskill.data.source.SOURCES (a test keeps the two equal).
@@ -165,13 +182,17 @@ SOURCE_KEYS: dict[SourceName, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class ModelConfig:
-    kind: ModelKind = "fedskill"  # bc and convbc have no prototypes: the prototype keys are not read
+    kind: ModelKind = "fedskill"  # only fedskill has prototypes: the other kinds do not read the prototype keys
     prototypes: int = checked(20, at_least(1))  # k
     dim: int = checked(4, at_least(1))  # h, the number of encoder kernels
     hidden: int = checked(128, at_least(1))  # width of the policy MLP's two hidden layers
     activation: Activation = "relu"  # the policy MLP's nonlinearity
     hard_selection: bool = False  # Gumbel-Softmax hard skill selection instead of soft combination
     gumbel_tau: float = checked(1.0, POSITIVE)
+    # --- read by gail and acil only (fedskill.adversarial) ---
+    rollouts: int = checked(64, at_least(1))  # episodes the policy plays per local step
+    discount: float = checked(0.9, PROBABILITY_BELOW_ONE)  # gamma of the policy gradient's reward-to-go
+    policy_lr: float = checked(0.001, POSITIVE)  # Adam's step for the policy (the discriminators': federation.lr)
 
 
 @dataclass(frozen=True)
@@ -398,8 +419,26 @@ def _check_data_source(data: DataConfig, source: _Source) -> None:
         raise ConfigError(f"{source}: data.source {data.source}: {err}") from None
 
 
+def _check_model_kind(config: Config, source: _Source) -> None:
+    """The source offers what the model kind needs; DP-SGD covers the kinds it was built for."""
+    kind, data = config.model.kind, config.data
+    offers = SOURCES[data.source].offers
+    for need in MODEL_NEEDS.get(kind, ()):
+        if need not in offers:
+            flag = source.name("model.kind")
+            why = MISSING_OFFER[need].format(kind=kind, flag=flag)
+            raise ConfigError(f"{source}: {flag} {kind} with data.source {data.source}: {why}")
+    if kind in MODEL_NEEDS and config.dp.epsilon is not None:
+        raise ConfigError(
+            f"{source}: {source.name('dp.epsilon')} with {source.name('model.kind')} {kind}: DP-SGD is not "
+            "implemented for the adversarial baselines (gail, acil); train them without it, or use fedskill, "
+            "bc or convbc under DP"
+        )
+
+
 def _check_consistency(config: Config, source: _Source) -> None:
     _check_data_source(config.data, source)
+    _check_model_kind(config, source)
     if config.secagg.enabled and config.federation.clients < 2:
         raise ConfigError(
             f"{source}: federation.clients must be at least 2 with secure aggregation "

@@ -1,15 +1,17 @@
-"""The interpretable skill learning model of paper section 3.2, and the paper's two
-non-adversarial baselines (section 4.2.1), one class per ``model.kind`` (:data:`MODEL_KINDS`).
+"""The interpretable skill learning model of paper section 3.2, and the paper's four
+baselines (section 4.2.1), one class per ``model.kind`` (:data:`MODEL_KINDS`).
 
 fedskill: window (m x d) -> segment encoder -> r (h) -> prototype layer -> skill embedding e (h)
                                                             |
                                s_t (the window's last row) -+-> contextual policy -> action logits
 convbc:   window (m x d) -> segment encoder -> r (h) -------+-> contextual policy -> action logits
 bc:       s_t (the window's last row) ---------------------------> policy MLP -> action logits
+gail:     bc's policy, and a discriminator MLP D(s, a) (acil: and a second one), trained
+          adversarially on the policy's rollouts (fedskill.adversarial)
 
-The three share their parts: the same encoder, the same 3-layer MLP of width
+They share their parts: the same encoder, the same 3-layer MLP of width
 ``model.hidden`` and activation ``model.activation`` (the paper's "same 3-layer MLP with the
-same neuron size and activation function"). Only FedSkill has prototypes; a model kind
+same neuron size and activation function"), for the discriminators too. Only FedSkill has prototypes; a model kind
 says so in ``has_prototypes``, and a run of a kind without them has no prototype step
 (no alignment, no projection, nothing to explain).
 
@@ -129,6 +131,10 @@ class ImitationModel(nn.Module):
         """A copy of P as trained, for the client's upload; None for a kind without them."""
         return None
 
+    def parameter_groups(self, lr: float) -> list[dict]:
+        """The optimizer's parameter groups: every parameter at ``lr`` (``federation.lr``)."""
+        return [{"params": list(self.parameters()), "lr": lr}]
+
     def action_probabilities(self, windows: torch.Tensor, batch_size: int = 65536) -> torch.Tensor:
         was_training = self.training
         self.eval()
@@ -202,8 +208,59 @@ class BCModel(ImitationModel):
         return ModelOutput(self.policy(windows[..., -1, :]), None, None, None)
 
 
+def discriminator_mlp(state_dim: int, hidden: int, n_actions: int, activation: str) -> nn.Sequential:
+    """D(s, a): the policy's 3-layer MLP on the state and the action's one-hot, to one logit."""
+    return policy_mlp(state_dim + n_actions, hidden, 1, activation)
+
+
+class GAILModel(ImitationModel):
+    """GAIL (paper section 4.2.1; Ho and Ermon, 2016): BC's policy, and a discriminator
+    telling the expert's (state, action) steps from the policy's own (``fedskill.adversarial``
+    trains both). Evaluation, like BC's, reads the policy alone."""
+
+    has_prototypes = False
+
+    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
+        super().__init__()
+        self.policy = policy_mlp(state_dim, config.hidden, n_actions, config.activation)
+        self.discriminator = discriminator_mlp(state_dim, config.hidden, n_actions, config.activation)
+        self.n_actions = n_actions
+        self.policy_lr = config.policy_lr
+
+    def parameter_groups(self, lr: float) -> list[dict]:
+        """The discriminators at ``lr``, the policy at its own ``model.policy_lr``."""
+        policy = set(self.policy.parameters())
+        return [
+            {"params": list(self.policy.parameters()), "lr": self.policy_lr},
+            {"params": [p for p in self.parameters() if p not in policy], "lr": lr},
+        ]
+
+    def forward(self, windows: torch.Tensor) -> ModelOutput:
+        return ModelOutput(self.policy(windows[..., -1, :]), None, None, None)
+
+    def logit(self, discriminator: nn.Module, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """A discriminator's logit (N,) for steps (N, d) and their actions (N,)."""
+        one_hot = F.one_hot(actions, self.n_actions).to(states.dtype)
+        return discriminator(torch.cat([states, one_hot], dim=-1)).squeeze(-1)
+
+
+class ACILModel(GAILModel):
+    """ACIL (paper section 4.2.1; Wang et al., 2020): GAIL, and a second, cooperative
+    discriminator telling the policy's steps from those of negative trajectories."""
+
+    def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
+        super().__init__(config, window, state_dim, n_actions)
+        self.cooperative_discriminator = discriminator_mlp(state_dim, config.hidden, n_actions, config.activation)
+
+
 # ``model.kind`` -> its class (fedskill.config.ModelKind names the same; a test keeps them equal).
-MODEL_KINDS: dict[str, type[ImitationModel]] = {"fedskill": FedSkillModel, "bc": BCModel, "convbc": ConvBCModel}
+MODEL_KINDS: dict[str, type[ImitationModel]] = {
+    "fedskill": FedSkillModel,
+    "bc": BCModel,
+    "convbc": ConvBCModel,
+    "gail": GAILModel,
+    "acil": ACILModel,
+}
 
 
 def build_model(config: ModelConfig, window: int, state_dim: int, n_actions: int) -> ImitationModel:

@@ -197,6 +197,7 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
             prototypes=None if initial is None else initial.copy(),
             fedavg_weight=public_weight or float(len(train)),
             validation_trajectories=meta.evaluated(validation),  # scored like the test part
+            dynamics=source.dynamics,
         )
         for i, (train, validation, test) in enumerate(parts)
     ]

@@ -28,6 +28,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pyarrow as pa
@@ -36,7 +37,7 @@ import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 
 from fedskill.data.splits import partition
-from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
+from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, SourceOffer, Trajectory
 
 TRAJECTORY_ID, STEP, ACTION, OUTCOME, SITE = "trajectory_id", "step", "action", "outcome", "site"
 REQUIRED_COLUMNS = (TRAJECTORY_ID, STEP, ACTION)
@@ -364,6 +365,8 @@ class FilesSource:
     no scaling). ``actions``: the action labels in id order, e.g. the training run's (None:
     the files' labels, sorted); a label outside them is an error.
     """
+
+    offers: ClassVar[frozenset[SourceOffer]] = frozenset()  # recorded data: no world to play a policy in
 
     paths: Sequence[str | Path] | None = None
     features: Sequence[str] | None = None

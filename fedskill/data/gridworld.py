@@ -259,6 +259,42 @@ class Expert:
         return positions, slots
 
 
+def episode_starts(world: FourRooms, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n episodes' (start cell, target cell): a diagonal direction at random, then a start
+    uniform in its start room and a target uniform in its target room."""
+    direction = rng.integers(len(EPISODE_ROOMS), size=n)
+    starts, targets = np.empty(n, dtype=int), np.empty(n, dtype=int)
+    for d, (start_room, target_room) in enumerate(EPISODE_ROOMS):
+        chosen = direction == d
+        starts[chosen] = rng.choice(world.room_cells[start_room], size=chosen.sum())
+        targets[chosen] = rng.choice(world.room_cells[target_room], size=chosen.sum())
+    return starts, targets
+
+
+class GridworldDynamics:
+    """The four-rooms world as ``fedskill.data.types.Dynamics``: episodes start as the
+    expert's do (``episode_starts``) and end on the target or after MAX_STEPS actions.
+    A world state is ``position * N_FREE_CELLS + target``."""
+
+    horizon = MAX_STEPS
+
+    def __init__(self, world: FourRooms | None = None) -> None:
+        self.world = world if world is not None else FourRooms()
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        starts, targets = episode_starts(self.world, n, rng)
+        return starts * N_FREE_CELLS + targets
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        positions, targets = np.divmod(states, N_FREE_CELLS)
+        moved = self.world.next_cell[positions, actions]  # deterministic moves: rng is not read
+        return moved * N_FREE_CELLS + targets, moved == targets
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        positions, targets = np.divmod(states, N_FREE_CELLS)
+        return self.world.features(positions, targets)
+
+
 def generate_gridworld(
     n_trajectories: int = DEFAULT_N_TRAJECTORIES,
     seed: int = 0,
@@ -276,12 +312,7 @@ def generate_gridworld(
     rng = np.random.default_rng(seed)
     n = n_trajectories
 
-    direction = rng.integers(len(EPISODE_ROOMS), size=n)
-    starts, targets = np.empty(n, dtype=int), np.empty(n, dtype=int)
-    for d, (start_room, target_room) in enumerate(EPISODE_ROOMS):
-        chosen = direction == d
-        starts[chosen] = rng.choice(world.room_cells[start_room], size=chosen.sum())
-        targets[chosen] = rng.choice(world.room_cells[target_room], size=chosen.sum())
+    starts, targets = episode_starts(world, n, rng)
     styles = rng.integers(N_STYLES, size=n)
     slots = expert.target_slot[targets]
 

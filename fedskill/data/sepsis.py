@@ -28,11 +28,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache, cached_property
 from pathlib import Path
-from typing import Literal, get_args
+from typing import ClassVar, Literal, get_args
 
 import numpy as np
 
-from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, SourceUnavailable, Trajectory
+from fedskill.data.types import (
+    DIED,
+    SURVIVED,
+    SourceData,
+    SourceMetadata,
+    SourceOffer,
+    SourceUnavailable,
+    Trajectory,
+)
 
 PACKAGE = "icu_sepsis"
 RELEASE = "2.0.1"  # the release requirements/sepsis.txt pins
@@ -358,10 +366,46 @@ class SurvivorPolicyReference:
         return self.table[self.mdp.locate(np.concatenate([t.states for t in trajectories]))]
 
 
+@dataclass(frozen=True, eq=False)
+class SepsisDynamics:
+    """The MDP as ``fedskill.data.types.Dynamics``, from its public d_0: a world state is the
+    MDP's state id, an episode ends at death or survival, or after ``horizon`` actions (the
+    cohort's record cap). An action of the ``iv`` space fixes the IV-fluid level only; the
+    vasopressor level is drawn as the clinicians chose it at that state and fluid level
+    (uniform where they never chose that fluid level there)."""
+
+    mdp: SepsisMDP
+    actions: ActionSpace
+    horizon: int
+
+    @cached_property
+    def joint_sampler(self) -> RowSampler:
+        """Draws the joint action, row A s + a for live state s and action id a."""
+        chosen = self.actions.of_joint[None, :] == np.arange(len(self.actions.names))[:, None]  # (A, 25)
+        clinicians = self.mdp.policy[:N_LIVE, None, :] * chosen  # (713, A, 25)
+        mass = clinicians.sum(-1, keepdims=True)
+        uniform = np.broadcast_to(chosen / chosen.sum(-1, keepdims=True), clinicians.shape)
+        table = np.where(mass > 0, clinicians / np.where(mass > 0, mass, 1.0), uniform)
+        return RowSampler.of(table.reshape(-1, N_JOINT_ACTIONS))
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.choice(N_STATES, size=n, p=self.mdp.start)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        joint = self.joint_sampler.draw(states * len(self.actions.names) + actions, rng)
+        following = self.mdp.transition_sampler.draw(states * N_JOINT_ACTIONS + joint, rng)
+        return following, following >= N_LIVE
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        return self.mdp.centres[states]
+
+
 @dataclass(frozen=True)
 class SepsisSource:
     """Clinician demonstrations from the icu-sepsis MDP; trains on every stay, evaluates on survivors."""
 
+    # The MDP, and the stays that ended in death: ACIL's negatives, for training only.
+    offers: ClassVar[frozenset[SourceOffer]] = frozenset({"dynamics", "negatives"})
     n_trajectories: int = DEFAULT_N_TRAJECTORIES
     actions: SepsisActions = "iv"
     max_steps: int = DEFAULT_MAX_STEPS  # actions recorded per stay (see DEFAULT_MAX_STEPS)
@@ -398,4 +442,5 @@ class SepsisSource:
                 f"{int(cohort.truncated.sum())} of {self.n_trajectories} stays outlasted their record of "
                 f"{self.max_steps} actions; their outcome is the stay's",
             ),
+            dynamics=SepsisDynamics(mdp, space, self.max_steps),
         )

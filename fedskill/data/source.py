@@ -16,18 +16,26 @@ The data types the sources return are in ``fedskill.data.types``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 from fedskill.data.files import FilesSource
-from fedskill.data.gridworld import DEFAULT_EXPLORATION, DEFAULT_N_TRAJECTORIES, Expert, generate_gridworld
+from fedskill.data.gridworld import (
+    DEFAULT_EXPLORATION,
+    DEFAULT_N_TRAJECTORIES,
+    Expert,
+    GridworldDynamics,
+    generate_gridworld,
+)
 from fedskill.data.gridworld import METADATA as GRIDWORLD_METADATA
 from fedskill.data.references import OracleReference, WindowBayesReference
 from fedskill.data.sepsis import SepsisSource
-from fedskill.data.types import SourceData
+from fedskill.data.types import SourceData, SourceOffer
 
 
 class DataSource(Protocol):
     """Built from its settings as keyword arguments (a configuration section's keys)."""
+
+    offers: ClassVar[frozenset[SourceOffer]]  # what its data gives a model beyond trajectories
 
     def __init__(self, **settings: Any) -> None: ...
 
@@ -47,6 +55,8 @@ class GridworldSource:
 
     n_trajectories: int = DEFAULT_N_TRAJECTORIES
     exploration: float = DEFAULT_EXPLORATION
+    # The world (its own start and target distribution); no negatives: every episode reaches its target.
+    offers: ClassVar[frozenset[SourceOffer]] = frozenset({"dynamics"})
 
     def check_available(self) -> None:
         """Embedded: always available."""
@@ -57,6 +67,7 @@ class GridworldSource:
             trajectories=tuple(generate_gridworld(self.n_trajectories, seed=seed, exploration=self.exploration)),
             metadata=GRIDWORLD_METADATA,
             references=(OracleReference(expert), WindowBayesReference(expert)),
+            dynamics=GridworldDynamics(expert.world),
         )
 
 

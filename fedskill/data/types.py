@@ -115,10 +115,45 @@ class ReferencePredictor(Protocol):
         ...
 
 
+# What a source can offer a model beyond its trajectories, declared on its class
+# (``DataSource.offers``) so that a configuration is checked against a model kind's needs
+# before any data is read: "dynamics", ``SourceData.dynamics`` to play a policy in;
+# "negatives", training trajectories whose outcome is ``DIED``.
+SourceOffer = Literal["dynamics", "negatives"]
+
+
+class Dynamics(Protocol):
+    """A source's world, for the adversarial baselines (``fedskill.adversarial``) to play
+    their policy in: vectorised over episodes, every draw from the caller's generator.
+
+    World states are opaque ids (``reset`` and ``step`` return them); ``features`` turns
+    them into the rows a Trajectory's ``states`` hold, so a policy trained on the data
+    acts on rollouts unchanged. ``reset`` draws from the world's public initial
+    distribution, never from a site's data.
+    """
+
+    @property
+    def horizon(self) -> int: ...  # an episode stops after this many actions, at the latest
+
+    def reset(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n initial world states (n,) int64."""
+        ...
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The next world states (n,) and whether each episode ended there (n,) bool."""
+        ...
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        """State features (n, d) float32 of world states (n,)."""
+        ...
+
+
 @dataclass(frozen=True)
 class SourceData:
     """One draw of a source: its trajectories (ids 0..n-1), metadata, exact references,
     and facts about the draw worth reporting (e.g. how many records hit a length cap).
+    ``dynamics`` is the world the trajectories come from, where the source has one to
+    offer (a simulator); None: recorded data only (``files``).
 
     Either no trajectory has a site, or every one has, and the sites are 0..S-1, none empty.
     """
@@ -127,6 +162,7 @@ class SourceData:
     metadata: SourceMetadata
     references: tuple[ReferencePredictor, ...]
     notes: tuple[str, ...] = ()
+    dynamics: Dynamics | None = None
 
     def __post_init__(self) -> None:
         names = [reference.name for reference in self.references]

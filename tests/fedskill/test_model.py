@@ -1,5 +1,5 @@
 """The model kinds: FedSkill and the paper's baselines bc and convbc, each federated through
-the same round, secure aggregation, DP-SGD path and metrics."""
+the same round, secure aggregation, DP-SGD path and metrics; GAIL through the same round too."""
 
 import base64
 import json
@@ -19,6 +19,9 @@ from fedskill.weights import shared_parameters
 from privacy.secagg import SecureAggregator
 
 BASELINES = ("bc", "convbc")
+# The kinds whose small secure grid-world run the tests below share: GAIL's too
+# (tests/fedskill/test_adversarial.py has its own parts, and ACIL's sepsis run).
+SECURE_RUN_KINDS = (*BASELINES, "gail")
 WINDOW, STATE_DIM, N_ACTIONS = 5, 3, 4
 
 
@@ -87,7 +90,7 @@ def _raw(kind: str) -> dict:
     return {**SMALL, "model": {"kind": kind}}
 
 
-@pytest.fixture(scope="module", params=BASELINES)
+@pytest.fixture(scope="module", params=SECURE_RUN_KINDS)
 def secure_run(request, tmp_path_factory):
     """(kind, run directory, metrics, every upload given to secure aggregation) of a small
     secure run of each baseline. Read it only."""
@@ -230,15 +233,16 @@ def test_an_interrupted_baseline_run_resumes_to_the_uninterrupted_result(
 
 
 def test_an_unknown_model_kind_is_a_one_line_error_and_writes_nothing(run_cli, tmp_path):
-    result = run_cli("train", "--model", "gail", "--out", tmp_path / "run", "--no-progress")
+    result = run_cli("train", "--model", "airl", "--out", tmp_path / "run", "--no-progress")
     assert (result.returncode, result.stdout) == (2, "")
-    assert result.stderr == "error: command line: --model must be one of fedskill, bc, convbc, got 'gail'\n"
+    assert result.stderr == "error: command line: --model must be one of fedskill, bc, convbc, gail, acil, got 'airl'\n"
     assert not (tmp_path / "run").exists()
     path = tmp_path / "c.yaml"
-    path.write_text("model: {kind: acil}\n")
+    path.write_text("model: {kind: dagger}\n")
     result = run_cli("train", "--config", path, "--out", tmp_path / "run", "--no-progress")
     assert result.returncode == 2
-    assert result.stderr == f"error: {path}: 'model.kind' must be one of fedskill, bc, convbc, got 'acil'\n"
+    kinds = "fedskill, bc, convbc, gail, acil"
+    assert result.stderr == f"error: {path}: 'model.kind' must be one of {kinds}, got 'dagger'\n"
 
 
 def test_resume_refuses_a_model_flag(run_cli, tmp_path):
