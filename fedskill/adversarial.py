@@ -154,20 +154,51 @@ class AdversarialStep:
         model = self.model
         rollouts = roll_out(model, self.dynamics, self.config.rollouts, self.rng)
         states, actions = expert_steps(batch)
-        generated = model.logit(model.discriminator, rollouts.states, rollouts.actions)
-        loss = logistic_loss(model.logit(model.discriminator, states, actions), 1.0) + logistic_loss(generated, 0.0)
-        reward = F.softplus(generated.detach())  # -log(1 - sigmoid(x)) = softplus(x)
+        loss = logistic_loss(model.logit(model.discriminator, states, actions), 1.0) + generated_loss(model, rollouts)
         if isinstance(model, ACILModel):
             assert self.negative_states is not None and self.negative_actions is not None
             drawn = torch.from_numpy(self.rng.integers(len(self.negative_states), size=len(states)))
-            cooperative = model.logit(model.cooperative_discriminator, rollouts.states, rollouts.actions)
             negative = model.logit(
                 model.cooperative_discriminator, self.negative_states[drawn], self.negative_actions[drawn]
             )
-            loss = loss + logistic_loss(cooperative, 1.0) + logistic_loss(negative, 0.0)
-            reward = reward - F.softplus(-cooperative.detach())  # log sigmoid(x) = -softplus(-x)
-        returns = rewards_to_go(reward, rollouts, self.config.discount)
-        advantage = (returns - returns.mean()) / (returns.std() + 1e-8) if len(returns) > 1 else returns * 0
-        log_probs = F.log_softmax(model.policy(rollouts.states), -1)
-        picked = log_probs.gather(-1, rollouts.actions[:, None]).squeeze(-1)
-        return loss - (picked * advantage).mean()
+            loss = loss + logistic_loss(negative, 0.0)
+        return loss + policy_loss(model, rollouts, self.config.discount)
+
+
+def generated_loss(model: GAILModel, rollouts: Rollouts) -> torch.Tensor:
+    """The discriminators' terms on the generated steps: they read no site data."""
+    loss = logistic_loss(model.logit(model.discriminator, rollouts.states, rollouts.actions), 0.0)
+    if isinstance(model, ACILModel):
+        loss = loss + logistic_loss(
+            model.logit(model.cooperative_discriminator, rollouts.states, rollouts.actions), 1.0
+        )
+    return loss
+
+
+def policy_loss(model: GAILModel, rollouts: Rollouts, discount: float) -> torch.Tensor:
+    """REINFORCE on the generated episodes, with the discriminators' reward (module docstring)."""
+    with torch.no_grad():
+        # -log(1 - sigmoid(x)) = softplus(x)
+        reward = F.softplus(model.logit(model.discriminator, rollouts.states, rollouts.actions))
+        if isinstance(model, ACILModel):
+            # log sigmoid(x) = -softplus(-x)
+            reward -= F.softplus(-model.logit(model.cooperative_discriminator, rollouts.states, rollouts.actions))
+    returns = rewards_to_go(reward, rollouts, discount)
+    advantage = (returns - returns.mean()) / (returns.std() + 1e-8) if len(returns) > 1 else returns * 0
+    log_probs = F.log_softmax(model.policy(rollouts.states), -1)
+    picked = log_probs.gather(-1, rollouts.actions[:, None]).squeeze(-1)
+    return -(picked * advantage).mean()
+
+
+def discriminator_inputs(model: GAILModel, batch: UnitBatch) -> torch.Tensor:
+    """D's input at every step slot of a batch (R, S, m, d + A): the step's current state and
+    its action's one-hot (padding slots too; the per-unit loss masks them)."""
+    return model.discriminator_input(batch.windows[..., -1, :], batch.actions)
+
+
+def expert_unit_losses(logits: torch.Tensor, batch: UnitBatch) -> torch.Tensor:
+    """DP-SGD's per-unit term (U,): the mean over each unit's real steps of D's logistic loss
+    for the label "expert", from D's logits at every step slot (R, S, m)."""
+    mask = batch.step_mask.to(logits.dtype)
+    per_row = (F.softplus(-logits) * mask).flatten(1).sum(1)  # -log sigmoid(x) = softplus(-x)
+    return batch.per_unit(per_row) / batch.per_unit(mask.flatten(1).sum(1))

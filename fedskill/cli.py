@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--model",
         metavar="KIND",
-        help="the model: fedskill (default), or the baseline bc or convbc, which have no prototypes",
+        help="the model: fedskill (default), or a baseline without prototypes: bc, convbc, gail or acil",
     )
     run.add_argument(
         "--no-secagg",

@@ -39,6 +39,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from fedskill.adversarial import (
+    Rollouts,
+    discriminator_inputs,
+    expert_unit_losses,
+    generated_loss,
+    policy_loss,
+    roll_out,
+)
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
@@ -51,7 +59,7 @@ from fedskill.losses import (
     nearest_segment_distance,
     per_row_sum,
 )
-from fedskill.model import ImitationModel, ModelOutput, PrototypeLayer
+from fedskill.model import GAILModel, ImitationModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan, default_delta
 from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
@@ -106,10 +114,13 @@ PRIVACY_UNITS: dict[str, PrivacyUnit] = {
 # --- the decomposable loss -----------------------------------------------------------------
 
 
-def unit_losses(output: ModelOutput, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
+def unit_losses(output: ModelOutput | torch.Tensor, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
     """l(u) for every unit u of the batch, shape (U,): its L_im + l1 L_c + l2 L_e, each
     mean-reduced over the unit's own steps, segments and the k prototypes (L_im alone for
-    a model without prototypes)."""
+    a model without prototypes). For GAIL, whose DP-SGD differentiates the discriminator
+    (``output``: its logits at every step slot), the expert term of D's loss."""
+    if isinstance(output, torch.Tensor):
+        return expert_unit_losses(output, batch)
     per_unit = batch.per_unit
     imitation = per_unit(imitation_loss(output, batch)) / per_unit(per_row_sum(batch.step_mask))
     if output.distance is None:
@@ -140,7 +151,7 @@ def data_independent_loss(
     return loss
 
 
-UnitLosses = Callable[[ModelOutput, UnitBatch, LossConfig], torch.Tensor]
+UnitLosses = Callable[[Any, UnitBatch, LossConfig], torch.Tensor]  # the model's output, or GAIL's D logits
 
 
 def unit_gradients(
@@ -150,6 +161,11 @@ def unit_gradients(
     clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
     only for the self-test's negative controls; None is the trainer's own ``unit_losses``."""
     loss = unit_losses if losses is None else losses
+    if isinstance(model, GAILModel):  # only the discriminator reads the site's data (fedskill.adversarial)
+        inputs = discriminator_inputs(model, batch)
+        return per_unit_gradients(
+            model.discriminator, inputs, lambda logits: loss(logits.squeeze(-1), batch, config), batch.continues
+        )
     return per_unit_gradients(model, batch.windows, lambda output: loss(output, batch, config), batch.continues)
 
 
@@ -244,11 +260,15 @@ class PrivateTrainer:
             return None
         config, engine = self.config, self.engine
         dp, fed = config.dp, config.federation
-        round_generators(config.seed, round_index, self.client.id)  # seeds torch: Gumbel noise only
+        rng = round_generators(config.seed, round_index, self.client.id)  # Gumbel noise, GAIL's rollouts
         set_shared_vector(model, global_shared)
         model.load_prototypes(self.client.prototypes)
         anchor = [p.detach().clone() for p in shared_parameters(model)]
         proximal = fed.mu if fed.algorithm == "fedprox" else 0.0
+        if isinstance(model, GAILModel):
+            steps = self._adversarial_steps(model, rng, proximal, on_step)
+            self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+            return LocalUpdate(shared=get_shared_vector(model), prototypes=None)
         # A model without prototypes trained with FedAvg has no term that reads no data.
         has_data_independent_loss = model.has_prototypes or proximal > 0
         optimizer = engine.make_optimizer(
@@ -269,6 +289,47 @@ class PrivateTrainer:
             on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
         self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
         return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
+
+    def _adversarial_steps(
+        self, model: GAILModel, rng: np.random.Generator, proximal: float, on_step: Callable[[float], None]
+    ) -> int:
+        """GAIL's round under DP: each step, a DP-SGD step of the discriminator, whose
+        expert term is the only one to read the site's data (per-trajectory units, clipped
+        and noised); its term on the policy's rollouts, which read no site data, is added
+        after the noise, with FedProx's on the discriminator. Then a plain step of the
+        policy on the rollouts' reward from the discriminator: post-processing."""
+        config, engine, client = self.config, self.engine, self.client
+        assert client.dynamics is not None, "the configuration check refuses gail on a source without dynamics"
+        dp, fed = config.dp, config.federation
+        discriminator = list(model.discriminator.parameters())
+        policy = list(model.policy.parameters())
+        start = {p: p.detach().clone() for p in discriminator + policy}
+
+        def proximal_term(params: list[torch.nn.Parameter]) -> torch.Tensor:
+            return proximal / 2 * sum(((p - start[p]).pow(2).sum() for p in params), torch.zeros(()))
+
+        latest: list[Rollouts] = []  # this step's rollouts, for the term added after the noise
+        optimizer = engine.make_optimizer(
+            torch.optim.Adam(discriminator, lr=dp.lr if dp.lr is not None else fed.lr),
+            lambda: generated_loss(model, latest[-1]) + proximal_term(discriminator),
+        )
+        policy_optimizer = torch.optim.Adam(policy, lr=model.policy_lr)
+        loss_config = dp_loss_settings(config)
+        model.train()
+        for step in range(engine.plan.steps_per_round):
+            latest[:] = [roll_out(model, client.dynamics, config.model.rollouts, rng)]
+            batch = self.unit.batch(client.train_segments, engine.sample_units(self.n_units))
+            grads, unit_losses = unit_gradients(model, loss_config, batch)
+            set_grad_samples(model.discriminator, grads)
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            engine.spend(1)  # counted as soon as taken, before anything can be released
+            pg = policy_loss(model, latest[-1], config.model.discount) + proximal_term(policy)
+            policy_optimizer.zero_grad()
+            pg.backward()
+            policy_optimizer.step()
+            on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
+        return engine.plan.steps_per_round
 
     def ledger_fields(self, round_index: int) -> dict[str, Any]:
         """The ``dp_round`` ledger entry for ``round_index``; a round this trainer was not

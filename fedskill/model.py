@@ -238,10 +238,13 @@ class GAILModel(ImitationModel):
     def forward(self, windows: torch.Tensor) -> ModelOutput:
         return ModelOutput(self.policy(windows[..., -1, :]), None, None, None)
 
+    def discriminator_input(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """What a discriminator reads of steps (..., d) and their actions (...): (..., d + A)."""
+        return torch.cat([states, F.one_hot(actions, self.n_actions).to(states.dtype)], dim=-1)
+
     def logit(self, discriminator: nn.Module, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """A discriminator's logit (N,) for steps (N, d) and their actions (N,)."""
-        one_hot = F.one_hot(actions, self.n_actions).to(states.dtype)
-        return discriminator(torch.cat([states, one_hot], dim=-1)).squeeze(-1)
+        return discriminator(self.discriminator_input(states, actions)).squeeze(-1)
 
 
 class ACILModel(GAILModel):

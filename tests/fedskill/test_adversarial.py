@@ -1,5 +1,5 @@
 """GAIL and ACIL (fedskill.adversarial): the models, the rollouts, the rewards, learning,
-secure aggregation of both networks, and the refusals. GAIL's small grid-world secure run
+secure aggregation of every network, GAIL under DP, and the refusals. GAIL's small grid-world secure run
 shares the bc/convbc tests' fixture (tests/fedskill/test_model.py)."""
 
 import json
@@ -9,11 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from fedskill.adversarial import AdversarialStep, Rollouts, rewards_to_go, roll_out
-from fedskill.config import ModelConfig, config_from_dict
+from fedskill.adversarial import (
+    AdversarialStep,
+    Rollouts,
+    discriminator_inputs,
+    expert_unit_losses,
+    rewards_to_go,
+    roll_out,
+)
+from fedskill.config import LossConfig, ModelConfig, config_from_dict
 from fedskill.data.gridworld import EPISODE_ROOMS, N_FREE_CELLS, FourRooms, GridworldDynamics
-from fedskill.data.segments import segment_trajectories, shuffled_segment_batches
+from fedskill.data.segments import segment_trajectories, shuffled_segment_batches, trajectory_batch
 from fedskill.data.types import DIED, SURVIVED, Trajectory
+from fedskill.dp_client import unit_gradients
 from fedskill.model import ACILModel, GAILModel, build_model
 from fedskill.train import build_federation, prepare_run_dir, train
 from fedskill.weights import get_shared_vector, shared_parameters
@@ -176,17 +184,70 @@ def test_a_config_file_naming_acil_on_the_gridworld_names_its_key(run_cli, tmp_p
     assert result.returncode == 2 and result.stderr.startswith(f"error: {path}: 'model.kind' acil with data.source")
 
 
-@pytest.mark.parametrize("kind", ["gail", pytest.param("acil", marks=pytest.mark.needs_mdp)])
-def test_dp_is_refused_for_the_adversarial_kinds(kind, run_cli, tmp_path):
+@pytest.mark.needs_mdp
+def test_dp_is_refused_for_acil(run_cli, tmp_path):
     run = tmp_path / "run"
     (tmp_path / "sepsis.yaml").write_text("data: {source: sepsis, segment_length: 4}\n")
-    source = ["--config", tmp_path / "sepsis.yaml"] if kind == "acil" else []  # acil needs negatives
     _refused(
-        run_cli("train", *source, "--model", kind, "--epsilon", 8, "--out", run, "--no-progress"),
+        run_cli("train", "--config", tmp_path / "sepsis.yaml", "--model", "acil", "--epsilon", 8, "--out", run),
         run,
-        f"--epsilon with --model {kind}: DP-SGD is not implemented for the adversarial baselines (gail, acil); "
-        "train them without it, or use fedskill, bc or convbc under DP",
+        "--epsilon with --model acil: DP-SGD is not implemented for ACIL (its negative trajectories would need a "
+        "per-trajectory term of their own); train it without --epsilon, or use gail under DP",
     )
+
+
+# --- GAIL under DP: DP-SGD on the discriminator's expert term --------------------------------
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_gails_per_trajectory_gradients_are_each_trajectorys_own():
+    """What DP-SGD clips: each unit's gradient of D's expert term, from one batched pass,
+    equals autograd on that trajectory alone; the policy reads no data, so it has none."""
+    model = _model("gail")
+    rng = np.random.default_rng(0)
+    trajectories = [
+        Trajectory(i, rng.random((n, STATE_DIM)).astype(np.float32), rng.integers(4, size=n))
+        for i, n in enumerate((3, 9, 5, 1))
+    ]
+    segments = segment_trajectories(trajectories, 2)
+    batch = trajectory_batch(segments, np.arange(4), 2)  # the 9-step trajectory continues in extra rows
+    assert len(batch.continues) > 0
+    grads, losses = unit_gradients(model, LossConfig(), batch)
+    assert set(grads) == {name for name, _ in model.discriminator.named_parameters()}
+    for unit in range(4):
+        alone = trajectory_batch(segments, np.array([unit]), 8)
+        logits = model.discriminator(discriminator_inputs(model, alone)).squeeze(-1)
+        loss = expert_unit_losses(logits, alone).sum()
+        states, actions = torch.from_numpy(trajectories[unit].states), torch.from_numpy(trajectories[unit].actions)
+        expected = torch.nn.functional.softplus(-model.logit(model.discriminator, states, actions)).mean()
+        assert torch.allclose(loss, expected) and torch.allclose(losses[unit], expected)
+        for (name, p), g in zip(
+            model.discriminator.named_parameters(), torch.autograd.grad(loss, list(model.discriminator.parameters()))
+        ):
+            assert torch.allclose(grads[name][unit], g, atol=1e-6), (unit, name)
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
+def test_a_dp_gail_run_spends_at_most_its_epsilon_and_passes_the_audit(run_cli, tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(
+        "data: {n_trajectories: 610}\n"
+        "federation: {clients: 3, rounds: 2, local_epochs: 1, batch_size: 64, algorithm: fedprox}\n"
+        "dp: {epsilon: 8.0, expected_batch_units: 32.0}\n"
+    )
+    run = tmp_path / "run"
+    result = run_cli("train", "--config", path, "--model", "gail", "--epsilon", 8, "--out", run, "--no-progress")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert all(0.9 * 8 <= spent["epsilon"] <= 8 for spent in metrics["privacy"].values())
+    entries = [json.loads(line) for line in (run / "ledger.jsonl").read_text().splitlines()]
+    (selftest,) = [e for e in entries if e["kind"] == "decomposability_selftest"]
+    assert selftest["passed"] and selftest["controls_detected"] == {"divided by the realised batch size": True}
+    assert {e["client"] for e in entries if e["kind"] == "dp_round" and e["steps"] > 0} == {0, 1, 2}
+    audit = run_cli("audit", run)
+    assert audit.returncode == 0, audit.stdout
+    assert "PASS  2 epsilon" in audit.stdout and "PASS  5 selftest" in audit.stdout
 
 
 # --- ACIL on sepsis: it learns, through secure aggregation -----------------------------------
