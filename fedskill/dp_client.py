@@ -17,7 +17,8 @@ The loss in DP mode (every data-dependent term a sum of per-unit terms; docs/dp.
            +  l2 / k * sum_i min_{segments s of u} ||p_i - r_s||^2
 
 with l2 = ``dp.evidence_weight`` (``dp_loss_settings``). A model kind without prototypes
-(bc, convbc) has l(u) = mean_{steps of u} CE and no L_d.
+(bc, convbc) has l(u) = mean_{steps of u} CE and no L_d. GAIL's DP-SGD step trains its
+discriminator, l(u) = mean_{steps of u} -log D(s, a) (``PrivateTrainer._adversarial_steps``).
 
 B is the *expected* number of units per batch, a constant. l(u) is the mean-reduction
 loss of the paper (without L_d) on a batch made of u alone; each term is normalised by
@@ -266,7 +267,7 @@ class PrivateTrainer:
         anchor = [p.detach().clone() for p in shared_parameters(model)]
         proximal = fed.mu if fed.algorithm == "fedprox" else 0.0
         if isinstance(model, GAILModel):
-            steps = self._adversarial_steps(model, rng, proximal, on_step)
+            steps = self._adversarial_steps(model, rng, proximal, dict(zip(shared_parameters(model), anchor)), on_step)
             self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
             return LocalUpdate(shared=get_shared_vector(model), prototypes=None)
         # A model without prototypes trained with FedAvg has no term that reads no data.
@@ -291,7 +292,12 @@ class PrivateTrainer:
         return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
 
     def _adversarial_steps(
-        self, model: GAILModel, rng: np.random.Generator, proximal: float, on_step: Callable[[float], None]
+        self,
+        model: GAILModel,
+        rng: np.random.Generator,
+        proximal: float,
+        start: dict[torch.nn.Parameter, torch.Tensor],
+        on_step: Callable[[float], None],
     ) -> int:
         """GAIL's round under DP: each step, a DP-SGD step of the discriminator, whose
         expert term is the only one to read the site's data (per-trajectory units, clipped
@@ -303,7 +309,6 @@ class PrivateTrainer:
         dp, fed = config.dp, config.federation
         discriminator = list(model.discriminator.parameters())
         policy = list(model.policy.parameters())
-        start = {p: p.detach().clone() for p in discriminator + policy}
 
         def proximal_term(params: list[torch.nn.Parameter]) -> torch.Tensor:
             return proximal / 2 * sum(((p - start[p]).pow(2).sum() for p in params), torch.zeros(()))
