@@ -14,6 +14,9 @@ model:
   activation: relu       # the policy's nonlinearity: relu | tanh
   hard_selection: false  # true: Gumbel-Softmax hard skill selection
   gumbel_tau: 1.0
+  rollouts: 64           # gail, acil: episodes the policy plays per local step
+  discount: 0.9          # gail, acil: gamma of the policy gradient's reward-to-go
+  policy_lr: 0.001       # gail, acil: the policy's Adam step (the discriminators': federation.lr)
 loss:
   l1: 0.25
   l2: 0.25
