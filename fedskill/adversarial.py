@@ -17,8 +17,13 @@ and
 
    (ACIL's second term is near 0 where a step looks nothing like a negative one, and very
    negative where it does: the policy is pulled to the expert and pushed from the
-   negatives, Wang et al. 2020), its advantage the discounted reward-to-go (``model.discount``)
-   normalised over the batch's steps, which is the mean baseline.
+   negatives, Wang et al. 2020). Its advantage is the discounted reward-to-go
+   (``model.discount``) minus its mean over the batch's steps (the baseline), divided by
+   their standard deviation.
+
+Under DP (GAIL only) ``fedskill.dp_client.PrivateTrainer`` runs the same three parts with
+DP-SGD on the discriminator's expert term (``expert_unit_losses``), the one that reads
+the site's data.
 
 The three losses touch disjoint parameters (the rewards are detached), so one Adam step on
 their sum is the three updates at once, the policy's with its own, smaller step
