@@ -20,6 +20,7 @@ from fedskill.adversarial import (
 from fedskill.config import LossConfig, ModelConfig, config_from_dict
 from fedskill.data.gridworld import EPISODE_ROOMS, N_FREE_CELLS, FourRooms, GridworldDynamics
 from fedskill.data.segments import segment_trajectories, shuffled_segment_batches, trajectory_batch
+from fedskill.data.sepsis import ACTION_SPACES, LEVELS, N_LIVE, SepsisDynamics, shipped_mdp
 from fedskill.data.types import DIED, SURVIVED, Trajectory
 from fedskill.dp_client import unit_gradients
 from fedskill.model import ACILModel, GAILModel, build_model
@@ -301,3 +302,24 @@ def test_acils_three_networks_are_uploaded_masked_only(acil_run):
     sums = [np.asarray(v["decoded_sum"]) for v in views]
     for upload in acil_run.uploads:
         assert all(np.abs(s - upload).max() > 1e-3 for s in sums), "a decoded sum equals one client's upload"
+
+
+@pytest.mark.needs_mdp
+def test_sepsis_dynamics_start_from_d0_and_keep_the_policys_fluid_level():
+    mdp = shipped_mdp()
+    dynamics = SepsisDynamics(mdp, ACTION_SPACES["iv"], horizon=20)
+    states = dynamics.reset(500, np.random.default_rng(0))
+    assert (mdp.start[states] > 0).all() and np.array_equal(dynamics.features(states), mdp.centres[states])
+    # The joint action drawn for fluid level a has fluid level a; the vasopressor level is the
+    # clinicians' at that state and fluid level.
+    sampler = dynamics.joint_sampler
+    state = int(states[0])
+    for level in range(LEVELS):
+        row = state * LEVELS + level
+        drawn = sampler.support[row][np.diff(np.concatenate([[0.0], sampler.cdf[row]])) > 0]
+        assert set(drawn // LEVELS) == {level}
+        clinicians = mdp.policy[state, level * LEVELS : (level + 1) * LEVELS]
+        if clinicians.sum() > 0:
+            assert set(drawn) == set(level * LEVELS + np.flatnonzero(clinicians))
+    following, ended = dynamics.step(states, np.zeros(len(states), dtype=np.int64), np.random.default_rng(1))
+    assert np.array_equal(ended, following >= N_LIVE) and (following < len(mdp.start)).all()
