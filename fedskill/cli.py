@@ -15,7 +15,7 @@ from pathlib import Path
 
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
-from fedskill.config import Config, ConfigError, load_config, override
+from fedskill.config import MODEL_NEEDS, Config, ConfigError, load_config, override
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
@@ -62,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--model",
         metavar="KIND",
-        help="the model: fedskill (default), or the baseline bc or convbc, which have no prototypes",
+        help="the model: fedskill (default), or a baseline without prototypes: bc, convbc, gail or acil",
     )
     run.add_argument(
         "--no-secagg",
@@ -261,6 +261,11 @@ def _train_flower(args: argparse.Namespace) -> int:
             raise ConfigError(f"secagg.enabled false: --engine flower {FLOWER_REFUSALS['--no-secagg']}")
         if config.federation.dropout_rate:
             raise ConfigError(f"federation.dropout_rate: --engine flower {FLOWER_REFUSALS['--dropout-rate']}")
+        if "dynamics" in MODEL_NEEDS.get(config.model.kind, ()):
+            raise ConfigError(
+                f"model.kind {config.model.kind}: --engine flower does not give the sites the source's dynamics "
+                "its rollouts need; train it with --engine simulation"
+            )
         if config.federation.alignment != "single":
             config = override(config, {"federation.alignment": "single"})
             print("federation.alignment: single (--engine flower runs each round in one secure aggregation instance)")

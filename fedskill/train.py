@@ -54,7 +54,7 @@ from fedskill.data.splits import (
     partition,
     split_trajectories,
 )
-from fedskill.data.types import ReferencePredictor, SourceData, SourceMetadata, Trajectory
+from fedskill.data.types import Dynamics, ReferencePredictor, SourceData, SourceMetadata, Trajectory
 from fedskill.data.windows import scored_steps
 from fedskill.dp_client import PrivateTrainer, public_units, run_delta
 from fedskill.dp_selftest import SelftestError, decomposability_selftest
@@ -177,7 +177,7 @@ def build_federation(config: Config, parts: list[Parts] | None = None) -> Federa
     check_evaluated(parts, meta)
     model = new_model(config, meta.n_features, meta.n_actions)
     initial = initial_prototypes(model)
-    clients = [make_client(i, part, config, meta, initial) for i, part in enumerate(parts)]
+    clients = [make_client(i, part, config, meta, initial, source.dynamics) for i, part in enumerate(parts)]
     return Federation(config, model, clients, initial_server(model, config), source)
 
 
@@ -204,8 +204,16 @@ def initial_prototypes(model: ImitationModel) -> np.ndarray | None:
     return None if model.prototypes is None else model.prototypes.detach().double().numpy()
 
 
-def make_client(i: int, part: Parts, config: Config, metadata: SourceMetadata, initial: np.ndarray | None) -> Client:
-    """Client ``i`` of the run, on its training, validation and test trajectories ``part``."""
+def make_client(
+    i: int,
+    part: Parts,
+    config: Config,
+    metadata: SourceMetadata,
+    initial: np.ndarray | None,
+    dynamics: Dynamics | None = None,
+) -> Client:
+    """Client ``i`` of the run, on its training, validation and test trajectories ``part``;
+    ``dynamics``: the source's, for the model kinds that roll out a policy (gail, acil)."""
     train, validation, test = part
     # A DP run weights every site by its public size: the true count is not DP.
     public_weight = float(public_units(config)) if config.dp.epsilon is not None else None
@@ -217,6 +225,7 @@ def make_client(i: int, part: Parts, config: Config, metadata: SourceMetadata, i
         prototypes=None if initial is None else initial.copy(),
         fedavg_weight=public_weight or float(len(train)),
         validation_trajectories=metadata.evaluated(validation),  # scored like the test part
+        dynamics=dynamics,
     )
 
 
