@@ -295,6 +295,10 @@ def _train_flower(args: argparse.Namespace) -> int:
     print(format_table(metrics, out, config.model.kind))
     _print_privacy(metrics, config)
     print(f"\nrun directory: {out}")
+    # Each site audits what the server published together with its own directory.
+    tool, server = self_command(), shlex.quote(str(run.server_dir))
+    for site_dir in run.site_dirs:
+        print(f"audit {site_dir.name}:  {tool} audit {server} --site {shlex.quote(str(site_dir))}")
     return 0
 
 

@@ -376,7 +376,7 @@ def agreed_config(sent: Config, site_dir: Path) -> Config:
     if not own_file.is_file():
         raise SiteError(
             f"{own_file} is missing: a site trains only under the configuration it agreed to; "
-            "put the federation's config.yaml there"
+            f"put the federation's {CONFIG_FILE} there"
         )
     differing = _differing_keys(config_to_dict(load_config(own_file)), config_to_dict(sent))
     if differing:

@@ -5,7 +5,6 @@ holds none of a site's secrets, and no process is left behind."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,9 +22,8 @@ from audit.schema import (
     LedgerKind,
 )
 from fedskill.deploy.launch import SERVER_DIR, SITES_DIR
-from fedskill.deploy.site import load_site
-from fedskill.deploy.site_data import TRAJECTORIES_FILE
-from privacy.secagg import crypto
+from fedskill.deploy.secrets_scan import find_site_secrets, site_secrets
+from fedskill.deploy.secrets_scan import main as secrets_scan_main
 
 pytestmark = pytest.mark.slow
 
@@ -63,37 +61,47 @@ def test_each_party_keeps_its_own_ledger(out, simulated):
         assert not (site / ACCOUNTANT_FILE).exists()  # not a DP run
 
 
-def _site_secrets(site_dir: Path) -> tuple[list[bytes], list[np.ndarray]]:
-    """(byte strings, float64 vectors) that only the site may hold: its private key (raw, hex,
-    PEM), its data path and the raw bytes of its first training trajectory; its projected
-    prototypes, each alone and all together. (Its checkpointed prototypes are not among
-    them: each was matched to a centroid the server computed from the sums.)"""
-    site = load_site(site_dir)
-    raw = site.identity.private_bytes_raw()
-    with np.load(Path(site.record.data) / TRAJECTORIES_FILE, allow_pickle=False) as data:
-        first = data["train_states"][: int(data["train_lengths"][0])].tobytes()
-    texts = [raw, raw.hex().encode(), crypto.identity_to_pem(site.identity), site.record.data.encode(), first]
-    with np.load(site_dir / PROJECTION_FILE) as projection:
-        projected = projection["prototypes"]
-    return texts, [projected, *projected]
-
-
 def test_the_servers_directory_holds_no_secret_of_any_site(out, simulated):
     server = out / SERVER_DIR
     files = [path for path in server.rglob("*") if path.is_file()]
     assert any(path.parent.name == SERVER_VIEW_DIR for path in files), "the server's view is among them"
     for i in range(simulated.sites):
-        texts, vectors = _site_secrets(out / SITES_DIR / f"site-{i}")
-        needles = Needles([v.ravel() for v in vectors])
-        for path in files:
-            payload = path.read_bytes()
-            for secret in texts:
-                assert secret not in payload, f"site {i}'s secret in {path}"
-            assert needles.find_bytes(payload) == {}, f"site {i}'s prototypes in {path}"
-            if path.parent.name == SERVER_VIEW_DIR:
-                decoded = np.array(json.loads(path.read_text())["decoded_sum"])
-                assert needles.find_runs(decoded) == {}, f"site {i}'s prototypes in the sum of {path}"
+        site = out / SITES_DIR / f"site-{i}"
+        assert find_site_secrets(server, site) == []
+        needles = Needles(site_secrets(site).vectors)
+        for path in server.glob(f"{SERVER_VIEW_DIR}/*.json"):
+            decoded = np.array(json.loads(path.read_text())["decoded_sum"])
+            assert needles.find_runs(decoded) == {}, f"site {i}'s prototypes in the sum of {path}"
+
+
+def test_the_scan_finds_each_kind_of_site_secret_planted_in_a_server_file(out, tmp_path):
+    site = out / SITES_DIR / "site-1"
+    secrets = site_secrets(site)
+    assert secrets.vectors, "a model with prototypes: its projection is among the secrets"
+    for name, secret in secrets.texts.items():
+        server = tmp_path / name.replace(" ", "-")
+        server.mkdir()
+        (server / "notes.bin").write_bytes(b"before" + secret + b"after")
+        assert find_site_secrets(server, site) == [f"{name} in {server / 'notes.bin'}"]
+    planted = tmp_path / "projected"
+    planted.mkdir()
+    (planted / "checkpoint.bin").write_bytes(b"x" + secrets.vectors[1].tobytes())
+    assert find_site_secrets(planted, site) == [f"projected prototypes in {planted / 'checkpoint.bin'}"]
+
+
+def test_the_scan_command_reports_every_site_clean(out, capsys):
+    assert secrets_scan_main([str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["server_files"] > 0 and report["found"] == {f"site-{i}": [] for i in range(3)}
 
 
 def test_no_process_of_the_federation_is_left_behind(out, left_behind):
     assert left_behind(out) == []
+
+
+def test_each_site_audits_what_the_server_published_with_its_own_directory(out, simulated, run_cli):
+    # The command `train --engine flower` prints for each site at the end of the run.
+    for i in range(simulated.sites):
+        result = run_cli("audit", out / SERVER_DIR, "--site", out / SITES_DIR / f"site-{i}")
+        assert result.returncode == 0, result.stdout
+        assert result.stdout.count("PASS") == 5
