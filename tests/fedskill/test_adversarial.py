@@ -228,29 +228,6 @@ def test_gails_per_trajectory_gradients_are_each_trajectorys_own():
             assert torch.allclose(grads[name][unit], g, atol=1e-6), (unit, name)
 
 
-@pytest.mark.slow
-@pytest.mark.usefixtures("one_thread")
-def test_a_dp_gail_run_spends_at_most_its_epsilon_and_passes_the_audit(run_cli, tmp_path):
-    path = tmp_path / "c.yaml"
-    path.write_text(
-        "data: {n_trajectories: 610}\n"
-        "federation: {clients: 3, rounds: 2, local_epochs: 1, batch_size: 64, algorithm: fedprox}\n"
-        "dp: {epsilon: 8.0, expected_batch_units: 32.0}\n"
-    )
-    run = tmp_path / "run"
-    result = run_cli("train", "--config", path, "--model", "gail", "--epsilon", 8, "--out", run, "--no-progress")
-    assert result.returncode == 0, result.stderr
-    metrics = json.loads((run / "metrics.json").read_text())
-    assert all(0.9 * 8 <= spent["epsilon"] <= 8 for spent in metrics["privacy"].values())
-    entries = [json.loads(line) for line in (run / "ledger.jsonl").read_text().splitlines()]
-    (selftest,) = [e for e in entries if e["kind"] == "decomposability_selftest"]
-    assert selftest["passed"] and selftest["controls_detected"] == {"divided by the realised batch size": True}
-    assert {e["client"] for e in entries if e["kind"] == "dp_round" and e["steps"] > 0} == {0, 1, 2}
-    audit = run_cli("audit", run)
-    assert audit.returncode == 0, audit.stdout
-    assert "PASS  2 epsilon" in audit.stdout and "PASS  5 selftest" in audit.stdout
-
-
 # --- ACIL on sepsis: it learns, through secure aggregation -----------------------------------
 
 SEPSIS = {

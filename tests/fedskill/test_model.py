@@ -181,12 +181,14 @@ def test_a_baseline_run_passes_the_audit_and_reports_but_cannot_be_explained(sec
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("kind", "algorithm"), [("bc", "fedavg"), ("convbc", "fedprox")])
+@pytest.mark.parametrize(("kind", "algorithm"), [("bc", "fedavg"), ("convbc", "fedprox"), ("gail", "fedprox")])
 @pytest.mark.usefixtures("one_thread")
 def test_a_dp_baseline_run_spends_at_most_its_epsilon_and_passes_the_audit(kind, algorithm, run_cli, tmp_path):
-    """--model and --epsilon 8 through the CLI: DP-SGD on the per-trajectory imitation loss,
-    the self-test with the control that applies, and the same accounting as FedSkill's;
-    with FedAvg there is no data-independent term, with FedProx its proximal term."""
+    """--model and --epsilon 8 through the CLI: DP-SGD on the per-trajectory term that reads
+    the data (bc, convbc: the imitation loss; gail: the discriminator's expert term), the
+    self-test with the control that applies, and the same accounting as FedSkill's; with
+    FedAvg there is no data-independent term, with FedProx its proximal term (and for gail
+    the discriminator's term on its rollouts)."""
     path = tmp_path / "c.yaml"
     path.write_text(
         yaml.safe_dump(
