@@ -17,6 +17,7 @@ layout.
 
 from __future__ import annotations
 
+import dataclasses
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -173,23 +174,21 @@ def open_run(path: str | Path, site: str | Path | None = None) -> Run:
         raise NotARunDir(f"{path} is not a directory")
     if not ((path / CONFIG_FILE).is_file() or (path / LEDGER_FILE).is_file()):
         raise NotARunDir(f"{path} is not a run directory (no {CONFIG_FILE} or {LEDGER_FILE})")
-    ledger = scan_ledger(path / LEDGER_FILE, LEDGER_FILE)
-    # Audited alone, a directory without clients/ is a deployed server's only if its ledger
-    # holds no site's entry either: a run directory made by hand (the DP audit's) may have
-    # its clients' entries without their directories. With --site it is the server's, and a
-    # site's entry in its ledger is check 1's finding.
-    site_kinds = set(PARTY_KINDS[PartyRole.SITE]) - set(PARTY_KINDS[PartyRole.SERVER])
-    has_site_entries = site is None and any(line.kind in site_kinds for line in ledger.entries)
-    if (path / CLIENTS_DIR).is_dir() or has_site_entries:
-        if site is not None:
-            raise NotARunDir(
-                f"{path} is a simulation's run directory (it has {CLIENTS_DIR}/, every party's files in one): "
-                "audit it without --site"
-            )
-        run = Party(PartyRole.SIMULATION, path, ledger, "")
-        return Run(run, run, load_server_view(path))
     if site is None:
-        return Run(Party(PartyRole.SERVER, path, ledger, ""), None, load_server_view(path))
+        # Audited alone, a directory without clients/ is a deployed server's only if its
+        # ledger holds no site's entry either: a run directory made by hand (the DP audit's)
+        # may have its clients' entries without their directories. With --site it is the
+        # server's, and a site's entry in its ledger is check 1's finding.
+        alone = _party(PartyRole.SERVER, path, "")
+        if (path / CLIENTS_DIR).is_dir() or any(line.kind in _SITE_ONLY_KINDS for line in alone.ledger.entries):
+            run = dataclasses.replace(alone, role=PartyRole.SIMULATION)
+            return Run(run, run, load_server_view(path))
+        return Run(alone, None, load_server_view(path))
+    if (path / CLIENTS_DIR).is_dir():
+        raise NotARunDir(
+            f"{path} is a simulation's run directory (it has {CLIENTS_DIR}/, every party's files in one): "
+            "audit it without --site"
+        )
     site = Path(site)
     if not site.is_dir():
         raise NotARunDir(f"--site {site} is not a directory")
@@ -201,6 +200,9 @@ def open_run(path: str | Path, site: str | Path | None = None) -> Run:
         _party(PartyRole.SITE, site, f"{site}/"),
         load_server_view(path, server_prefix),
     )
+
+
+_SITE_ONLY_KINDS = frozenset(PARTY_KINDS[PartyRole.SITE]) - frozenset(PARTY_KINDS[PartyRole.SERVER])
 
 
 def _party(role: PartyRole, path: Path, prefix: str) -> Party:
