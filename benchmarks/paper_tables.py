@@ -14,7 +14,10 @@ where the configuration also sets ``data.seed`` to S: each seed draws its own da
 partition and initial model. Runs go through the command line in a subprocess with one torch
 thread (``--jobs`` of them at a time).
 
-Resuming: a run whose metrics exist is read, never trained again. An unfinished run (its
+Resuming: a run whose metrics exist is read, never trained again; so is a run the committed
+docs/results JSON files already record as done, with the configuration its cell has now (run
+directories stay on the machine that trained them; the JSON files travel with the repository,
+so another machine continues the tables where they stand). An unfinished run (its
 directory holds the run's configuration, no metrics) is continued with ``train --resume``
 from its last complete round; a directory without a configuration (a run stopped before it
 wrote anything) is removed and the run starts afresh. A run directory made with a different
@@ -373,10 +376,51 @@ def train_one(run: Path, seed: int, config: Config, runner: Callable[[list[str]]
     return how
 
 
-def read_run(run: Path, seed: int, config: Config) -> dict[str, Any]:
-    """A finished run's record: its metrics rows, times and commits (status done), else its status."""
+def cell_config(cell: Cell, quick: bool) -> dict[str, Any]:
+    """The cell's resolved configuration as its JSON file holds it: every seed's, with the
+    seeds (each run's own) left out."""
+    config = config_to_dict(resolve(cell, 0, quick))
+    config["seed"] = config["data"]["seed"] = None
+    return json.loads(json.dumps(config))  # as read back from the file: lists, not tuples
+
+
+# (cell id, seed) -> (the configuration of the cell the run was recorded under, the run's record)
+Recorded = dict[tuple[str, int], tuple[dict[str, Any], dict[str, Any]]]
+
+
+def recorded_runs(results: Path) -> Recorded:
+    """The finished runs the tables' JSON files in ``results`` record, as found there."""
+    recorded: Recorded = {}
+    for table in TABLE_IDS:
+        path = results / f"table{table}.json"
+        if not path.is_file():
+            continue
+        for cell_id, cell in json.loads(path.read_text(encoding="utf-8"))["cells"].items():
+            for run in cell["runs"]:
+                if run["status"] == "done" and cell["config"] is not None:
+                    recorded[cell_id, run["seed"]] = (cell["config"], run)
+    return recorded
+
+
+def recorded_run(cell: Cell, seed: int, quick: bool, recorded: Recorded) -> dict[str, Any] | None:
+    """The record of the cell's run for ``seed`` in the JSON files (status done), a stale one if
+    it was recorded under another configuration than the cell's, or None if none is recorded."""
+    if (cell.id, seed) not in recorded:
+        return None
+    config, run = recorded[cell.id, seed]
+    found, wanted = _flat(config), _flat(cell_config(cell, quick))
+    for key in sorted(set(found) | set(wanted)):
+        if found.get(key) != wanted.get(key):
+            difference = f"{key} was {found.get(key)!r}, {wanted.get(key)!r} in the cell"
+            return {"seed": seed, "status": "stale", "error": f"recorded with another configuration ({difference})"}
+    return run
+
+
+def read_run(run: Path, seed: int, config: Config, recorded: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A finished run's record: its metrics rows, times and commits (status done), else its
+    status; ``recorded`` (from recorded_run) stands for a run directory that does not exist."""
     if not (run / METRICS_FILE).is_file():
-        return {"seed": seed, "status": "missing"}
+        return recorded if recorded is not None else {"seed": seed, "status": "missing"}
     if (difference := config_difference(run, config)) is not None:
         return {"seed": seed, "status": "stale", "error": f"made with another configuration ({difference})"}
     metrics = json.loads((run / METRICS_FILE).read_text())
@@ -410,7 +454,12 @@ def spread(values: list[float]) -> dict[str, Any]:
 
 
 def cell_document(
-    cell: Cell, seeds: list[int], quick: bool, out_root: Path, errors: dict[tuple[str, int], str]
+    cell: Cell,
+    seeds: list[int],
+    quick: bool,
+    out_root: Path,
+    errors: dict[tuple[str, int], str],
+    recorded: Recorded,
 ) -> dict[str, Any]:
     reason = unavailable_reason(cell, seeds[0], quick)
     document: dict[str, Any] = {
@@ -424,17 +473,16 @@ def cell_document(
         return {**document, "config": None, "runs": [], "summary": {}, "seeds_done": 0}
     runs = []
     for seed in seeds:
-        run = read_run(run_dir(out_root, cell, seed), seed, resolve(cell, seed, quick))
-        if run["status"] == "missing" and (cell.id, seed) in errors:
+        found = recorded_run(cell, seed, quick, recorded)
+        run = read_run(run_dir(out_root, cell, seed), seed, resolve(cell, seed, quick), found)
+        if run["status"] in ("missing", "stale") and (cell.id, seed) in errors:
             run = {"seed": seed, "status": "failed", "error": errors[cell.id, seed]}
         runs.append(run)
     done = [run for run in runs if run["status"] == "done"]
-    config = config_to_dict(resolve(cell, seeds[0], quick))
-    config["seed"] = config["data"]["seed"] = None  # each run's own seed
     rows = {row for run in done for row in run["metrics"]}
     return {
         **document,
-        "config": config,
+        "config": cell_config(cell, quick),
         "runs": runs,
         "seeds_done": len(done),
         "summary": {
@@ -469,11 +517,16 @@ def references_document(rows: list[Row], cells: dict[str, dict], seeds: list[int
 
 
 def table_document(
-    table: str, seeds: list[int], quick: bool, out_root: Path, errors: dict[tuple[str, int], str]
+    table: str,
+    seeds: list[int],
+    quick: bool,
+    out_root: Path,
+    errors: dict[tuple[str, int], str],
+    recorded: Recorded,
 ) -> dict[str, Any]:
     rows = TABLES[table](quick)
     cells = {row.cell.id: row.cell for row in rows}
-    cell_documents = {cid: cell_document(cell, seeds, quick, out_root, errors) for cid, cell in cells.items()}
+    cell_documents = {cid: cell_document(cell, seeds, quick, out_root, errors, recorded) for cid, cell in cells.items()}
     unavailable = {
         cell.kind: document["unavailable"]
         for cell, document in zip(cells.values(), cell_documents.values())
@@ -811,13 +864,19 @@ def main(argv: list[str] | None = None) -> int:
         for cell in cells.values()
         if cell.dataset in datasets and cell.kind in args.methods and unavailable_reason(cell, seed, args.quick) is None
     ]
-    tasks = [task for task in selected if not (run_dir(args.out_root, task.cell, task.seed) / METRICS_FILE).is_file()]
+    recorded = recorded_runs(results)  # read once: the files are rewritten after every run
+
+    def finished(task: Task) -> bool:
+        found = recorded_run(task.cell, task.seed, args.quick, recorded)
+        return read_run(run_dir(args.out_root, task.cell, task.seed), task.seed, task.config, found)["status"] == "done"
+
+    tasks = [task for task in selected if not finished(task)]
     runner = run_cli_in_process if args.quick else run_cli_in_subprocess
     errors: dict[tuple[str, int], str] = {}
     launched = {"trained": 0, "resumed": 0, "restarted": 0, "failed": 0}
 
     def write_all() -> dict[str, Any]:
-        documents = (table_document(table, seeds, args.quick, args.out_root, errors) for table in tables)
+        documents = (table_document(table, seeds, args.quick, args.out_root, errors, recorded) for table in tables)
         return {document["table"]: write_table(document, results) for document in documents}
 
     def train_task(task: Task) -> str:
@@ -853,7 +912,7 @@ def main(argv: list[str] | None = None) -> int:
         "results": str(results),
         "out_root": str(args.out_root),
         "launched": launched,
-        "read": len(selected) - len(tasks),  # finished before this invocation: read, not trained
+        "read": len(selected) - len(tasks),  # finished before this invocation (a run directory or a record)
         "tables": documents,
     }
     print(json.dumps(summary, indent=1, ensure_ascii=False))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -236,3 +237,44 @@ def test_a_second_quick_invocation_reads_every_run_and_trains_none(
     (quick_root / "results" / "table3.md").write_text("edited by hand\n", encoding="utf-8")
     _main(capsys, "--out-root", quick_root, "--quick", "--render-only")
     assert (quick_root / "results" / "table3.md").read_text(encoding="utf-8") == markdown["3"]
+
+
+@pytest.mark.slow
+def test_runs_recorded_in_the_json_are_not_trained_again_unless_their_configuration_changed(
+    quick_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The JSON files travel with the repository, the run directories do not: a machine with
+    the files alone continues the tables where they stand."""
+    results = quick_root / "results"
+    if not (results / "table3.json").exists():
+        _main(capsys, "--out-root", quick_root, "--quick")
+    elsewhere = quick_root.parent / f"{quick_root.name}-elsewhere"
+    shutil.copytree(results, elsewhere / "results")  # another machine: the files, no run directory
+    before = (elsewhere / "results" / "table3.json").read_text(encoding="utf-8")
+    printed = _main(capsys, "--out-root", elsewhere, "--quick")
+    assert printed["launched"] == {"trained": 0, "resumed": 0, "restarted": 0, "failed": 0} and printed["read"] > 0
+    assert (
+        json.loads((elsewhere / "results" / "table3.json").read_text(encoding="utf-8"))["cells"]
+        == json.loads(before)["cells"]
+    )
+
+    # A cell whose configuration has changed since its run was recorded is trained again.
+    document = json.loads(before)
+    document["cells"]["gridworld-bc-fedavg"]["config"]["federation"]["lr"] = 0.5
+    (elsewhere / "results" / "table3.json").write_text(json.dumps(document), encoding="utf-8")
+    printed = _main(capsys, "--out-root", elsewhere, "--quick")
+    assert printed["launched"]["trained"] == 1
+    assert (elsewhere / "gridworld-bc-fedavg" / "seed0" / METRICS_FILE).is_file()
+    assert [p.parent.parent.name for p in elsewhere.glob(f"*/seed0/{METRICS_FILE}")] == ["gridworld-bc-fedavg"]
+
+
+def test_a_recorded_run_with_another_configuration_is_stale() -> None:
+    cell, _ = _quick_cell_config()
+    config = paper_tables.cell_config(cell, True)
+    run = {"seed": 0, "status": "done", "metrics": {}}
+    assert paper_tables.recorded_run(cell, 0, True, {(cell.id, 0): (config, run)}) is run
+    assert paper_tables.recorded_run(cell, 1, True, {(cell.id, 0): (config, run)}) is None
+    changed = json.loads(json.dumps(config))
+    changed["model"]["hidden"] = 7
+    stale = paper_tables.recorded_run(cell, 0, True, {(cell.id, 0): (changed, run)})
+    assert stale is not None and stale["status"] == "stale" and "model.hidden was 7" in stale["error"]
