@@ -21,9 +21,14 @@ and
    (``model.discount``) minus its mean over the batch's steps (the baseline), divided by
    their standard deviation.
 
-Under DP (GAIL only) ``fedskill.dp_client.PrivateTrainer`` runs the same three parts with
-DP-SGD on the discriminator's expert term (``expert_unit_losses``), the one that reads
-the site's data.
+Under DP ``fedskill.dp_client.PrivateTrainer`` runs the same three parts with DP-SGD on
+the discriminators' terms that read the site's data (``discriminator_unit_losses``), per
+privacy unit: GAIL's D learns every unit as the expert's; ACIL's D learns a positive unit
+as the expert's and its C a negative unit as "not the policy's". Without DP, ACIL's C
+draws its negative steps at random from the site's negatives, as many as the batch has
+expert steps; under DP the negative units of each Poisson sample take their place, so
+that each trajectory is in one term of one step's sample at most, as the accountant
+assumes.
 
 The three losses touch disjoint parameters (the rewards are detached), so one Adam step on
 their sum is the three updates at once, the policy's with its own, smaller step
@@ -201,9 +206,16 @@ def discriminator_inputs(model: GAILModel, batch: UnitBatch) -> torch.Tensor:
     return model.discriminator_input(batch.windows[..., -1, :], batch.actions)
 
 
-def expert_unit_losses(logits: torch.Tensor, batch: UnitBatch) -> torch.Tensor:
-    """DP-SGD's per-unit term (U,): the mean over each unit's real steps of D's logistic loss
-    for the label "expert", from D's logits at every step slot (R, S, m)."""
+def discriminator_unit_losses(logits: torch.Tensor, batch: UnitBatch) -> torch.Tensor:
+    """DP-SGD's per-unit term (U,): the mean over each unit's real steps of a logistic loss,
+    from ``model.discriminators()``'s logits at every step slot (R, S, m, n). GAIL (n = 1):
+    D's for the label "expert". ACIL (n = 2): that of D for a positive unit's steps, and
+    that of C for the label "not the policy's" for a negative unit's."""
+    per_step = F.softplus(-logits[..., 0])  # -log sigmoid(x) = softplus(-x)
+    if logits.shape[-1] == 2:
+        assert batch.negative is not None, "ACIL's batches say which slots hold negative segments"
+        negative = batch.negative[..., None].expand_as(per_step)
+        per_step = torch.where(negative, F.softplus(logits[..., 1]), per_step)  # -log(1 - sigmoid(x))
     mask = batch.step_mask.to(logits.dtype)
-    per_row = (F.softplus(-logits) * mask).flatten(1).sum(1)  # -log sigmoid(x) = softplus(-x)
+    per_row = (per_step * mask).flatten(1).sum(1)
     return batch.per_unit(per_row) / batch.per_unit(mask.flatten(1).sum(1))

@@ -420,7 +420,7 @@ def _check_data_source(data: DataConfig, source: _Source) -> None:
 
 
 def _check_model_kind(config: Config, source: _Source) -> None:
-    """The source offers what the model kind needs; DP-SGD covers every kind but ACIL."""
+    """The source offers what the model kind needs."""
     kind, data = config.model.kind, config.data
     offers = SOURCES[data.source].offers
     for need in MODEL_NEEDS.get(kind, ()):
@@ -428,12 +428,6 @@ def _check_model_kind(config: Config, source: _Source) -> None:
             flag = source.name("model.kind")
             why = MISSING_OFFER[need].format(kind=kind, flag=flag)
             raise ConfigError(f"{source}: {flag} {kind} with data.source {data.source}: {why}")
-    if kind == "acil" and config.dp.epsilon is not None:
-        raise ConfigError(
-            f"{source}: {source.name('dp.epsilon')} with {source.name('model.kind')} acil: DP-SGD is not "
-            "implemented for ACIL (its negative trajectories would need a per-trajectory term of their own); "
-            f"train it without {source.name('dp.epsilon')}, or use gail under DP"
-        )
 
 
 def _check_consistency(config: Config, source: _Source) -> None:

@@ -18,7 +18,9 @@ The loss in DP mode (every data-dependent term a sum of per-unit terms; docs/dp.
 
 with l2 = ``dp.evidence_weight`` (``dp_loss_settings``). A model kind without prototypes
 (bc, convbc) has l(u) = mean_{steps of u} CE and no L_d. GAIL's DP-SGD step trains its
-discriminator, l(u) = mean_{steps of u} -log D(s, a) (``PrivateTrainer._adversarial_steps``).
+discriminator, l(u) = mean_{steps of u} -log D(s, a); ACIL's trains both of its
+discriminators, l(u) = mean_{steps of u} -log D(s, a) for a positive unit and
+mean_{steps of u} -log(1 - C(s, a)) for a negative one (``PrivateTrainer._adversarial_steps``).
 
 B is the *expected* number of units per batch, a constant. l(u) is the mean-reduction
 loss of the paper (without L_d) on a batch made of u alone; each term is normalised by
@@ -43,7 +45,7 @@ from tqdm import tqdm
 from fedskill.adversarial import (
     Rollouts,
     discriminator_inputs,
-    expert_unit_losses,
+    discriminator_unit_losses,
     generated_loss,
     policy_loss,
     roll_out,
@@ -118,10 +120,11 @@ PRIVACY_UNITS: dict[str, PrivacyUnit] = {
 def unit_losses(output: ModelOutput | torch.Tensor, batch: UnitBatch, config: LossConfig) -> torch.Tensor:
     """l(u) for every unit u of the batch, shape (U,): its L_im + l1 L_c + l2 L_e, each
     mean-reduced over the unit's own steps, segments and the k prototypes (L_im alone for
-    a model without prototypes). For GAIL, whose DP-SGD differentiates the discriminator
-    (``output``: its logits at every step slot), the expert term of D's loss."""
+    a model without prototypes). For GAIL and ACIL, whose DP-SGD differentiates the
+    discriminators (``output``: their logits at every step slot), the terms of their losses
+    that read the site's data."""
     if isinstance(output, torch.Tensor):
-        return expert_unit_losses(output, batch)
+        return discriminator_unit_losses(output, batch)
     per_unit = batch.per_unit
     imitation = per_unit(imitation_loss(output, batch)) / per_unit(per_row_sum(batch.step_mask))
     if output.distance is None:
@@ -152,7 +155,7 @@ def data_independent_loss(
     return loss
 
 
-UnitLosses = Callable[[Any, UnitBatch, LossConfig], torch.Tensor]  # the model's output, or GAIL's D logits
+UnitLosses = Callable[[Any, UnitBatch, LossConfig], torch.Tensor]  # the model's output, or discriminator logits
 
 
 def unit_gradients(
@@ -162,10 +165,10 @@ def unit_gradients(
     clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
     only for the self-test's negative controls; None is the trainer's own ``unit_losses``."""
     loss = unit_losses if losses is None else losses
-    if isinstance(model, GAILModel):  # only the discriminator reads the site's data (fedskill.adversarial)
+    if isinstance(model, GAILModel):  # only the discriminators read the site's data (fedskill.adversarial)
         inputs = discriminator_inputs(model, batch)
         return per_unit_gradients(
-            model.discriminator, inputs, lambda logits: loss(logits.squeeze(-1), batch, config), batch.continues
+            model.discriminators(), inputs, lambda logits: loss(logits, batch, config), batch.continues
         )
     return per_unit_gradients(model, batch.windows, lambda output: loss(output, batch, config), batch.continues)
 
@@ -261,7 +264,7 @@ class PrivateTrainer:
             return None
         config, engine = self.config, self.engine
         dp, fed = config.dp, config.federation
-        rng = round_generators(config.seed, round_index, self.client.id)  # Gumbel noise, GAIL's rollouts
+        rng = round_generators(config.seed, round_index, self.client.id)  # Gumbel noise, the rollouts
         set_shared_vector(model, global_shared)
         model.load_prototypes(self.client.prototypes)
         anchor = [p.detach().clone() for p in shared_parameters(model)]
@@ -299,15 +302,16 @@ class PrivateTrainer:
         start: dict[torch.nn.Parameter, torch.Tensor],
         on_step: Callable[[float], None],
     ) -> int:
-        """GAIL's round under DP: each step, a DP-SGD step of the discriminator, whose
-        expert term is the only one to read the site's data (per-trajectory units, clipped
-        and noised); its term on the policy's rollouts, which read no site data, is added
-        after the noise, with FedProx's on the discriminator. Then a plain step of the
-        policy on the rollouts' reward from the discriminator: post-processing."""
+        """GAIL's and ACIL's round under DP: each step, a DP-SGD step of the discriminators,
+        whose terms on the site's units are the only ones to read its data (per unit, clipped
+        and noised); their terms on the policy's rollouts, which read no site data, are added
+        after the noise, with FedProx's on the discriminators. Then a plain step of the
+        policy on the rollouts' reward from the discriminators: post-processing."""
         config, engine, client = self.config, self.engine, self.client
-        assert client.dynamics is not None, "the configuration check refuses gail on a source without dynamics"
+        assert client.dynamics is not None, "the configuration check refuses gail and acil without dynamics"
         dp, fed = config.dp, config.federation
-        discriminator = list(model.discriminator.parameters())
+        discriminators = model.discriminators()
+        discriminator = list(discriminators.parameters())
         policy = list(model.policy.parameters())
 
         def proximal_term(params: list[torch.nn.Parameter]) -> torch.Tensor:
@@ -325,7 +329,7 @@ class PrivateTrainer:
             latest[:] = [roll_out(model, client.dynamics, config.model.rollouts, rng)]
             batch = self.unit.batch(client.train_segments, engine.sample_units(self.n_units))
             grads, unit_losses = unit_gradients(model, loss_config, batch)
-            set_grad_samples(model.discriminator, grads)
+            set_grad_samples(discriminators, grads)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             engine.spend(1)  # counted as soon as taken, before anything can be released

@@ -246,6 +246,18 @@ class GAILModel(ImitationModel):
         """A discriminator's logit (N,) for steps (N, d) and their actions (N,)."""
         return discriminator(self.discriminator_input(states, actions)).squeeze(-1)
 
+    def discriminators(self) -> nn.Module:
+        """The networks that read the site's data, as one module whose output holds each
+        one's logit (..., 1 for GAIL's D; 2 for ACIL's D and C): what DP-SGD trains."""
+        return self.discriminator
+
+
+class StackedLogits(nn.ModuleList):
+    """Networks of one input, called together: their logits side by side (..., n)."""
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return torch.cat([network(inputs) for network in self], dim=-1)
+
 
 class ACILModel(GAILModel):
     """ACIL (paper section 4.2.1; Wang et al., 2020): GAIL, and a second, cooperative
@@ -254,6 +266,11 @@ class ACILModel(GAILModel):
     def __init__(self, config: ModelConfig, window: int, state_dim: int, n_actions: int) -> None:
         super().__init__(config, window, state_dim, n_actions)
         self.cooperative_discriminator = discriminator_mlp(state_dim, config.hidden, n_actions, config.activation)
+
+    def discriminators(self) -> nn.Module:
+        # Made on each call, never an attribute: the networks' weights stay registered once,
+        # under their own names, in the model's state (the shared vector W).
+        return StackedLogits([self.discriminator, self.cooperative_discriminator])
 
 
 # ``model.kind`` -> its class (fedskill.config.ModelKind names the same; a test keeps them equal).

@@ -21,7 +21,7 @@ from typing import Iterator, Sequence
 import numpy as np
 import torch
 
-from fedskill.data.types import Trajectory
+from fedskill.data.types import DIED, Trajectory
 from fedskill.data.windows import step_windows
 from privacy.dp.grad_sample import rows_to_units
 
@@ -34,6 +34,7 @@ class SegmentSet:
     actions: np.ndarray  # (N, m) int64, 0 where the step is padding
     step_mask: np.ndarray  # (N, m) bool, False for steps past a short last segment
     unit_offsets: np.ndarray  # (n_trajectories + 1,) segments of trajectory j: [o[j], o[j+1])
+    negative: np.ndarray  # (N,) bool: the segment's trajectory is a negative one (outcome DIED)
 
     @property
     def n_segments(self) -> int:
@@ -65,6 +66,7 @@ class UnitBatch:
     actions: torch.Tensor  # (R, S, m) long
     step_mask: torch.Tensor  # (R, S, m) bool
     continues: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))  # (R - U,)
+    negative: torch.Tensor | None = None  # (R, S) bool: the slot's segment is of a negative trajectory
 
     @property
     def n_units(self) -> int:
@@ -90,7 +92,7 @@ def segment_trajectories(trajectories: Sequence[Trajectory], m: int) -> SegmentS
         raise ValueError(f"segment length must be at least 1, got {m}")
     if not trajectories:
         raise ValueError("no trajectories to segment")
-    windows, actions, masks, counts = [], [], [], []
+    windows, actions, masks, counts, negative = [], [], [], [], []
     for trajectory in trajectories:
         n_steps = len(trajectory)
         n_segments = -(-n_steps // m)
@@ -104,11 +106,13 @@ def segment_trajectories(trajectories: Sequence[Trajectory], m: int) -> SegmentS
         actions.append(a.reshape(n_segments, m))
         masks.append(mask.reshape(n_segments, m))
         counts.append(n_segments)
+        negative.append(np.full(n_segments, trajectory.outcome == DIED))
     return SegmentSet(
         windows=np.concatenate(windows),
         actions=np.concatenate(actions),
         step_mask=np.concatenate(masks),
         unit_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        negative=np.concatenate(negative),
     )
 
 
@@ -118,6 +122,7 @@ def segment_batch(segments: SegmentSet, index: np.ndarray) -> UnitBatch:
         windows=torch.from_numpy(segments.windows[index][:, None]),
         actions=torch.from_numpy(segments.actions[index][:, None]),
         step_mask=torch.from_numpy(segments.step_mask[index][:, None]),
+        negative=torch.from_numpy(segments.negative[index][:, None]),
     )
 
 
@@ -147,6 +152,7 @@ def trajectory_batch(segments: SegmentSet, trajectories: np.ndarray, row_width: 
         actions=torch.from_numpy(segments.actions[slots] * present[..., None]),
         step_mask=torch.from_numpy(step_mask),
         continues=torch.from_numpy(continues.astype(np.int64)),
+        negative=torch.from_numpy(segments.negative[slots] & present),
     )
 
 

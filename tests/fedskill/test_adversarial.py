@@ -1,5 +1,5 @@
 """GAIL and ACIL (fedskill.adversarial): the models, the rollouts, the rewards, learning,
-secure aggregation of every network, GAIL under DP, and the refusals. GAIL's small grid-world secure run
+secure aggregation of every network, GAIL and ACIL under DP, and the refusals. GAIL's small grid-world secure run
 shares the bc/convbc tests' fixture (tests/fedskill/test_model.py)."""
 
 import json
@@ -13,7 +13,7 @@ from fedskill.adversarial import (
     AdversarialStep,
     Rollouts,
     discriminator_inputs,
-    expert_unit_losses,
+    discriminator_unit_losses,
     rewards_to_go,
     roll_out,
 )
@@ -185,19 +185,7 @@ def test_a_config_file_naming_acil_on_the_gridworld_names_its_key(run_cli, tmp_p
     assert result.returncode == 2 and result.stderr.startswith(f"error: {path}: 'model.kind' acil with data.source")
 
 
-@pytest.mark.needs_mdp
-def test_dp_is_refused_for_acil(run_cli, tmp_path):
-    run = tmp_path / "run"
-    (tmp_path / "sepsis.yaml").write_text("data: {source: sepsis, segment_length: 4}\n")
-    _refused(
-        run_cli("train", "--config", tmp_path / "sepsis.yaml", "--model", "acil", "--epsilon", 8, "--out", run),
-        run,
-        "--epsilon with --model acil: DP-SGD is not implemented for ACIL (its negative trajectories would need a "
-        "per-trajectory term of their own); train it without --epsilon, or use gail under DP",
-    )
-
-
-# --- GAIL under DP: DP-SGD on the discriminator's expert term --------------------------------
+# --- GAIL and ACIL under DP: DP-SGD on the discriminators' terms that read the data -----------
 
 
 @pytest.mark.usefixtures("one_thread")
@@ -217,8 +205,8 @@ def test_gails_per_trajectory_gradients_are_each_trajectorys_own():
     assert set(grads) == {name for name, _ in model.discriminator.named_parameters()}
     for unit in range(4):
         alone = trajectory_batch(segments, np.array([unit]), 8)
-        logits = model.discriminator(discriminator_inputs(model, alone)).squeeze(-1)
-        loss = expert_unit_losses(logits, alone).sum()
+        logits = model.discriminator(discriminator_inputs(model, alone))
+        loss = discriminator_unit_losses(logits, alone).sum()
         states, actions = torch.from_numpy(trajectories[unit].states), torch.from_numpy(trajectories[unit].actions)
         expected = torch.nn.functional.softplus(-model.logit(model.discriminator, states, actions)).mean()
         assert torch.allclose(loss, expected) and torch.allclose(losses[unit], expected)
@@ -226,6 +214,39 @@ def test_gails_per_trajectory_gradients_are_each_trajectorys_own():
             model.discriminator.named_parameters(), torch.autograd.grad(loss, list(model.discriminator.parameters()))
         ):
             assert torch.allclose(grads[name][unit], g, atol=1e-6), (unit, name)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_acils_per_trajectory_gradients_train_d_on_positives_and_c_on_negatives():
+    """ACIL's DP term: a positive unit's gradient is D's expert term alone (none on C), a
+    negative unit's is C's "not the policy's" term alone (none on D), each equal to
+    autograd on that trajectory alone; the policy reads no data."""
+    model = _model("acil")
+    assert isinstance(model, ACILModel)
+    rng = np.random.default_rng(1)
+    outcomes = (SURVIVED, DIED, SURVIVED, DIED)
+    trajectories = [
+        Trajectory(i, rng.random((n, STATE_DIM)).astype(np.float32), rng.integers(4, size=n), outcome=o)
+        for i, (n, o) in enumerate(zip((3, 9, 5, 2), outcomes))
+    ]
+    segments = segment_trajectories(trajectories, 2)
+    batch = trajectory_batch(segments, np.arange(4), 2)  # the 9-step negative one continues in extra rows
+    assert len(batch.continues) > 0
+    grads, losses = unit_gradients(model, LossConfig(), batch)
+    networks = {"0": model.discriminator, "1": model.cooperative_discriminator}
+    assert {name.split(".")[0] for name in grads} == set(networks)
+    for unit, outcome in enumerate(outcomes):
+        states, actions = torch.from_numpy(trajectories[unit].states), torch.from_numpy(trajectories[unit].actions)
+        trained, idle = ("0", "1") if outcome == SURVIVED else ("1", "0")
+        logit = model.logit(networks[trained], states, actions)
+        expected = torch.nn.functional.softplus(-logit if outcome == SURVIVED else logit).mean()
+        assert torch.allclose(losses[unit], expected)
+        for (name, _), g in zip(
+            networks[trained].named_parameters(),
+            torch.autograd.grad(expected, list(networks[trained].parameters())),
+        ):
+            assert torch.allclose(grads[f"{trained}.{name}"][unit], g, atol=1e-6), (unit, name)
+        assert all(not grads[f"{idle}.{name}"][unit].any() for name, _ in networks[idle].named_parameters())
 
 
 # --- ACIL on sepsis: it learns, through secure aggregation -----------------------------------

@@ -181,19 +181,30 @@ def test_a_baseline_run_passes_the_audit_and_reports_but_cannot_be_explained(sec
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("kind", "algorithm"), [("bc", "fedavg"), ("convbc", "fedprox"), ("gail", "fedprox")])
+@pytest.mark.parametrize(
+    ("kind", "algorithm"),
+    [
+        ("bc", "fedavg"),
+        ("convbc", "fedprox"),
+        ("gail", "fedprox"),
+        pytest.param("acil", "fedavg", marks=pytest.mark.needs_mdp),
+    ],
+)
 @pytest.mark.usefixtures("one_thread")
 def test_a_dp_baseline_run_spends_at_most_its_epsilon_and_passes_the_audit(kind, algorithm, run_cli, tmp_path):
     """--model and --epsilon 8 through the CLI: DP-SGD on the per-trajectory term that reads
-    the data (bc, convbc: the imitation loss; gail: the discriminator's expert term), the
-    self-test with the control that applies, and the same accounting as FedSkill's; with
-    FedAvg there is no data-independent term, with FedProx its proximal term (and for gail
-    the discriminator's term on its rollouts)."""
+    the data (bc, convbc: the imitation loss; gail: the discriminator's expert term; acil:
+    that on the positive trajectories and its cooperative discriminator's on the negative
+    ones, on sepsis, the source with negatives), the self-test with the control that
+    applies, and the same accounting as FedSkill's; with FedAvg there is no data-independent
+    term for bc, with FedProx its proximal term (and for gail and acil the discriminators'
+    terms on their rollouts)."""
+    sepsis = {"source": "sepsis", "segment_length": 4, "sepsis": {"n_trajectories": 610}}
     path = tmp_path / "c.yaml"
     path.write_text(
         yaml.safe_dump(
             {
-                "data": {"n_trajectories": 610},
+                "data": sepsis if kind == "acil" else {"n_trajectories": 610},
                 "federation": {"clients": 3, "rounds": 2, "local_epochs": 1, "batch_size": 64, "algorithm": algorithm},
                 "dp": {"epsilon": 8.0, "expected_batch_units": 32.0},  # the sampling rate needs an epsilon
             }

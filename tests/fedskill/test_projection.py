@@ -19,6 +19,7 @@ def test_projection_picks_the_nearest_training_segment_by_brute_force():
         actions=np.zeros((n, m), dtype=np.int64),
         step_mask=mask,
         unit_offsets=np.arange(n + 1),
+        negative=np.zeros(n, dtype=bool),
     )
     projection = project_prototypes(model, segments)
     reps = segment_representations(model, segments)
