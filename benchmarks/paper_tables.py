@@ -539,7 +539,6 @@ def table_document(
         "generated_with_commit": git_commit(),
         "quick": quick,
         "seeds": seeds,
-        "out_root": str(out_root),
         "machine": {"cpu_count": os.cpu_count(), "architecture": platform.machine()},
         "unavailable_methods": unavailable,
         "rows": [
@@ -725,6 +724,45 @@ def _standing(
     return f"{mine:.4f}", f"{label} {best:.4f}", f"{mine - best:+.4f}", f"{rank} of {ranked}"
 
 
+def _seed_values(document: dict[str, Any], row: dict[str, Any], metric: str) -> dict[int, float]:
+    """The row's figure for ``metric`` of every finished seed."""
+    runs = document["cells"][row["cell"]]["runs"]
+    return {run["seed"]: run["metrics"][row["average"]][metric] for run in runs if run["status"] == "done"}
+
+
+def _dp_cost_lines(document: dict[str, Any]) -> list[str]:
+    """Each epsilon-8 row against the same method without DP: what the privacy costs."""
+    lines = [
+        "",
+        f"## What epsilon {DP_EPSILON:g} costs",
+        "",
+        f"Each method at epsilon {DP_EPSILON:g} against itself without DP (the same FedAvg cell, "
+        f"secure aggregation in both), means over the seeds both have (n, when fewer than "
+        f"{len(document['seeds'])}); a negative change: DP costs that much.",
+        "",
+        "| Dataset | Method | " + " | ".join(f"{METRIC_NAMES[m]} no DP → DP (change)" for m in METRICS) + " |",
+        "|---|---|" + "---|" * len(METRICS),
+    ]
+    by_label = {
+        (document["cells"][r["cell"]]["dataset"], r["label"]): r for r in document["rows"] if r["group"] == "methods"
+    }
+    for row in (r for r in document["rows"] if r["group"] == "dp"):
+        dataset = document["cells"][row["cell"]]["dataset"]
+        plain = by_label[dataset, row["label"].removesuffix(f", epsilon {DP_EPSILON:g}")]
+        figures = []
+        for metric in METRICS:
+            private, public = (_seed_values(document, r, metric) for r in (row, plain))
+            seeds = sorted(set(private) & set(public))
+            if not seeds:
+                figures.append("missing")
+                continue
+            before, after = (statistics.fmean(values[s] for s in seeds) for values in (public, private))
+            count = "" if len(seeds) == len(document["seeds"]) else f", n = {len(seeds)}"
+            figures.append(f"{before:.4f} → {after:.4f} ({after - before:+.4f}{count})")
+        lines.append(f"| {DATASET_NAMES[dataset]} | {plain['label']} | {' | '.join(figures)} |")
+    return lines
+
+
 def render_table3(document: dict[str, Any]) -> str:
     lines = _intro(document)
     lines += [
@@ -747,7 +785,8 @@ def render_table3(document: dict[str, Any]) -> str:
         lines += [_row_line(r, document) for r in rows if r["group"] == "dp"]
     if "gridworld" in datasets:
         lines += ["", "ACIL needs negative trajectories, which the grid-world does not have (as in the paper)."]
-    lines += _standing_lines(document) + _missing_lines(document) + _provenance_lines(document)
+    lines += _standing_lines(document) + _dp_cost_lines(document)
+    lines += _missing_lines(document) + _provenance_lines(document)
     return "\n".join(lines) + "\n"
 
 

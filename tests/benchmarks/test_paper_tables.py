@@ -117,6 +117,21 @@ def test_a_changed_figure_changes_the_markdown() -> None:
     assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 | 2 of 2 |" in after
 
 
+def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_both_have() -> None:
+    document = _document()
+    document["rows"].append({**_row("BC_Avg, epsilon 8", "sepsis-bc-eps8"), "group": "dp"})
+    plain = document["cells"]["sepsis-bc"]
+    for run, jaccard in zip(plain["runs"], (0.50, 0.52, 0.54, 0.56, 0.58)):
+        run["metrics"] = {"global": {"jaccard": jaccard, "mi_auc": 0.8, "ma_auc": 0.7}}
+    private = _cell("bc", (0.45, 0.01, 2))
+    for run, jaccard in zip(private["runs"], (0.40, 0.44)):  # seeds 0 and 1 only
+        run["metrics"] = {"global": {"jaccard": jaccard, "mi_auc": 0.75, "ma_auc": 0.7}}
+    document["cells"]["sepsis-bc-eps8"] = private
+    text = paper_tables.render(document)
+    # Seeds 0 and 1: 0.51 without DP, 0.42 with it.
+    assert "| Sepsis | BC_Avg | 0.5100 → 0.4200 (-0.0900, n = 2) | 0.8000 → 0.7500 (-0.0500, n = 2) |" in text
+
+
 def test_table_4_renders_its_rows_and_the_reference() -> None:
     document = {**_document(), "table": "4", "title": "Table 4: test"}
     document["rows"] = [_row("Based Model", "sepsis-fedskill", "local", paper=paper_tables.PAPER_TABLE4["Based Model"])]
