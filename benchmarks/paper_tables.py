@@ -488,10 +488,16 @@ def cell_document(
         "summary": {
             row: {m: spread([run["metrics"][row][m] for run in done]) for m in METRICS} for row in sorted(rows)
         },
-        "wall_s": spread([run["wall_s"] for run in done if run["wall_s"] is not None]),
-        "cpu_s": spread([run["cpu_s"] for run in done if run["cpu_s"] is not None]),
+        "wall_s": spread([run["wall_s"] for run in timed_whole(done)]),
+        "cpu_s": spread([run["cpu_s"] for run in timed_whole(done)]),
         "git_commits": sorted({commit for run in done for commit in run["git_commits"]}),
     }
+
+
+def timed_whole(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The finished runs whose times are a whole run's: a resumed run's are those of its last
+    part only (an interrupted part leaves no times)."""
+    return [run for run in runs if run.get("wall_s") is not None and run.get("how") != "resumed"]
 
 
 def references_document(rows: list[Row], cells: dict[str, dict], seeds: list[int]) -> dict[str, Any]:
@@ -574,10 +580,15 @@ def _paper(row: dict[str, Any], metric: str) -> str:
 
 
 def _wall(cell: dict[str, Any]) -> str:
-    wall = cell.get("wall_s")
-    if not wall or wall["n"] == 0:
-        return "—"
-    return f"{wall['mean']:.0f} s (CPU {cell['cpu_s']['mean']:.0f} s)"
+    """Mean wall and CPU seconds of the cell's runs timed whole, and how many they are when
+    fewer than the finished ones (the others were resumed)."""
+    runs = timed_whole([run for run in cell["runs"] if run["status"] == "done"])
+    if not runs:
+        return "— (resumed)" if cell["seeds_done"] else "—"
+    text = (
+        f"{statistics.fmean(r['wall_s'] for r in runs):.0f} s (CPU {statistics.fmean(r['cpu_s'] for r in runs):.0f} s)"
+    )
+    return text if len(runs) == cell["seeds_done"] else f"{text}, {len(runs)} of {cell['seeds_done']} timed whole"
 
 
 def _row_line(row: dict[str, Any], document: dict[str, Any]) -> str:

@@ -37,7 +37,10 @@ def _summary(mean: float, std: float | None, n: int) -> dict:
 def _cell(kind: str, jaccard: tuple[float, float | None, int], unavailable: str | None = None) -> dict:
     mean, std, n = jaccard
     summary = {"jaccard": _summary(mean, std, n), "mi_auc": _summary(0.8, 0.001, n), "ma_auc": _summary(0.7, None, n)}
-    runs = [{"seed": s, "status": "done", "git_commits": ["abc"]} for s in range(n)]
+    runs = [
+        {"seed": s, "status": "done", "git_commits": ["abc"], "wall_s": 150.0, "cpu_s": 140.0, "how": "trained"}
+        for s in range(n)
+    ]
     runs += [{"seed": s, "status": "failed", "error": "boom"} for s in range(n, 5)] if unavailable is None else []
     return {
         "dataset": "sepsis",
@@ -92,6 +95,11 @@ def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
     bc = next(line for line in lines if line.startswith("| BC_Avg |"))
     assert "| 0.5000 ± 0.0100 | 0.5263 ± 0.0011 |" in bc and "| 0.7000 | 0.7640 ± 0.0002 |" in bc  # no std of one
     assert "| 5/5 | 150 s (CPU 140 s) |" in bc
+    # A resumed run's times are its last part's: left out of the mean, and said.
+    document = _document()
+    document["cells"]["sepsis-bc"]["runs"][0].update(how="resumed", wall_s=10.0, cpu_s=5.0)
+    resumed = paper_tables.render(document)
+    assert "| 5/5 | 150 s (CPU 140 s), 4 of 5 timed whole |" in resumed
     fedskill = next(line for line in lines if line.startswith("| FedSkill |"))
     assert "| 0.5200 ± 0.0020 (2/5) | 0.5511 ± 0.0013 |" in fedskill and "| 2/5 |" in fedskill
     assert "| GAIL_Avg | FedAvg | unavailable | 0.5303 ± 0.0012 |" in text
