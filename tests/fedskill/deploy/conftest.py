@@ -111,7 +111,7 @@ def processes_with_environment(entry: str) -> list[int]:
     return found
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")  # a function of no state: module fixtures use it too
 def left_behind():
     """Live processes of the federation whose runtime is ``OUT/flower``: every process of it
     (SuperLink, SuperNodes, SuperExecs, ServerApp and ClientApp processes) inherits FLWR_HOME

@@ -1,10 +1,25 @@
 """`fedskill-secure train --engine flower`: the server and three sites as separate processes on
 Flower's deployment runtime train the same model as the simulation, the server's directory
-holds none of a site's secrets, and no process is left behind."""
+holds none of a site's secrets, and no process is left behind.
+
+One flower run serves every test, and it is a stopped and resumed one: the launcher is
+stopped (SIGTERM) once round 1 is logged, which must end every process of the federation,
+and `train --engine flower --resume` continues the server from its checkpoint and each site
+from its own. That it then ends exactly as the uninterrupted simulation shows both the
+engine and its resume (training the run a second time, uninterrupted, would double the
+cost of these tests and show nothing more: round 1 is an uninterrupted flower round)."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -13,6 +28,7 @@ from audit.ledger import read_entries, scan_ledger, verify_chain
 from audit.matching import Needles
 from audit.schema import (
     ACCOUNTANT_FILE,
+    CHECKPOINTS_DIR,
     LEDGER_FILE,
     METRICS_FILE,
     PROJECTION_FILE,
@@ -20,22 +36,72 @@ from audit.schema import (
     SERVER_VIEW_DIR,
     TRAINING_CURVES_FILE,
     LedgerKind,
+    checkpoint_name,
 )
 from fedskill.deploy.launch import SERVER_DIR, SITES_DIR
 from fedskill.deploy.secrets_scan import find_site_secrets, site_secrets
 from fedskill.deploy.secrets_scan import main as secrets_scan_main
+from fedskill.deploy.training import ROUNDS_LOG, RUNTIME_DIR
 
 pytestmark = pytest.mark.slow
 
+ROOT = Path(__file__).resolve().parents[3]
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """The launcher stopped after round 1, and what its OUT directory held then."""
+
+    process: subprocess.CompletedProcess
+    left_behind: list[int]  # processes of the federation alive after the launcher ended
+    checkpoints: list[str]  # the server's checkpoint files
+
+
+def _stop_after_round_1(out: Path, config_file: Path, left_behind: Callable[[Path], list[int]]) -> Stopped:
+    """Run the launcher as its own process and send it SIGTERM once round 1 is logged."""
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "fedskill.cli", "train", "--engine", "flower", "--config", config_file, "--out", out],
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    log = out / SERVER_DIR / RUNTIME_DIR / ROUNDS_LOG
+    deadline = time.monotonic() + 600
+    while not (log.exists() and log.read_text().count("\n") >= 1) and launcher.poll() is None:
+        assert time.monotonic() < deadline, "round 1 did not end within 600 s"
+        time.sleep(0.5)
+    launcher.send_signal(signal.SIGTERM)
+    stdout, stderr = launcher.communicate(timeout=180)
+    checkpoints = sorted(p.name for p in (out / SERVER_DIR / CHECKPOINTS_DIR).iterdir())
+    return Stopped(
+        subprocess.CompletedProcess(launcher.args, launcher.returncode, stdout, stderr), left_behind(out), checkpoints
+    )
+
 
 @pytest.fixture(scope="module")
-def out(tmp_path_factory, simulated):
-    """TINY trained by `train --engine flower`: its OUT directory."""
+def stopped_and_resumed(tmp_path_factory, simulated, left_behind) -> tuple[Path, Stopped]:
+    """TINY trained by `train --engine flower`, stopped after round 1 and resumed: its OUT
+    directory, and what the stop left."""
     from fedskill.cli import main
 
     out = tmp_path_factory.mktemp("engines") / "flower"
-    assert main(["train", "--engine", "flower", "--config", str(simulated.config_file), "--out", str(out)]) == 0
-    return out
+    stopped = _stop_after_round_1(out, simulated.config_file, left_behind)
+    assert stopped.process.returncode == 130, stopped.process.stderr
+    assert main(["train", "--engine", "flower", "--resume", str(out)]) == 0
+    return out, stopped
+
+
+@pytest.fixture(scope="module")
+def out(stopped_and_resumed) -> Path:
+    return stopped_and_resumed[0]
+
+
+def test_a_stopped_launcher_ends_every_process_and_prints_the_resume_command(stopped_and_resumed):
+    out, stopped = stopped_and_resumed
+    assert f"train --engine flower --resume {out}" in stopped.process.stderr
+    assert stopped.left_behind == []
+    assert stopped.checkpoints == [checkpoint_name(1)]
 
 
 def test_both_engines_give_the_same_metrics(out, simulated):

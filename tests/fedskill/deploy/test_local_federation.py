@@ -1,7 +1,9 @@
 """The secure aggregation instance on Flower's deployment runtime: a SuperLink and three
-SuperNodes as separate processes (fedskill/deploy/). The sum is exact; a SuperNode killed
-during MaskedInput is a dropout the protocol recovers from without revealing its input;
-no process is left behind."""
+SuperNodes as separate processes (fedskill/deploy/). A SuperNode killed during MaskedInput
+is a dropout the protocol recovers from without revealing its input, and the survivors'
+sum is exact; no process is left behind. (With every site present, the training app's
+instances over the same stages are exact too: tests/fedskill/deploy/test_flower_train.py
+ends equal to the simulation.)"""
 
 from __future__ import annotations
 
@@ -51,15 +53,6 @@ def _run(federation, root: Path, name: str, stage_timeout: float) -> tuple[dict,
     return json.loads((out / "result.json").read_text()), out
 
 
-def test_three_sites_sum_exactly(federation, sites):
-    root, _, _, inputs = sites
-    result, out = _run(federation, root, "all-sites", stage_timeout=60.0)
-    assert result["status"] == "completed"
-    assert result["included"] == [0, 1, 2]
-    np.testing.assert_array_equal(np.load(out / "sum.npy"), inputs[0] + inputs[1] + inputs[2])
-    assert sorted(result["stages"]) == sorted(["advertise", "share", "masked_input", "consistency", "unmask"])
-
-
 def _kill_when_masked_input_opens(federation, out: Path, done: threading.Event) -> None:
     progress = out / "progress.jsonl"
     while not done.is_set():
@@ -82,6 +75,7 @@ def test_a_site_killed_during_masked_input_is_recovered_without_revealing_its_in
         killer.join()
     assert federation.supernodes[KILLED].popen.poll() is not None, "the SuperNode was never killed"
     assert result["status"] == "completed"
+    assert sorted(result["stages"]) == sorted(["advertise", "share", "masked_input", "consistency", "unmask"])
     survivors = [i for i in range(SITES) if i != KILLED]
     assert result["included"] == survivors
     assert result["stages"]["masked_input"]["accepted"] == survivors
