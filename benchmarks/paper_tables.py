@@ -2,7 +2,7 @@
 
     python benchmarks/paper_tables.py --out-root runs/paper-tables [--table 3|4|all]
         [--dataset gridworld|sepsis|all] [--seeds 0 1 2 3 4] [--methods bc convbc fedskill ...]
-        [--jobs N] [--quick]
+        [--jobs N] [--retrain-recorded] [--quick]
     python benchmarks/paper_tables.py --render-only
 
 Every cell of a table is one configuration: a dataset's configuration file
@@ -17,7 +17,8 @@ thread (``--jobs`` of them at a time).
 Resuming: a run whose metrics exist is read, never trained again; so is a run the committed
 docs/results JSON files already record as done, with the configuration its cell has now (run
 directories stay on the machine that trained them; the JSON files travel with the repository,
-so another machine continues the tables where they stand). An unfinished run (its
+so another machine continues the tables where they stand; --retrain-recorded trains them
+again instead, to reproduce them). An unfinished run (its
 directory holds the run's configuration, no metrics) is continued with ``train --resume``
 from its last complete round; a directory without a configuration (a run stopped before it
 wrote anything) is removed and the run starts afresh. A run directory made with a different
@@ -877,6 +878,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--methods", nargs="+", choices=METHOD_KINDS, default=list(METHOD_KINDS), help="model kinds")
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time (default 1; --quick runs one at a time)")
     parser.add_argument("--quick", action="store_true", help="smoke test: 1 seed, 1 round, tiny data")
+    parser.add_argument(
+        "--retrain-recorded",
+        action="store_true",
+        help="train again the runs the JSON files record (reproduce them) unless --out-root holds them",
+    )
     parser.add_argument("--render-only", action="store_true", help="regenerate the Markdown from the JSON files")
     return parser
 
@@ -914,7 +920,8 @@ def main(argv: list[str] | None = None) -> int:
         for cell in cells.values()
         if cell.dataset in datasets and cell.kind in args.methods and unavailable_reason(cell, seed, args.quick) is None
     ]
-    recorded = recorded_runs(results)  # read once: the files are rewritten after every run
+    # Read once: the files are rewritten after every run.
+    recorded = {} if args.retrain_recorded else recorded_runs(results)
 
     def finished(task: Task) -> bool:
         found = recorded_run(task.cell, task.seed, args.quick, recorded)

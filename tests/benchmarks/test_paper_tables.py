@@ -290,6 +290,18 @@ def test_runs_recorded_in_the_json_are_not_trained_again_unless_their_configurat
     assert (elsewhere / "gridworld-bc-fedavg" / "seed0" / METRICS_FILE).is_file()
     assert [p.parent.parent.name for p in elsewhere.glob(f"*/seed0/{METRICS_FILE}")] == ["gridworld-bc-fedavg"]
 
+    # --retrain-recorded reproduces the recorded runs: every run the out-root lacks is trained.
+    again = quick_root.parent / f"{quick_root.name}-again"
+    shutil.copytree(results, again / "results")
+    printed = _main(
+        capsys, "--out-root", again, "--quick", "--retrain-recorded", "--dataset", "gridworld", "--methods", "bc"
+    )
+    assert printed["read"] == 0 and printed["launched"]["trained"] == 2  # BC_Avg and BC_Prox
+    assert sorted(p.parent.parent.name for p in again.glob(f"*/seed0/{METRICS_FILE}")) == [
+        "gridworld-bc-fedavg",
+        "gridworld-bc-fedprox",
+    ]
+
 
 def test_a_recorded_run_with_another_configuration_is_stale() -> None:
     cell, _ = _quick_cell_config()
