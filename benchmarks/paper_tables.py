@@ -675,11 +675,6 @@ def _provenance_lines(document: dict[str, Any]) -> list[str]:
     ]
 
 
-def _our_mean(row: dict[str, Any], *, document: dict[str, Any], metric: str) -> float | None:
-    summary = document["cells"][row["cell"]]["summary"].get(row["average"], {}).get(metric)
-    return None if summary is None or summary["n"] == 0 else summary["mean"]
-
-
 def _paper_mean(row: dict[str, Any], *, metric: str) -> float | None:
     return None if row["paper"] is None else float(row["paper"][metric].split("±")[0])
 
@@ -691,11 +686,13 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
         "## Where FedSkill stands",
         "",
         "FedSkill (clustered prototypes, the clients' local models) against the best baseline (BC, GAIL, "
-        "ACIL, ConvBC under FedAvg or FedProx) of the same dataset; rank among all non-DP rows (1 = best).",
+        "ACIL, ConvBC under FedAvg or FedProx) of the same dataset; rank among all non-DP rows (1 = best). "
+        "Ours are means over the seeds that every non-DP row with a result has finished (column seeds), "
+        "so that every row is compared on the same data.",
         "",
-        "| Dataset | Metric | FedSkill | best baseline | FedSkill − best | rank "
+        "| Dataset | Metric | FedSkill | best baseline | FedSkill − best | rank | seeds "
         "| paper: FedSkill − best | paper: rank |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for dataset in DATASETS:
         rows = [
@@ -707,16 +704,26 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
             continue
         fedskill = next(r for r in rows if r["label"] == FEDSKILL.name)
         baselines = [r for r in rows if document["cells"][r["cell"]]["kind"] != "fedskill"]
+        finished = [set(seeds) for r in rows if (seeds := _seed_values(document, r, METRICS[0]))]
+        common = sorted(set.intersection(*finished)) if finished else []
         for metric in METRICS:
-            ours = functools.partial(_our_mean, document=document, metric=metric)
+            ours = functools.partial(_common_mean, document=document, metric=metric, seeds=common)
             value, best, difference, rank = _standing(fedskill, baselines, rows, ours)
             paper = functools.partial(_paper_mean, metric=metric)
             _, _, paper_difference, paper_rank = _standing(fedskill, baselines, rows, paper)
             lines.append(
                 f"| {DATASET_NAMES[dataset]} | {METRIC_NAMES[metric]} | {value} | {best} | {difference} | {rank} "
-                f"| {paper_difference} | {paper_rank} |"
+                f"| {', '.join(map(str, common)) or 'none in common'} | {paper_difference} | {paper_rank} |"
             )
     return lines
+
+
+def _common_mean(row: dict[str, Any], *, document: dict[str, Any], metric: str, seeds: list[int]) -> float | None:
+    """The row's mean over ``seeds`` (None without seeds, or for a row without a result)."""
+    values = _seed_values(document, row, metric)
+    if not seeds or not values:
+        return None
+    return statistics.fmean(values[seed] for seed in seeds)
 
 
 def _standing(

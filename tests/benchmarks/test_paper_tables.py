@@ -37,8 +37,17 @@ def _summary(mean: float, std: float | None, n: int) -> dict:
 def _cell(kind: str, jaccard: tuple[float, float | None, int], unavailable: str | None = None) -> dict:
     mean, std, n = jaccard
     summary = {"jaccard": _summary(mean, std, n), "mi_auc": _summary(0.8, 0.001, n), "ma_auc": _summary(0.7, None, n)}
+    figures = {"jaccard": mean, "mi_auc": 0.8, "ma_auc": 0.7}  # every seed's: their mean is the summary's
     runs = [
-        {"seed": s, "status": "done", "git_commits": ["abc"], "wall_s": 150.0, "cpu_s": 140.0, "how": "trained"}
+        {
+            "seed": s,
+            "status": "done",
+            "metrics": {"global": figures, "local": figures},
+            "git_commits": ["abc"],
+            "wall_s": 150.0,
+            "cpu_s": 140.0,
+            "how": "trained",
+        }
         for s in range(n)
     ]
     runs += [{"seed": s, "status": "failed", "error": "boom"} for s in range(n, 5)] if unavailable is None else []
@@ -111,8 +120,9 @@ def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_b
     text = paper_tables.render(_document())
     assert "- `sepsis-gail`: unavailable: model kind gail is missing" in text
     assert "- `sepsis-fedskill`: 2/5 seeds; seed 2 failed (boom); seed 3 failed (boom); seed 4 failed (boom)" in text
-    # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure); the paper: 0.5511 against GAIL's 0.5303.
-    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 | 1 of 2 | +0.0208 | 1 of 3 |" in text
+    # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure) over the seeds both have,
+    # FedSkill's 0 and 1; the paper: 0.5511 against GAIL's 0.5303.
+    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 | 1 of 2 | 0, 1 | +0.0208 | 1 of 3 |" in text
     assert "`abc` (7 runs)" in text
 
 
@@ -122,7 +132,10 @@ def test_a_changed_figure_changes_the_markdown() -> None:
     document["cells"]["sepsis-bc"]["summary"]["global"]["jaccard"]["mean"] = 0.6
     after = paper_tables.render(document)
     assert before != after and "| 0.6000 ± 0.0100 |" in after
-    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 | 2 of 2 |" in after
+    for run, jaccard in zip(document["cells"]["sepsis-bc"]["runs"], (0.58, 0.62, 0.1, 0.1, 0.1)):
+        run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": jaccard}}
+    # Over the seeds both have, 0 and 1: BC's 0.60, whatever its seeds 2 to 4 say.
+    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 | 2 of 2 | 0, 1 |" in paper_tables.render(document)
 
 
 def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_both_have() -> None:
