@@ -653,8 +653,12 @@ def _missing_lines(document: dict[str, Any]) -> list[str]:
             notes = [
                 f"seed {run['seed']} {run['status']}" + (f" ({run['error']})" if "error" in run else "")
                 for run in cell["runs"]
-                if run["status"] != "done"
+                if run["status"] != "done" and "error" in run
             ]
+            if missing := [
+                str(run["seed"]) for run in cell["runs"] if run["status"] == "missing" and "error" not in run
+            ]:
+                notes.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(missing)} not trained yet")
             lines.append(f"- `{cid}`: {cell['seeds_done']}/{expected} seeds; {'; '.join(notes)}")
     return ["", "## Missing cells", "", *(lines or ["None: every cell has every seed."])]
 

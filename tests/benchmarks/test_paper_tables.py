@@ -120,6 +120,11 @@ def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_b
     text = paper_tables.render(_document())
     assert "- `sepsis-gail`: unavailable: model kind gail is missing" in text
     assert "- `sepsis-fedskill`: 2/5 seeds; seed 2 failed (boom); seed 3 failed (boom); seed 4 failed (boom)" in text
+    document = _document()
+    for run in document["cells"]["sepsis-fedskill"]["runs"][2:]:
+        run.update(status="missing")
+        del run["error"]
+    assert "- `sepsis-fedskill`: 2/5 seeds; seeds 2, 3, 4 not trained yet" in paper_tables.render(document)
     # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure) over the seeds both have,
     # FedSkill's 0 and 1; the paper: 0.5511 against GAIL's 0.5303.
     assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 | 1 of 2 | 0, 1 | +0.0208 | 1 of 3 |" in text
