@@ -335,11 +335,20 @@ def timing_file(run: Path) -> Path:
 
 def config_difference(run: Path, expected: Config) -> str | None:
     """The first key whose value in the run's configuration is not the cell's, or None."""
-    found = _flat(config_to_dict(load_config(run / CONFIG_FILE)))
-    wanted = _flat(config_to_dict(expected))
+    difference = first_difference(config_to_dict(load_config(run / CONFIG_FILE)), config_to_dict(expected))
+    if difference is None:
+        return None
+    key, found, wanted = difference
+    return f"{key} is {found!r} there, {wanted!r} in the cell"
+
+
+def first_difference(found: dict[str, Any], wanted: dict[str, Any]) -> tuple[str, Any, Any] | None:
+    """The first dotted key, in sorted order, whose value differs between two configuration
+    trees, with its two values; None if they are equal."""
+    found, wanted = _flat(found), _flat(wanted)
     for key in sorted(set(found) | set(wanted)):
         if found.get(key) != wanted.get(key):
-            return f"{key} is {found.get(key)!r} there, {wanted.get(key)!r} in the cell"
+            return key, found.get(key), wanted.get(key)
     return None
 
 
@@ -409,12 +418,12 @@ def recorded_run(cell: Cell, seed: int, quick: bool, recorded: Recorded) -> dict
     if (cell.id, seed) not in recorded:
         return None
     config, run = recorded[cell.id, seed]
-    found, wanted = _flat(config), _flat(cell_config(cell, quick))
-    for key in sorted(set(found) | set(wanted)):
-        if found.get(key) != wanted.get(key):
-            difference = f"{key} was {found.get(key)!r}, {wanted.get(key)!r} in the cell"
-            return {"seed": seed, "status": "stale", "error": f"recorded with another configuration ({difference})"}
-    return run
+    difference = first_difference(config, cell_config(cell, quick))
+    if difference is None:
+        return run
+    key, found, wanted = difference
+    error = f"recorded with another configuration ({key} was {found!r}, {wanted!r} in the cell)"
+    return {"seed": seed, "status": "stale", "error": error}
 
 
 def read_run(run: Path, seed: int, config: Config, recorded: dict[str, Any] | None = None) -> dict[str, Any]:
