@@ -590,15 +590,13 @@ def _paper(row: dict[str, Any], metric: str) -> str:
 
 
 def _wall(cell: dict[str, Any]) -> str:
-    """Mean wall and CPU seconds of the cell's runs timed whole, and how many they are when
-    fewer than the finished ones (the others were resumed)."""
-    runs = timed_whole([run for run in cell["runs"] if run["status"] == "done"])
-    if not runs:
+    """Mean wall and CPU seconds of the cell's runs timed whole (its ``wall_s`` and ``cpu_s``),
+    and how many they are when fewer than the finished ones (the others were resumed)."""
+    wall = cell.get("wall_s")
+    if not wall or wall["n"] == 0:
         return "— (resumed)" if cell["seeds_done"] else "—"
-    text = (
-        f"{statistics.fmean(r['wall_s'] for r in runs):.0f} s (CPU {statistics.fmean(r['cpu_s'] for r in runs):.0f} s)"
-    )
-    return text if len(runs) == cell["seeds_done"] else f"{text}, {len(runs)} of {cell['seeds_done']} timed whole"
+    text = f"{wall['mean']:.0f} s (CPU {cell['cpu_s']['mean']:.0f} s)"
+    return text if wall["n"] == cell["seeds_done"] else f"{text}, {wall['n']} of {cell['seeds_done']} timed whole"
 
 
 def _row_line(row: dict[str, Any], document: dict[str, Any]) -> str:

@@ -107,6 +107,7 @@ def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
     # A resumed run's times are its last part's: left out of the mean, and said.
     document = _document()
     document["cells"]["sepsis-bc"]["runs"][0].update(how="resumed", wall_s=10.0, cpu_s=5.0)
+    document["cells"]["sepsis-bc"].update(wall_s=_summary(150.0, 0.0, 4), cpu_s=_summary(140.0, 0.0, 4))
     resumed = paper_tables.render(document)
     assert "| 5/5 | 150 s (CPU 140 s), 4 of 5 timed whole |" in resumed
     fedskill = next(line for line in lines if line.startswith("| FedSkill |"))
