@@ -699,7 +699,9 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
         "FedSkill (clustered prototypes, the clients' local models) against the best baseline (BC, GAIL, "
         "ACIL, ConvBC under FedAvg or FedProx) of the same dataset; rank among all non-DP rows (1 = best). "
         "Ours are means over the seeds that every non-DP row with a result has finished (column seeds), "
-        "so that every row is compared on the same data.",
+        "so that every row is compared on the same data. FedSkill − best is the mean of the per-seed "
+        "differences ± their sample standard deviation (each seed is the same data for both rows): a "
+        "difference within its spread is within the noise of the seeds.",
         "",
         "| Dataset | Metric | FedSkill | best baseline | FedSkill − best | rank | seeds "
         "| paper: FedSkill − best | paper: rank |",
@@ -719,12 +721,19 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
         common = sorted(set.intersection(*finished)) if finished else []
         for metric in METRICS:
             ours = functools.partial(_common_mean, document=document, metric=metric, seeds=common)
-            value, best, difference, rank = _standing(fedskill, baselines, rows, ours)
+            value, best, best_value, rank = _standing(fedskill, baselines, rows, ours)
+            difference = "—"
+            if best is not None and value is not None:
+                per_seed = (_seed_values(document, r, metric) for r in (best, fedskill))
+                difference = _paired_change(*per_seed, seeds=common)
             paper = functools.partial(_paper_mean, metric=metric)
-            _, _, paper_difference, paper_rank = _standing(fedskill, baselines, rows, paper)
+            paper_value, _, paper_best, paper_rank = _standing(fedskill, baselines, rows, paper)
+            paper_difference = "—" if paper_value is None or paper_best is None else f"{paper_value - paper_best:+.4f}"
+            best_text = "missing" if best is None else f"{best['label']} {best_value:.4f}"
             lines.append(
-                f"| {DATASET_NAMES[dataset]} | {METRIC_NAMES[metric]} | {value} | {best} | {difference} | {rank} "
-                f"| {', '.join(map(str, common)) or 'none in common'} | {paper_difference} | {paper_rank} |"
+                f"| {DATASET_NAMES[dataset]} | {METRIC_NAMES[metric]} | {_value_text(value)} | {best_text} "
+                f"| {difference} | {rank} | {', '.join(map(str, common)) or 'none in common'} "
+                f"| {paper_difference} | {paper_rank} |"
             )
     return lines
 
@@ -742,16 +751,30 @@ def _standing(
     baselines: list[dict[str, Any]],
     rows: list[dict[str, Any]],
     value: Callable[[dict[str, Any]], float | None],
-) -> tuple[str, str, str, str]:
-    """(FedSkill's value, the best baseline and its value, the difference, FedSkill's rank) as text."""
+) -> tuple[float | None, dict[str, Any] | None, float | None, str]:
+    """FedSkill's value, the best baseline row and its value, and FedSkill's rank as text."""
     mine = value(fedskill)
-    measured = [(v, r["label"]) for r in baselines if (v := value(r)) is not None]
-    if mine is None or not measured:
-        return ("missing" if mine is None else f"{mine:.4f}", "missing" if not measured else "", "—", "—")
-    best, label = max(measured)
+    measured = [(v, i) for i, r in enumerate(baselines) if (v := value(r)) is not None]
+    if not measured:
+        return mine, None, None, "—"
+    best_value, best = max(measured)
+    if mine is None:
+        return mine, baselines[best], best_value, "—"
     rank = 1 + sum(1 for r in rows if (v := value(r)) is not None and v > mine)
     ranked = sum(1 for r in rows if value(r) is not None)
-    return f"{mine:.4f}", f"{label} {best:.4f}", f"{mine - best:+.4f}", f"{rank} of {ranked}"
+    return mine, baselines[best], best_value, f"{rank} of {ranked}"
+
+
+def _value_text(value: float | None) -> str:
+    return "missing" if value is None else f"{value:.4f}"
+
+
+def _paired_change(before: dict[int, float], after: dict[int, float], *, seeds: list[int]) -> str:
+    """after − before over ``seeds``: the mean and, over two seeds or more, the sample standard
+    deviation of the per-seed changes (a seed is the same data in both, so the pairs share its noise)."""
+    changes = [after[seed] - before[seed] for seed in seeds]
+    mean = statistics.fmean(changes)
+    return f"{mean:+.4f}" if len(changes) < 2 else f"{mean:+.4f} ± {statistics.stdev(changes):.4f}"
 
 
 def _seed_values(document: dict[str, Any], row: dict[str, Any], metric: str) -> dict[int, float]:
@@ -768,7 +791,8 @@ def _dp_cost_lines(document: dict[str, Any]) -> list[str]:
         "",
         f"Each method at epsilon {DP_EPSILON:g} against itself without DP (the same FedAvg cell, "
         f"secure aggregation in both), means over the seeds both have (n, when fewer than "
-        f"{len(document['seeds'])}); a negative change: DP costs that much.",
+        f"{len(document['seeds'])}); the change is the mean of the per-seed changes ± their sample "
+        f"standard deviation; a negative change: DP costs that much.",
         "",
         "| Dataset | Method | " + " | ".join(f"{METRIC_NAMES[m]} no DP → DP (change)" for m in METRICS) + " |",
         "|---|---|" + "---|" * len(METRICS),
@@ -788,7 +812,8 @@ def _dp_cost_lines(document: dict[str, Any]) -> list[str]:
                 continue
             before, after = (statistics.fmean(values[s] for s in seeds) for values in (public, private))
             count = "" if len(seeds) == len(document["seeds"]) else f", n = {len(seeds)}"
-            figures.append(f"{before:.4f} → {after:.4f} ({after - before:+.4f}{count})")
+            change = _paired_change(public, private, seeds=seeds)
+            figures.append(f"{before:.4f} → {after:.4f} ({change}{count})")
         lines.append(f"| {DATASET_NAMES[dataset]} | {plain['label']} | {' | '.join(figures)} |")
     return lines
 

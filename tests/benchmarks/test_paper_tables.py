@@ -128,7 +128,8 @@ def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_b
     assert "- `sepsis-fedskill`: 2/5 seeds; seeds 2, 3, 4 not trained yet" in paper_tables.render(document)
     # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure) over the seeds both have,
     # FedSkill's 0 and 1; the paper: 0.5511 against GAIL's 0.5303.
-    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 | 1 of 2 | 0, 1 | +0.0208 | 1 of 3 |" in text
+    # The difference's spread is that of the per-seed differences: 0 here, every seed alike.
+    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.5000 | +0.0200 ± 0.0000 | 1 of 2 | 0, 1 | +0.0208 | 1 of 3 |" in text
     assert "`abc` (7 runs)" in text
 
 
@@ -140,8 +141,10 @@ def test_a_changed_figure_changes_the_markdown() -> None:
     assert before != after and "| 0.6000 ± 0.0100 |" in after
     for run, jaccard in zip(document["cells"]["sepsis-bc"]["runs"], (0.58, 0.62, 0.1, 0.1, 0.1)):
         run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": jaccard}}
-    # Over the seeds both have, 0 and 1: BC's 0.60, whatever its seeds 2 to 4 say.
-    assert "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 | 2 of 2 | 0, 1 |" in paper_tables.render(document)
+    # Over the seeds both have, 0 and 1: BC's 0.60, whatever its seeds 2 to 4 say; the per-seed
+    # differences -0.06 and -0.10 have a sample standard deviation of 0.0283.
+    standing = "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 ± 0.0283 | 2 of 2 | 0, 1 |"
+    assert standing in paper_tables.render(document)
 
 
 def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_both_have() -> None:
@@ -151,12 +154,13 @@ def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_bot
     for run, jaccard in zip(plain["runs"], (0.50, 0.52, 0.54, 0.56, 0.58)):
         run["metrics"] = {"global": {"jaccard": jaccard, "mi_auc": 0.8, "ma_auc": 0.7}}
     private = _cell("bc", (0.45, 0.01, 2))
-    for run, jaccard in zip(private["runs"], (0.40, 0.44)):  # seeds 0 and 1 only
+    for run, jaccard in zip(private["runs"], (0.40, 0.46)):  # seeds 0 and 1 only
         run["metrics"] = {"global": {"jaccard": jaccard, "mi_auc": 0.75, "ma_auc": 0.7}}
     document["cells"]["sepsis-bc-eps8"] = private
     text = paper_tables.render(document)
-    # Seeds 0 and 1: 0.51 without DP, 0.42 with it.
-    assert "| Sepsis | BC_Avg | 0.5100 → 0.4200 (-0.0900, n = 2) | 0.8000 → 0.7500 (-0.0500, n = 2) |" in text
+    # Seeds 0 and 1: 0.51 without DP, 0.43 with it; the changes -0.10 and -0.06 spread by 0.0283.
+    jaccard, mi_auc = "0.5100 → 0.4300 (-0.0800 ± 0.0283, n = 2)", "0.8000 → 0.7500 (-0.0500 ± 0.0000, n = 2)"
+    assert f"| Sepsis | BC_Avg | {jaccard} | {mi_auc} |" in text
 
 
 def test_table_4_renders_its_rows_and_the_reference() -> None:
