@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from cli_train import RunTimes, resume_arguments, run_cli_in_process, run_cli_in_subprocess, train_arguments
+from scipy import stats
 
 from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
@@ -717,8 +718,7 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
             continue
         fedskill = next(r for r in rows if r["label"] == FEDSKILL.name)
         baselines = [r for r in rows if document["cells"][r["cell"]]["kind"] != "fedskill"]
-        finished = [set(seeds) for r in rows if (seeds := _seed_values(document, r, METRICS[0]))]
-        common = sorted(set.intersection(*finished)) if finished else []
+        common = _common_seeds(document, rows)
         for metric in METRICS:
             ours = functools.partial(_common_mean, document=document, metric=metric, seeds=common)
             value, best, best_value, rank = _standing(fedskill, baselines, rows, ours)
@@ -734,6 +734,47 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
                 f"| {DATASET_NAMES[dataset]} | {METRIC_NAMES[metric]} | {_value_text(value)} | {best_text} "
                 f"| {difference} | {rank} | {', '.join(map(str, common)) or 'none in common'} "
                 f"| {paper_difference} | {paper_rank} |"
+            )
+    return lines
+
+
+def _common_seeds(document: dict[str, Any], rows: list[dict[str, Any]]) -> list[int]:
+    """The seeds that every row with a result has finished."""
+    finished = [set(seeds) for r in rows if (seeds := _seed_values(document, r, METRICS[0]))]
+    return sorted(set.intersection(*finished)) if finished else []
+
+
+def _ordering_lines(document: dict[str, Any], groups: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """How well our ordering of the rows agrees with the paper's: Kendall's tau-b between our means
+    (over the seeds every row has) and the paper's, per group of rows and metric."""
+    lines = [
+        "",
+        "## Do the orderings agree with the paper's?",
+        "",
+        "Kendall's tau-b between our means (over the seeds every row with a result has) and "
+        "the paper's, over the rows that have both: 1 is the same ordering, 0 none in common, -1 the "
+        "reverse; p is scipy's two-sided p-value for no association.",
+        "",
+        "| Rows | Metric | rows compared | Kendall's tau | p | first, ours | first, paper |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, rows in groups.items():
+        seeds = _common_seeds(document, rows)
+        for metric in METRICS:
+            pairs = [
+                (ours, paper, r["label"])
+                for r in rows
+                if (ours := _common_mean(r, document=document, metric=metric, seeds=seeds)) is not None
+                and (paper := _paper_mean(r, metric=metric)) is not None
+            ]
+            if len(pairs) < 2:
+                lines.append(f"| {name} | {METRIC_NAMES[metric]} | {len(pairs)} | — | — | — | — |")
+                continue
+            tau = stats.kendalltau([pair[0] for pair in pairs], [pair[1] for pair in pairs])
+            first_ours, first_paper = (max(pairs, key=lambda pair: pair[i])[2] for i in (0, 1))
+            lines.append(
+                f"| {name} | {METRIC_NAMES[metric]} | {len(pairs)} | {tau.statistic:+.2f} | {tau.pvalue:.2g} "
+                f"| {first_ours} | {first_paper} |"
             )
     return lines
 
@@ -830,17 +871,19 @@ def render_table3(document: dict[str, Any]) -> str:
         "configuration's DP policy width and activation, the same for all), which the paper does not have.",
     ]
     datasets = dict.fromkeys(document["cells"][r["cell"]]["dataset"] for r in document["rows"])
+    methods = {}  # per dataset: the rows the paper has too
     for dataset in datasets:
         rows = [r for r in document["rows"] if document["cells"][r["cell"]]["dataset"] == dataset]
+        methods[DATASET_NAMES[dataset]] = [r for r in rows if r["group"] == "methods"]
         lines += ["", f"## {DATASET_NAMES[dataset]}", "", *_header("Method")]
-        lines += [_row_line(r, document) for r in rows if r["group"] == "methods"]
+        lines += [_row_line(r, document) for r in methods[DATASET_NAMES[dataset]]]
         if dataset == "gridworld":
             lines.append("| ACIL_Avg, ACIL_Prox | — | — | — | — | — | — | — | — | — |")
         lines += _reference_lines(document, dataset)
         lines += [_row_line(r, document) for r in rows if r["group"] == "dp"]
     if "gridworld" in datasets:
         lines += ["", "ACIL needs negative trajectories, which the grid-world does not have (as in the paper)."]
-    lines += _standing_lines(document) + _dp_cost_lines(document)
+    lines += _standing_lines(document) + _ordering_lines(document, methods) + _dp_cost_lines(document)
     lines += _missing_lines(document) + _provenance_lines(document)
     return "\n".join(lines) + "\n"
 
@@ -858,6 +901,7 @@ def render_table4(document: dict[str, Any]) -> str:
     ]
     lines += [_row_line(row, document) for row in document["rows"]]
     lines += _reference_lines(document, "sepsis")
+    lines += _ordering_lines(document, {"Table 4's rows": document["rows"]})
     lines += _missing_lines(document) + _provenance_lines(document)
     return "\n".join(lines) + "\n"
 

@@ -163,6 +163,17 @@ def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_bot
     assert f"| Sepsis | BC_Avg | {jaccard} | {mi_auc} |" in text
 
 
+def test_the_agreement_with_the_papers_ordering_is_kendalls_tau_over_the_rows_both_have() -> None:
+    document = _document()
+    # BC 0.50 below FedSkill 0.52, as in the paper (0.5263 below 0.5511); GAIL has no figure.
+    assert "| Sepsis | Jaccard | 2 | +1.00 | 1 | FedSkill | FedSkill |" in paper_tables.render(document)
+    for run in document["cells"]["sepsis-bc"]["runs"]:
+        run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": 0.6}}
+    assert "| Sepsis | Jaccard | 2 | -1.00 | 1 | BC_Avg | FedSkill |" in paper_tables.render(document)
+    document["cells"]["sepsis-fedskill"]["runs"][:2] = []  # FedSkill without a finished seed: one row left
+    assert "| Sepsis | Jaccard | 1 | — | — | — | — |" in paper_tables.render(document)
+
+
 def test_table_4_renders_its_rows_and_the_reference() -> None:
     document = {**_document(), "table": "4", "title": "Table 4: test"}
     document["rows"] = [_row("Based Model", "sepsis-fedskill", "local", paper=paper_tables.PAPER_TABLE4["Based Model"])]
