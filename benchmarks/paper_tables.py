@@ -691,8 +691,9 @@ def _paper_mean(row: dict[str, Any], *, metric: str) -> float | None:
     return None if row["paper"] is None else float(row["paper"][metric].split("±")[0])
 
 
-def _standing_lines(document: dict[str, Any]) -> list[str]:
-    """FedSkill (clustered, local) against the best baseline, per dataset and metric, ours and the paper's."""
+def _standing_lines(document: dict[str, Any], methods: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """FedSkill (clustered, local) against the best baseline, per dataset (``methods``: its name -> its
+    non-DP rows) and metric, ours and the paper's."""
     lines = [
         "",
         "## Where FedSkill stands",
@@ -708,14 +709,7 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
         "| paper: FedSkill − best | paper: rank |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for dataset in DATASETS:
-        rows = [
-            r
-            for r in document["rows"]
-            if r["group"] == "methods" and document["cells"][r["cell"]]["dataset"] == dataset
-        ]
-        if not rows:
-            continue
+    for dataset, rows in methods.items():
         fedskill = next(r for r in rows if r["label"] == FEDSKILL.name)
         baselines = [r for r in rows if document["cells"][r["cell"]]["kind"] != "fedskill"]
         common = _common_seeds(document, rows)
@@ -731,7 +725,7 @@ def _standing_lines(document: dict[str, Any]) -> list[str]:
             paper_difference = "—" if paper_value is None or paper_best is None else f"{paper_value - paper_best:+.4f}"
             best_text = "missing" if best is None else f"{best['label']} {best_value:.4f}"
             lines.append(
-                f"| {DATASET_NAMES[dataset]} | {METRIC_NAMES[metric]} | {_value_text(value)} | {best_text} "
+                f"| {dataset} | {METRIC_NAMES[metric]} | {_value_text(value)} | {best_text} "
                 f"| {difference} | {rank} | {', '.join(map(str, common)) or 'none in common'} "
                 f"| {paper_difference} | {paper_rank} |"
             )
@@ -883,7 +877,7 @@ def render_table3(document: dict[str, Any]) -> str:
         lines += [_row_line(r, document) for r in rows if r["group"] == "dp"]
     if "gridworld" in datasets:
         lines += ["", "ACIL needs negative trajectories, which the grid-world does not have (as in the paper)."]
-    lines += _standing_lines(document) + _ordering_lines(document, methods) + _dp_cost_lines(document)
+    lines += _standing_lines(document, methods) + _ordering_lines(document, methods) + _dp_cost_lines(document)
     lines += _missing_lines(document) + _provenance_lines(document)
     return "\n".join(lines) + "\n"
 
