@@ -838,18 +838,44 @@ def _dp_cost_lines(document: dict[str, Any]) -> list[str]:
     for row in (r for r in document["rows"] if r["group"] == "dp"):
         dataset = document["cells"][row["cell"]]["dataset"]
         plain = by_label[dataset, row["label"].removesuffix(f", epsilon {DP_EPSILON:g}")]
+        figures = [_paired_figure(document, plain, row, metric) for metric in METRICS]
+        lines.append(f"| {DATASET_NAMES[dataset]} | {plain['label']} | {' | '.join(figures)} |")
+    return lines
+
+
+def _paired_figure(document: dict[str, Any], before: dict[str, Any], after: dict[str, Any], metric: str) -> str:
+    """ "mean before → mean after (change ± spread, n)" over the seeds both rows have."""
+    first, second = (_seed_values(document, r, metric) for r in (before, after))
+    seeds = sorted(set(first) & set(second))
+    if not seeds:
+        return "missing"
+    mean_before, mean_after = (statistics.fmean(values[s] for s in seeds) for values in (first, second))
+    count = "" if len(seeds) == len(document["seeds"]) else f", n = {len(seeds)}"
+    return f"{mean_before:.4f} → {mean_after:.4f} ({_paired_change(first, second, seeds=seeds)}{count})"
+
+
+def _ablation_lines(document: dict[str, Any]) -> list[str]:
+    """Each Table 4 row against the base model, paired by seed, beside the paper's change."""
+    base, *changed = document["rows"]
+    lines = [
+        "",
+        "## Each change against the base model",
+        "",
+        "Each row against the base model, means over the seeds both have (n, when fewer than "
+        f"{len(document['seeds'])}); the change is the mean of the per-seed changes ± their sample "
+        "standard deviation (a seed is the same data for both); the paper's change is its row's "
+        "mean minus its base model's.",
+        "",
+        "| Row | " + " | ".join(f"{METRIC_NAMES[m]} base → row (change) | paper" for m in METRICS) + " |",
+        "|---|" + "---|---|" * len(METRICS),
+    ]
+    for row in changed:
         figures = []
         for metric in METRICS:
-            private, public = (_seed_values(document, r, metric) for r in (row, plain))
-            seeds = sorted(set(private) & set(public))
-            if not seeds:
-                figures.append("missing")
-                continue
-            before, after = (statistics.fmean(values[s] for s in seeds) for values in (public, private))
-            count = "" if len(seeds) == len(document["seeds"]) else f", n = {len(seeds)}"
-            change = _paired_change(public, private, seeds=seeds)
-            figures.append(f"{before:.4f} → {after:.4f} ({change}{count})")
-        lines.append(f"| {DATASET_NAMES[dataset]} | {plain['label']} | {' | '.join(figures)} |")
+            paper_base, paper_row = (_paper_mean(r, metric=metric) for r in (base, row))
+            paper_change = "—" if paper_base is None or paper_row is None else f"{paper_row - paper_base:+.4f}"
+            figures += [_paired_figure(document, base, row, metric), paper_change]
+        lines.append(f"| {row['label']} | {' | '.join(figures)} |")
     return lines
 
 
@@ -895,7 +921,7 @@ def render_table4(document: dict[str, Any]) -> str:
     ]
     lines += [_row_line(row, document) for row in document["rows"]]
     lines += _reference_lines(document, "sepsis")
-    lines += _ordering_lines(document, {"Table 4's rows": document["rows"]})
+    lines += _ablation_lines(document) + _ordering_lines(document, {"Table 4's rows": document["rows"]})
     lines += _missing_lines(document) + _provenance_lines(document)
     return "\n".join(lines) + "\n"
 

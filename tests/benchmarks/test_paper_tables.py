@@ -182,6 +182,22 @@ def test_table_4_renders_its_rows_and_the_reference() -> None:
     assert "| exact reference |" in text and "Where FedSkill stands" not in text
 
 
+def test_table_4_sets_each_row_against_the_base_model_paired_by_seed() -> None:
+    document = {**_document(), "table": "4", "title": "Table 4: test"}
+    paper = paper_tables.PAPER_TABLE4
+    document["rows"] = [
+        _row("Based Model", "sepsis-fedskill", "local", paper=paper["Based Model"]),
+        _row("(d) k = 1", "sepsis-bc", paper=paper["(d) k = 1"]),
+    ]
+    # The base model has seeds 0 and 1 (0.52 each); the k = 1 row 0.50 and 0.56 on them.
+    for run, jaccard in zip(document["cells"]["sepsis-bc"]["runs"], (0.50, 0.56)):
+        run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": jaccard}}
+    text = paper_tables.render(document)
+    # Changes -0.02 and +0.04: mean +0.01, sample standard deviation 0.0424; the paper's
+    # change is 0.5298 - 0.5520.
+    assert "| (d) k = 1 | 0.5200 → 0.5300 (+0.0100 ± 0.0424, n = 2) | -0.0222 |" in text
+
+
 # -- continuing an unfinished run ---------------------------------------------------------
 
 
