@@ -21,18 +21,14 @@ from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
 from fedskill.deploy.roster import RosterError, build_roster, position_of, read_roster, write_roster
 from fedskill.deploy.site import IDENTITY_FILE, PUBLIC_FILE, SiteError, init_site, load_site, public_entry_file
-from fedskill.dp_client import public_units
+from fedskill.dp_plan import public_units
 from fedskill.explain import FORMATS as EXPLAIN_FORMATS
+from fedskill.federation_builder import build_federation
+from fedskill.rounds.checkpoints import CheckpointError
+from fedskill.rounds.site import SiteRefusal
+from fedskill.run_dir import ResumableRunDir, RunDirError, prepare_run_dir, resume_run_dir
 from fedskill.summary import format_table
-from fedskill.train import (
-    ResumableRunDir,
-    RunDirError,
-    TrainingInterrupted,
-    build_federation,
-    prepare_run_dir,
-    resume_run_dir,
-    train,
-)
+from fedskill.train import TrainingInterrupted, train
 from privacy.dp.record import adjacency_statement, public_statement
 
 EXIT_USAGE = 2
@@ -40,6 +36,17 @@ EXIT_AUDIT_FAILED = 1  # `audit`: some check failed
 EXIT_FAILED = 1  # `train --engine flower`: a process of the federation failed
 EXIT_INTERRUPTED = 130  # Ctrl-C: 128 + SIGINT, as a shell reports a process it interrupted
 ENGINES = ("simulation", "flower")
+# A user's mistake or a run that cannot go on: one line and EXIT_USAGE, never a traceback.
+USER_ERRORS = (
+    ConfigError,
+    DataFileError,
+    RunDirError,
+    CheckpointError,
+    SiteRefusal,
+    NotARunDir,
+    SiteError,
+    RosterError,
+)
 # The sources `data export` writes: every source but the files themselves.
 EXPORTABLE_SOURCES = tuple(sorted(name for name in SOURCES if name != "files"))
 
@@ -266,9 +273,6 @@ def _train_flower(args: argparse.Namespace) -> int:
                 f"model.kind {config.model.kind}: --engine flower does not give the sites the source's dynamics "
                 "its rollouts need; train it with --engine simulation"
             )
-        if config.federation.alignment != "single":
-            config = override(config, {"federation.alignment": "single"})
-            print("federation.alignment: single (--engine flower runs each round in one secure aggregation instance)")
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         run = prepare_flower_run(config, out)
     rounds = config.federation.rounds
@@ -449,7 +453,16 @@ def main(argv: list[str] | None = None) -> int:
             "site": _site,
         }
         return commands[args.command](args)
-    except (ConfigError, DataFileError, RunDirError, NotARunDir, SiteError, RosterError) as err:
+    except (
+        ConfigError,
+        DataFileError,
+        RunDirError,
+        CheckpointError,
+        SiteRefusal,
+        NotARunDir,
+        SiteError,
+        RosterError,
+    ) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:  # `train` says where it stopped; `audit` and `report` have nothing to resume

@@ -21,6 +21,7 @@ from fedskill.data.segments import SegmentSet, UnitBatch, shuffled_segment_batch
 from fedskill.data.types import Dynamics, Trajectory
 from fedskill.losses import fedskill_loss
 from fedskill.model import GAILModel, ImitationModel
+from fedskill.updates import LocalUpdate
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
 
 
@@ -38,12 +39,6 @@ class Client:
     validation_trajectories: list[Trajectory] = field(default_factory=list)
     # The source's world, public, for the adversarial kinds' rollouts; None: the source has none.
     dynamics: Dynamics | None = None
-
-
-@dataclass(frozen=True)
-class LocalUpdate:
-    shared: np.ndarray  # flat encoder + policy weights after training
-    prototypes: np.ndarray | None  # (k, h) after training; None: the model has none
 
 
 def round_generators(seed: int, round_index: int, client_id: int) -> np.random.Generator:

@@ -11,7 +11,7 @@ do couple units, and each must be caught: the paper's L_e (a minimum over the wh
 batch) and the DP loss divided by the realised batch size. A model without prototypes
 (bc, convbc) has no L_e, so only the second applies to it.
 
-What the ledger gets is ``SelftestResult.ledger_record()``: pass/fail, the relative
+What the ledger gets is ``fedskill.rounds.site.selftest_record(result)``: pass/fail, the relative
 change, the tolerance and the companion set sizes. No unit index, gradient entry or loss
 value: those are computed from the client's data without noise.
 """
@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from audit.schema import DecomposabilitySelftestRecord
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch
 from fedskill.dp_client import PRIVACY_UNITS, UnitLosses, unit_gradients, unit_losses
@@ -82,16 +81,6 @@ class SelftestResult:
     passed: bool  # the DP loss decomposes and every negative control was caught
     relative_change: float  # max over trials of max |g_1 - g_2| / max |g_1|, for the DP loss
     controls_detected: dict[str, bool]  # control name -> its change exceeded the tolerance
-
-    def ledger_record(self) -> DecomposabilitySelftestRecord:
-        return DecomposabilitySelftestRecord(
-            passed=self.passed,
-            relative_change=self.relative_change,
-            tolerance=TOLERANCE,
-            companion_sizes=list(COMPANION_SIZES),
-            units_compared=TRIALS,
-            controls_detected=self.controls_detected,
-        )
 
     def summary(self) -> str:
         missed = [name for name, seen in self.controls_detected.items() if not seen]

@@ -65,3 +65,24 @@ def run_cli(capsys, monkeypatch):
         return CliResult(code, out, err)
 
     return run
+
+
+@pytest.fixture
+def round_with_updates(tmp_path):
+    """One round of the round core (``fedskill.rounds.algorithm.run_round``) over the
+    simulation's channel, with each site's local update replaced by ``updates[site id]``
+    (None: the site has nothing to upload), into a fresh run directory."""
+    from fedskill.rounds.algorithm import run_round
+    from fedskill.rounds.server import FederationServer
+    from fedskill.train import SimulatedSites, simulated_sites
+
+    def run(federation, updates, aggregator, round_index=0):
+        run_dir = tmp_path / f"round-{len(list(tmp_path.iterdir()))}"
+        run_dir.mkdir()
+        server = FederationServer(federation.config, federation.server, run_dir)
+        sites = simulated_sites(federation, run_dir, server)
+        for site in sites:
+            site.local_update = lambda broadcast, on_step, update=updates[site.id]: update
+        return run_round(server, SimulatedSites(sites, aggregator), round_index)
+
+    return run

@@ -172,13 +172,16 @@ def describe(root: Path, packages: Sequence[str], group: Callable[[str], str] = 
     return "\n".join(lines)
 
 
-@pytest.mark.xfail(strict=True, reason="cycles being removed by the round-core refactor")
 def test_the_tree_has_no_import_cycle():
     assert len(tree_modules(ROOT, PACKAGES)) > 50, "the scan found almost no modules: it would be vacuous"
     assert import_cycles(ROOT, PACKAGES) == [], describe(ROOT, PACKAGES)
 
 
-@pytest.mark.xfail(strict=True, reason="cycles being removed by the round-core refactor")
+@pytest.mark.xfail(
+    strict=True,
+    reason="the round core (fedskill.rounds) draws a site's projection with fedskill.explain.prototypes, and "
+    "fedskill.explain reads the core's checkpoints: one known cycle between the two subpackages",
+)
 def test_no_subpackage_is_in_an_import_cycle():
     """A cycle through a subpackage need not be one between modules: ``fedskill.train``
     imports ``fedskill.explain`` (its ``__init__``), and ``fedskill.explain.site`` imports

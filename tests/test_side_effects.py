@@ -209,7 +209,6 @@ def side_effects(root: Path, packages: Sequence[str], allowed: Sequence[str] = R
     return [f"{path}:{line}: {kind}: {func}(...)" for path, line, _, kind, func in sorted(found)]
 
 
-@pytest.mark.xfail(strict=True, reason="violations being removed by the round-core refactor")
 def test_only_the_round_core_writes_a_runs_records():
     assert len(tree_modules(ROOT, PACKAGES)) > 50, "the scan found almost no modules: it would be vacuous"
     assert side_effects(ROOT, PACKAGES) == []

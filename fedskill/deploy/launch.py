@@ -39,18 +39,10 @@ from fedskill.deploy.roster import build_roster, write_roster
 from fedskill.deploy.site import init_site, public_entry_file
 from fedskill.deploy.site_data import write_site_data
 from fedskill.deploy.training import ROUNDS_LOG, RUNTIME_DIR
-from fedskill.train import (
-    Parts,
-    RunDirError,
-    check_evaluated,
-    client_trajectories,
-    finished_rounds,
-    load_source,
-    prepare_run_dir,
-    reference_scores,
-    summarize_metrics,
-    write_data_names,
-)
+from fedskill.evaluation import reference_scores
+from fedskill.federation_builder import Parts, check_evaluated, client_trajectories, load_source
+from fedskill.rounds.records import write_run_metrics
+from fedskill.run_dir import RunDirError, finished_rounds, prepare_run_dir, write_data_names
 
 TRAIN_APP_DIR = Path(__file__).with_name("train_app_dir")
 SERVER_DIR = "server"
@@ -157,9 +149,7 @@ def run_flower(
         finally:
             done.set()
             follower.join()
-    metrics = assemble_metrics(run)
-    (run.out / METRICS_FILE).write_text(json.dumps(metrics, indent=2))
-    return metrics
+    return assemble_metrics(run)
 
 
 def _complete_lines(log: Path) -> list[str]:
@@ -181,21 +171,13 @@ def _follow(log: Path, seen: int, on_round: Callable[[dict[str, Any]], None], do
 
 
 def assemble_metrics(run: FlowerRun) -> dict:
-    """``OUT/metrics.json`` from every site's own ``metrics.json``, in the simulation's shape."""
+    """``OUT/metrics.json`` from every site's own ``metrics.json``, as the simulation writes its run's."""
     config, meta = run.config, run.source.metadata
     rows: dict[str, dict] = {}
-    privacy: dict[str, dict] = {}
     for i, site_dir in enumerate(run.site_dirs):
         path = site_dir / METRICS_FILE
         if not path.is_file():
             raise RunDirError(f"site {i} wrote no {path}; its SuperNode's log is under {run.out / WORK_DIR}")
-        row = json.loads(path.read_text())
-        row.pop("client")
-        if "privacy" in row:
-            privacy[str(i)] = row.pop("privacy")
-        rows[str(i)] = row
+        rows[str(i)] = {key: value for key, value in json.loads(path.read_text()).items() if key != "client"}
     references = [reference_scores(run.source.references, test, config, meta) for _train, _val, test in run.parts]
-    metrics = summarize_metrics(rows, references)
-    if privacy:
-        metrics["privacy"] = privacy
-    return metrics
+    return write_run_metrics(run.out / METRICS_FILE, rows, references)

@@ -27,6 +27,7 @@ from pathlib import Path
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from fedskill.deploy.roster import NAME_PATTERN, NAME_RULE, RosterEntry, read_entry, read_json
+from fedskill.provenance import software_version
 from privacy.secagg import crypto
 
 IDENTITY_FILE = "identity.pem"
@@ -80,11 +81,6 @@ def init_site(site_dir: Path, data: Path, name: str | None = None) -> Site:
     # The one entry a new site directory may already hold is its data (`data` inside it).
     if site_dir.is_dir() and any(entry.resolve() != data.resolve() for entry in site_dir.iterdir()):
         raise SiteError(f"--out {site_dir} exists and is not empty; a site directory is made once, in a new directory")
-    # Imported here, not above: fedskill.recording pulls in the audit package and with it
-    # torch, and a site's ClientApp process (fedskill.deploy.secagg_app) loads its site
-    # directory at every stage of an instance without ever creating one.
-    from fedskill.recording import software_version
-
     identity = crypto.new_identity_key()
     entry = RosterEntry(name, crypto.public_bytes(identity))
     record = SiteRecord(

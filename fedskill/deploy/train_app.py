@@ -18,9 +18,8 @@ from flwr.serverapp import Grid, ServerApp
 
 from privacy.secagg import ParticipationLog
 
+from .codec import ROUND_FILES
 from .secagg_app import answer_stage
-
-ROUND_FILES = "round-files"  # the ConfigRecord in a site's context.state naming its files of the round
 
 server_app = ServerApp()
 client_app = ClientApp()
@@ -39,6 +38,14 @@ def site_train(message: Message, context: Context) -> Message:
     from .training import site_train as train
 
     return train(message, context)
+
+
+@client_app.query("request")
+def site_request(message: Message, context: Context) -> Message:
+    """Open a later aggregation instance of the round from the site's round in progress; no torch."""
+    from .training import site_request as request
+
+    return request(message, context)
 
 
 @client_app.query("secagg")

@@ -1,111 +1,60 @@
-"""FedSkill training on Flower's deployment runtime: what the server's and the sites' apps do.
+"""FedSkill training on Flower's deployment runtime: the round core's calls as messages.
 
-The Flower apps themselves are in :mod:`fedskill.deploy.train_app`, which imports this
-module (and with it torch) only in the stages that need it.
+The round (``fedskill.rounds.algorithm.run_round``) and every record it leaves belong to
+the round core; this module only carries its calls. The ServerApp runs the round over
+``FlowerSites``, whose three calls become messages:
 
-The server and every site are separate processes; Flower carries their messages. The
-round is the simulation's ``federation.alignment: single`` round (``fedskill.federation``:
-``single_round_upload`` at each site, ``finish_single_round`` at the server), so the two
-engines compute the same thing. Per round, the ServerApp opens
+- ``train(broadcast, first)``: one ``train`` message to every site, carrying the round's
+  W^g and P^g, the configuration (public; each site checks it is the one it agreed to),
+  the previous round's outcome to commit, and the first upload request. In one ClientApp
+  process the site commits the previous round, trains this one, computes its upload, and
+  answers the instance's AdvertiseKeys in the same reply. Only this stage and ``finish``
+  import torch.
+- ``aggregate(request, sites)``: one ``request`` message to each site still in the round
+  opens the next instance (a clustering iteration, the averaged prototypes); the site
+  computes its upload from its round in progress (numpy only) and advertises its keys.
+- every instance's later stages are :class:`~fedskill.deploy.secagg_app.InstanceDriver`'s,
+  over the upload the site stored, with its participation log guarding Unmask.
 
-1. ``train`` (one message to every site): the round, W^g and P^g, the configuration (it
-   is public), and the previous round's outcome (who is in its sum). In one ClientApp
-   process the site commits the previous round (matches its prototypes, checkpoints
-   them, appends its training-curve point), then trains round r from W^g (plain or
-   DP-SGD, its accountant in its directory) and stores its one upload vector in its
-   directory (``upload.npy``; ``np.save``, never pickle). Only this stage imports torch.
-2. the five stages of one secure aggregation instance over the stored vectors of the
-   sites that trained (:class:`~fedskill.deploy.secagg_app.InstanceDriver`, with the
-   site's participation log guarding Unmask). The server decodes the sum, takes the
-   server step, writes its ledger entries and its view, and checkpoints.
-
-After the last round, one ``finish`` message: each site commits the last round, projects
-its prototypes onto its own training segments (Algorithm 2), evaluates on its own test
-split and writes its own ``metrics.json``. Nothing of it goes back to the server.
+After the last round one ``finish`` message carries the last outcome: each site commits
+it, projects (Algorithm 2), evaluates and writes its own metrics; nothing goes back.
 
 A site's state between ClientApp processes lives only in its site directory, under the
-file names a simulated run uses in ``clients/<id>/`` (``audit.schema``): its checkpoints
-(``weights_only`` torch files), accountant, participation log, training curves,
-projection, its own hash-chained ledger, and the round's pending update (``pending.npz``)
-until the round is committed. The server's run directory (``out-dir``) holds only the
-server's: config.yaml, data.json, checkpoints, server_view/, its ledger; the runtime's own
-records (per-stage progress, per-round seconds) go to ``out-dir/flower/``.
+file names a simulated site uses in ``clients/<id>/`` (``audit.schema``). The server's
+run directory holds only the server's; the runtime's own records (per-stage progress,
+per-round seconds) go to ``out-dir/flower/``.
 """
 
 from __future__ import annotations
 
-import io
+import base64
 import json
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
-import yaml
 from flwr.app import ConfigRecord, Context, Message, RecordDict
 from flwr.serverapp import Grid
 
-from audit.ledger import PrivacyLedger, read_entries
-from audit.schema import (
-    ACCOUNTANT_FILE,
-    CHECKPOINT_GLOB,
-    CHECKPOINTS_DIR,
-    CONFIG_FILE,
-    DATA_FILE,
-    LEDGER_FILE,
-    METRICS_FILE,
-    PROJECTION_FILE,
-    SECAGG_PARTICIPATION_FILE,
-    TRAINING_CURVES_FILE,
-    LedgerKind,
-    ProjectionRecord,
-    RoundRecord,
-    RunEndRecord,
-    RunStartRecord,
-    checkpoint_name,
+from audit.ledger import PrivacyLedger
+from audit.schema import CONFIG_FILE, DATA_FILE, LEDGER_FILE, SECAGG_PARTICIPATION_FILE
+from fedskill.config import Config, config_to_dict, load_config
+from fedskill.deploy.codec import (
+    ROUND_FILES,
+    TRAIN_RECORD,
+    decode_broadcast,
+    decode_commit,
+    decode_config,
+    decode_request,
+    encode_broadcast,
+    encode_commit,
+    encode_request,
 )
-from fedskill.client import LocalUpdate
-from fedskill.config import Config, config_from_dict, config_to_dict, load_config
-from fedskill.dp_selftest import decomposability_selftest
-from fedskill.federation import (
-    finish_single_round,
-    join_single_round,
-    single_purpose,
-    single_round_outcome,
-    single_round_upload,
-)
-from fedskill.model import FedSkillModel
-from fedskill.parties import RoundBroadcast, RoundOutcome, ServerParty, SiteParty
-from fedskill.projection import project_prototypes
-from fedskill.recording import RunRecorder, git_commit, software_version
-from fedskill.train import (
-    evaluate_client,
-    initial_prototypes,
-    initial_server,
-    make_client,
-    new_model,
-    privacy_declaration,
-    read_site_checkpoint,
-    restore_server,
-    save_server_checkpoint,
-    save_site_checkpoint,
-    site_party,
-    write_projection_files,
-)
-from fedskill.training_curves import append_curve_point
-from fedskill.weights import set_shared_vector
-from privacy.aggregation import AggregateResult
-from privacy.clustering import KMeansClient
-from privacy.secagg import ParticipationLog, ServerView, ThresholdError
-from privacy.secagg.constants import Stage
-from privacy.secagg.encoding import FixedPoint
-from privacy.secagg.graph import Graph
-from privacy.secagg.simulation import new_session
-
-from .roster import position_of, read_roster
-from .secagg_app import (
+from fedskill.deploy.roster import position_of, read_roster
+from fedskill.deploy.secagg_app import (
     ROSTER_KEY,
     SITE_DIR_KEY,
     InstanceDriver,
@@ -116,54 +65,29 @@ from .secagg_app import (
     run_config_positive,
     wait_for_nodes,
 )
-from .site import Site, SiteError, load_site
-from .site_data import read_site_data
-from .train_app import ROUND_FILES
+from fedskill.deploy.site import SiteError, load_site
+from fedskill.deploy.site_data import read_site_data
+from fedskill.federation_builder import initial_prototypes, initial_server, make_client, new_model
+from fedskill.rounds.algorithm import NoUploads, run_round
+from fedskill.rounds.checkpoints import restore_server
+from fedskill.rounds.messages import RoundBroadcast, RoundOutcome, Upload, UploadRequest
+from fedskill.rounds.pending import LocalUpdate, PendingRound, upload_for
+from fedskill.rounds.server import FederationServer
+from fedskill.rounds.site import FederationSite, SiteFiles
+from privacy.aggregation import AggregateResult
+from privacy.secagg import ParticipationLog, ServerView
+from privacy.secagg.encoding import FixedPoint
+from privacy.secagg.graph import Graph
+from privacy.secagg.simulation import new_session
 
-TRAIN_RECORD = "train"  # the ConfigRecord of the train and finish messages and their replies
-UPLOAD_FILE = "upload.npy"  # the site's upload of the round in progress, read by its secagg stages
-PENDING_FILE = "pending.npz"  # the site's trained update of the round in progress, until it is committed
+UPLOAD_FILE = "upload.npy"  # the site's upload of the instance in progress, read by its secagg stages
 RUNTIME_DIR = "flower"  # under the server's run directory: the runtime's progress and timings
-TRAIN = "query.train"  # the message that opens a round (and its instance's AdvertiseKeys)
+TRAIN = "query.train"  # the message that opens a round (and its first instance's AdvertiseKeys)
+REQUEST = "query.request"  # the message that opens each later instance of a round
 FINISH = "query.finish"  # the message after the last round
 FINISH_LOG = "finish.json"  # in RUNTIME_DIR: the finish stage's seconds and failures
-ROUNDS_LOG = "rounds.jsonl"  # in RUNTIME_DIR: one line per round (included sites, seconds per stage)
-
-# -- messages: arrays as .npy bytes (never pickle), the configuration as YAML -----------------
-
-
-def array_bytes(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, np.asarray(array, dtype=np.float64), allow_pickle=False)
-    return buffer.getvalue()
-
-
-def bytes_array(raw: Any) -> np.ndarray:
-    if not isinstance(raw, bytes):
-        raise ValueError(f"expected an array as .npy bytes, got {type(raw).__name__}")
-    return np.load(io.BytesIO(raw), allow_pickle=False)
-
-
-def config_text(config: Config) -> str:
-    return yaml.safe_dump(config_to_dict(config), sort_keys=False)
-
-
-def _round_message(
-    config: Config, round_index: int, server: ServerParty, previous: tuple[int, ...] | None
-) -> dict[str, Any]:
-    """The train (or finish) message's content: the round, W^g, P^g, the configuration, and
-    the previous round's outcome: the sites in its sum, or none (it was skipped, or there
-    was none)."""
-    content: dict[str, Any] = {
-        "round": round_index,
-        "config": config_text(config),
-        "shared": array_bytes(server.shared),
-        "committed": previous is not None,
-        "included": list(previous or ()),
-    }
-    if server.centroids is not None:
-        content["centroids"] = array_bytes(server.centroids)
-    return content
+ROUNDS_LOG = "rounds.jsonl"  # in RUNTIME_DIR: one line per round (included sites, seconds per instance)
+COMMIT_FILE = "commit.json"  # in RUNTIME_DIR: the outcome the next message carries, across a server restart
 
 
 # -- the server ---------------------------------------------------------------------------
@@ -192,7 +116,7 @@ class TrainSettings:
 
 @dataclass(frozen=True)
 class DeployedInstance:
-    """The server's own account of a completed instance, for ``RunRecorder.secure_instance``."""
+    """The server's own account of a completed instance, for ``ServerRecords.secure_instance``."""
 
     sum: np.ndarray
     included: tuple[int, ...]
@@ -205,109 +129,70 @@ class DeployedInstance:
     responded: dict[str, tuple[int, ...]]
 
 
-def upload_length(config: Config, server: ServerParty) -> int:
-    """Coordinates of every site's ``single_round_upload`` this round (public: from the shapes alone)."""
-    n_weights = len(server.shared)
-    if server.centroids is None:
-        return n_weights + 1
-    if config.federation.prototype_aggregation == "average":
-        return n_weights + server.centroids.size + 1
-    # K-means: [n W | n | the statistics' layout, as a client with K prototypes uploads them]
-    statistics = KMeansClient(0, server.centroids, config.federation.match).upload(server.centroids)
-    return n_weights + 1 + len(statistics)
+def upload_length(request: UploadRequest, config: Config, broadcast: RoundBroadcast) -> int:
+    """Coordinates of every site's upload for ``request``, from the public shapes alone: a
+    site of zeros computes it."""
+    prototypes = (
+        None if broadcast.centroids is None else np.zeros((config.model.prototypes, broadcast.centroids.shape[1]))
+    )
+    update = LocalUpdate(np.zeros_like(broadcast.shared), prototypes)
+    continuing = request.kind.value if request.kind in (Upload.KMEANS, Upload.GMM) else ""
+    shape_only = PendingRound(request.round_index, 0, 1.0, config.federation.match, update, continuing)
+    vector, _ = shape_only.upload(request)
+    return len(vector)
 
 
-class TrainingServer:
-    """The server's side of the run: its party, its run directory, and the grid."""
+class FlowerSites:
+    """``fedskill.rounds.algorithm.Sites`` over Flower's grid: each call is messages to the sites."""
 
-    def __init__(self, grid: Grid, settings: TrainSettings) -> None:
-        self.grid, self.settings = grid, settings
-        self.config = load_config(settings.run_dir / CONFIG_FILE)
-        names = json.loads((settings.run_dir / DATA_FILE).read_text())
-        model = new_model(self.config, len(names["features"]), len(names["actions"]))
-        self.server = initial_server(model, self.config)
-        restore_server(settings.run_dir, self.server)  # a restarted server carries on after its last checkpoint
+    def __init__(self, grid: Grid, nodes: list[int], settings: TrainSettings, server: FederationServer) -> None:
+        self.grid, self.nodes, self.settings, self.server = grid, nodes, settings, server
+        self.config = server.config
         self.keys = list(read_roster(settings.roster).public_keys().values())
-        self.recorder = RunRecorder(settings.run_dir)
         self.runtime_dir = settings.run_dir / RUNTIME_DIR
         self.runtime_dir.mkdir(exist_ok=True)
+        self.node_of: dict[int, int] = {}  # site id -> node, as its last advertised keys said
+        self.broadcast: RoundBroadcast | None = None
+        self.seconds: dict[str, float] = {}  # this round's instances, by purpose
+        self.to_commit = read_commit(self.runtime_dir)  # the previous round's outcome, for the next message
 
-    def run(self) -> None:
-        config = self.config
-        entries = list(read_entries(self.recorder.ledger.path))
-        if not entries:
-            self.recorder.ledger.append_record(
-                RunStartRecord(
-                    config=config_to_dict(config),
-                    secagg=True,
-                    privacy=privacy_declaration(config),
-                    software_version=software_version(),
-                    git_commit=git_commit(),
-                )
-            )
-        nodes = wait_for_nodes(self.grid, len(self.keys), self.settings.nodes_timeout)
-        previous = _outcome_of(entries, self.server.rounds_done)
-        for round_index in range(self.server.rounds_done, config.federation.rounds):
-            started = time.perf_counter()
-            self.recorder.round = round_index
-            outcome, stages, reason = self._round(nodes, round_index, previous)
-            if outcome is None:
-                self.server.rounds_done = round_index + 1
-                self.recorder.ledger.append_record(
-                    RoundRecord(round=round_index + 1, included=[], skipped=True, reason=reason)
-                )
-            else:
-                self.server.commit(round_index, outcome)
-                self.recorder.ledger.append_record(
-                    RoundRecord(round=round_index + 1, included=list(outcome.included), skipped=False, reason=None)
-                )
-            save_server_checkpoint(self.settings.run_dir, self.server)
-            previous = None if outcome is None else outcome.included
-            self._log_round(round_index, previous, time.perf_counter() - started, stages)
-        self._finish(nodes, previous)
-        self.recorder.ledger.append_record(RunEndRecord(rounds_done=self.server.rounds_done))
+    def _records(self, broadcast: RoundBroadcast) -> dict[str, Any]:
+        return encode_broadcast(broadcast, self.config) | (self.to_commit or {})
 
-    def _finish(self, nodes: list[int], previous: tuple[int, ...] | None) -> None:
-        """The finish message to every site; its seconds and the sites that failed it, in the runtime's records."""
-        started = time.perf_counter()
-        rounds = self.config.federation.rounds
-        content = RecordDict({TRAIN_RECORD: ConfigRecord(_round_message(self.config, rounds, self.server, previous))})
-        timeout = self.settings.train_timeout
-        messages = [self.grid.create_message(content, FINISH, node, FINISH, ttl=timeout) for node in nodes]
-        failed = {
-            str(reply.metadata.src_node_id): f"error reply {reply.error.code}: {reply.error.reason}"
-            for reply in self.grid.send_and_receive(messages, timeout=timeout)
-            if reply.has_error()
-        }
-        finished = {"seconds": time.perf_counter() - started, "failed": failed}
-        (self.runtime_dir / FINISH_LOG).write_text(json.dumps(finished) + "\n")
-
-    def _round(
-        self, nodes: list[int], round_index: int, previous: tuple[int, ...] | None
-    ) -> tuple[RoundOutcome | None, dict[str, float], str | None]:
-        """One round: the train message opens the round's secure aggregation instance (each
-        site trains, then advertises its keys in its reply), whose sum the server finishes
-        the round from; (None, seconds per stage, why) if the round must be skipped."""
-        config = self.config
-        has_prototypes = self.server.centroids is not None
-        purpose = f"round{round_index + 1}/{single_purpose(config.federation, has_prototypes)}"
-        params = config.secagg.params()
-        session = new_session(params, self.keys, upload_length(config, self.server))
-        settings = ServerSettings(
-            out_dir=self.runtime_dir,
-            roster=self.settings.roster,
-            length=session.length,
-            stage_timeout=self.settings.stage_timeout,
-            nodes_timeout=self.settings.nodes_timeout,
-            params=params,
-        )
-        driver = InstanceDriver(self.grid, session, settings)
-        content = ConfigRecord(_round_message(config, round_index, self.server, previous))
+    def train(self, broadcast: RoundBroadcast, first: UploadRequest) -> AggregateResult:
+        self.broadcast, self.seconds = broadcast, {}
+        content = ConfigRecord(self._records(broadcast) | encode_request(first))
         opening = Opening(TRAIN, {TRAIN_RECORD: content}, self.settings.train_timeout)
+        return self._instance(first, self.nodes, opening)
+
+    def aggregate(self, request: UploadRequest, sites: Sequence[int]) -> AggregateResult:
+        assert self.broadcast is not None, "an instance of a round opens after its train message"
+        content = ConfigRecord(encode_broadcast(self.broadcast, self.config) | encode_request(request))
+        opening = Opening(REQUEST, {TRAIN_RECORD: content}, self.settings.stage_timeout)
+        return self._instance(request, [self.node_of[i] for i in sites if i in self.node_of], opening)
+
+    def commit(self, broadcast: RoundBroadcast, outcome: RoundOutcome | None) -> None:
+        """The outcome goes out with the next message (the next round's, or finish)."""
+        self.to_commit = encode_commit(broadcast.round_index, outcome)
+        write_commit(self.runtime_dir, self.to_commit)
+
+    def _instance(self, request: UploadRequest, nodes: list[int], opening: Opening) -> AggregateResult:
+        assert self.broadcast is not None
+        params = self.config.secagg.params()
+        session = new_session(params, self.keys, upload_length(request, self.config, self.broadcast))
+        settings = ServerSettings(
+            self.runtime_dir, self.settings.roster, session.length, self.settings.stage_timeout,
+            self.settings.nodes_timeout, params,
+        )  # fmt: skip
+        driver = InstanceDriver(self.grid, session, settings)
+        started = time.perf_counter()
         try:
-            driver.run(nodes, purpose, opening)
-        except ThresholdError as abort:
-            return None, _seconds(driver), str(abort)
+            driver.run(nodes, request.purpose, opening)
+        finally:
+            self.seconds[request.purpose] = time.perf_counter() - started
+        if not driver.node_of:
+            raise NoUploads("no site had an update to upload")
+        self.node_of |= driver.node_of
         output = driver.server.output()
         decoded = session.encoding.decode(output.integer_sum)
         clip_events = {node: n for record in driver.stages.values() for node, n in record.clip_events.items()}
@@ -323,31 +208,70 @@ class TrainingServer:
             responded={label: record.accepted for label, record in driver.stages.items()},
         )
         # The roster's order is the client ids': protocol index i is client i.
-        self.recorder.secure_instance(purpose, tuple(range(len(self.keys))), instance)
-        outcome = finish_single_round(self.server, config.federation, AggregateResult(decoded, output.included))
-        return outcome, _seconds(driver), None
+        self.server.records.secure_instance(request.purpose, tuple(range(len(self.keys))), instance)
+        return AggregateResult(decoded, output.included)
 
-    def _log_round(
-        self, round_index: int, included: tuple[int, ...] | None, seconds: float, stages: dict[str, float]
-    ) -> None:
-        line = {"round": round_index + 1, "included": None if included is None else list(included)}
-        with (self.runtime_dir / ROUNDS_LOG).open("a") as log:
-            log.write(json.dumps({**line, "seconds": seconds, "stages": stages}) + "\n")
+    def finish(self) -> None:
+        """The finish message to every site; its seconds and the sites that failed it, in the runtime's records."""
+        started = time.perf_counter()
+        state = self.server.state
+        broadcast = RoundBroadcast(state.rounds_done, state.shared, state.centroids)
+        content = RecordDict({TRAIN_RECORD: ConfigRecord(self._records(broadcast))})
+        timeout = self.settings.train_timeout
+        messages = [self.grid.create_message(content, FINISH, node, FINISH, ttl=timeout) for node in self.nodes]
+        failed = {
+            str(reply.metadata.src_node_id): f"error reply {reply.error.code}: {reply.error.reason}"
+            for reply in self.grid.send_and_receive(messages, timeout=timeout)
+            if reply.has_error()
+        }
+        finished = {"seconds": time.perf_counter() - started, "failed": failed}
+        (self.runtime_dir / FINISH_LOG).write_text(json.dumps(finished) + "\n")
 
 
-def _outcome_of(entries: list[dict[str, Any]], round_number: int) -> tuple[int, ...] | None:
-    """The sites in round ``round_number``'s sum, as the server's ledger's last entry for it
-    records them; None if it was skipped, or there is none (round 0: the run's start)."""
-    rounds = [e for e in entries if e["kind"] == LedgerKind.ROUND and e["round"] == round_number]
-    if not rounds or rounds[-1]["skipped"]:
+def write_commit(runtime_dir: Path, content: dict[str, Any]) -> None:
+    """The outcome to send with the next message, kept so that a restarted server still sends it."""
+    readable = {
+        key: {"base64": base64.b64encode(v).decode()} if isinstance(v, bytes) else v for key, v in content.items()
+    }
+    partial = runtime_dir / (COMMIT_FILE + ".tmp")
+    partial.write_text(json.dumps(readable))
+    os.replace(partial, runtime_dir / COMMIT_FILE)
+
+
+def read_commit(runtime_dir: Path) -> dict[str, Any] | None:
+    path = runtime_dir / COMMIT_FILE
+    if not path.is_file():
         return None
-    return tuple(rounds[-1]["included"])
+    stored = json.loads(path.read_text())
+    return {key: base64.b64decode(v["base64"]) if isinstance(v, dict) else v for key, v in stored.items()}
 
 
-def _seconds(driver: InstanceDriver) -> dict[str, float]:
-    """Seconds per stage; the train message opens AdvertiseKeys."""
-    labels = {Stage.ADVERTISE.label: f"train+{Stage.ADVERTISE.label}"}
-    return {labels.get(label, label): record.seconds for label, record in driver.stages.items()}
+class TrainingServer:
+    """The server's side of the run: its party over the grid's sites."""
+
+    def __init__(self, grid: Grid, settings: TrainSettings) -> None:
+        self.grid, self.settings = grid, settings
+        config = load_config(settings.run_dir / CONFIG_FILE)
+        names = json.loads((settings.run_dir / DATA_FILE).read_text())
+        state = initial_server(new_model(config, len(names["features"]), len(names["actions"])), config)
+        restore_server(settings.run_dir, state)  # a restarted server carries on after its last checkpoint
+        self.server = FederationServer(config, state, settings.run_dir)
+
+    def run(self) -> None:
+        config, server = self.server.config, self.server
+        server.start()
+        roster = read_roster(self.settings.roster)
+        nodes = wait_for_nodes(self.grid, len(roster.entries), self.settings.nodes_timeout)
+        sites = FlowerSites(self.grid, nodes, self.settings, server)
+        for round_index in range(server.state.rounds_done, config.federation.rounds):
+            started = time.perf_counter()
+            report = run_round(server, sites, round_index)
+            included = None if report.skipped is not None else list(report.included)
+            line = {"round": round_index + 1, "included": included, "seconds": time.perf_counter() - started}
+            with (sites.runtime_dir / ROUNDS_LOG).open("a") as log:
+                log.write(json.dumps({**line, "stages": sites.seconds}) + "\n")
+        sites.finish()
+        server.finish()
 
 
 def server_main(grid: Grid, context: Context) -> None:
@@ -387,174 +311,68 @@ def agreed_config(sent: Config, site_dir: Path) -> Config:
     return sent
 
 
-class SiteRun:
-    """One site's side of the run in one ClientApp process, rebuilt from its directory and
-    the server's message: its client (its own data), its party and its ledger."""
-
-    def __init__(self, site: Site, roster: Path, request: ConfigRecord) -> None:
-        self.site, self.dir = site, site.path
-        self.config = agreed_config(
-            config_from_dict(yaml.safe_load(str(request["config"])), "the server's configuration"), site.path
-        )
-        self.fed = self.config.federation
-        parts, self.metadata = read_site_data(Path(site.record.data))
-        self.model = new_model(self.config, self.metadata.n_features, self.metadata.n_actions)
-        client_id = position_of(read_roster(roster), site.entry, str(roster))
-        self.client = make_client(client_id, parts, self.config, self.metadata, initial_prototypes(self.model))
-        self.ledger = PrivacyLedger(self.dir / LEDGER_FILE)
-        self._restore_prototypes()
-        recorded = [e["total_steps"] for e in read_entries(self.ledger.path) if e["kind"] == LedgerKind.DP_ROUND]
-        self.party: SiteParty = site_party(
-            self.client, self.config, self.model, self.dir / ACCOUNTANT_FILE, recorded[-1] if recorded else 0
-        )
-        self.shared = bytes_array(request["shared"])
-        self.centroids = bytes_array(request["centroids"]) if "centroids" in request else None
-
-    def _restore_prototypes(self) -> None:
-        """The site's prototypes of its newest checkpoint (none yet: the initial ones)."""
-        if self.client.prototypes is None:
-            return
-        newest = sorted((self.dir / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))
-        if newest:
-            self.client.prototypes = read_site_checkpoint(newest[-1], self.client.prototypes.shape)
-
-    def commit_previous(self, request: ConfigRecord) -> None:
-        """Commit the round whose update is pending, as the server's message reports it:
-        match (or take the averaged prototypes) if this site is in its sum, else keep the
-        pre-round prototypes; then checkpoint and append the training-curve point."""
-        pending = self.dir / PENDING_FILE
-        if not pending.is_file():
-            return
-        with np.load(pending, allow_pickle=False) as stored:
-            round_index = int(stored["round"])
-            update = (
-                LocalUpdate(stored["shared"], stored["prototypes"] if "prototypes" in stored else None)
-                if "shared" in stored
-                else None
-            )
-        pending.unlink()
-        (self.dir / UPLOAD_FILE).unlink(missing_ok=True)
-        if _round(request) != round_index + 1:
-            return  # the site missed the round's outcome (it was away): it keeps its pre-round prototypes
-        included = tuple(int(i) for i in request["included"])  # type: ignore[union-attr]
-        if update is not None and bool(request["committed"]):
-            self.party.restore_update(update)
-            join_single_round(self.party, self.fed, self.centroids)
-            self.party.leave_clustering_unless_in(included)
-            self.party.end_round(single_round_outcome(self.fed, self.shared, self.centroids, included))
-        rounds = round_index + 1
-        if self.client.prototypes is not None:
-            save_site_checkpoint(self.dir / CHECKPOINTS_DIR / checkpoint_name(rounds), rounds, self.client.prototypes)
-        append_curve_point(
-            self.model, self.shared, self.client, self.config, round_index, self.dir / TRAINING_CURVES_FILE
-        )
-
-    def start(self) -> None:
-        """Once, at the site's first message: its run_start (and a DP site's self-test) in its own ledger."""
-        if any(read_entries(self.ledger.path)):
-            return
-        self.ledger.append_record(
-            RunStartRecord(
-                config=config_to_dict(self.config),
-                secagg=True,
-                privacy=privacy_declaration(self.config),
-                software_version=software_version(),
-                git_commit=git_commit(),
-            )
-        )
-        if self.party.private is not None:
-            selftest = decomposability_selftest(self.model, self.client.train_segments, self.config)
-            self.ledger.append_record(selftest.ledger_record())
-            if not selftest.passed:
-                raise RuntimeError(f"DP self-test failed, refusing to train: {selftest.summary()}")
-
-    def train(self, round_index: int) -> bool:
-        """LocalUpdate from W^g; stores the upload and the pending update (none: the site
-        trained nothing, e.g. its DP budget is spent); False: nothing to upload."""
-        trained = self.party.local_update(RoundBroadcast(round_index, self.shared, self.centroids), lambda loss: None)
-        if self.party.private is not None:
-            self.ledger.append(LedgerKind.DP_ROUND, **self.party.private.ledger_fields(round_index))
-        arrays: dict[str, np.ndarray] = {"round": np.array(round_index)}
-        if trained:
-            upload = single_round_upload(self.party, self.fed, self.centroids)
-            _save_atomically(self.dir / UPLOAD_FILE, lambda out: np.save(out, upload, allow_pickle=False))
-            arrays["shared"] = self.party.update.shared
-            if self.party.update.prototypes is not None:
-                arrays["prototypes"] = self.party.update.prototypes
-        _save_atomically(self.dir / PENDING_FILE, lambda out: np.savez(out, **arrays))  # type: ignore[arg-type]
-        return trained
-
-    def finish(self) -> None:
-        """After the last round: project (Algorithm 2), evaluate on the own test split, write metrics.json."""
-        projection = None
-        if isinstance(self.model, FedSkillModel) and self.client.prototypes is not None:
-            set_shared_vector(self.model, self.shared)
-            self.model.load_prototypes(self.client.prototypes)
-            projection = project_prototypes(self.model, self.client.train_segments)
-            if not any(e["kind"] == LedgerKind.PROJECTION for e in read_entries(self.ledger.path)):
-                write_projection_files(self.dir, self.client, projection, self.metadata)
-                self.ledger.append_record(
-                    ProjectionRecord(
-                        client=self.client.id,
-                        n_prototypes=len(projection.prototypes),
-                        after_round=self.fed.rounds,
-                        file=PROJECTION_FILE,
-                    )
-                )
-        metrics = evaluate_client(self.model, self.shared, self.client, projection, self.config, self.metadata)
-        if self.party.private is not None:
-            metrics["privacy"] = {"epsilon": self.party.private.epsilon, "delta": self.party.private.delta}
-        (self.dir / METRICS_FILE).write_text(json.dumps({"client": self.client.id, **metrics}, indent=2))
-        if not any(e["kind"] == LedgerKind.RUN_END for e in read_entries(self.ledger.path)):  # finished once
-            self.ledger.append_record(RunEndRecord(rounds_done=self.fed.rounds))
-
-
-def _round(request: ConfigRecord) -> int:
-    value = request["round"]
-    if not isinstance(value, int):
-        raise ValueError(f"the server's 'round' is {type(value).__name__}, not an integer")
-    return value
-
-
-def _save_atomically(path: Path, write: Any) -> None:
-    partial = path.with_name(path.name + ".tmp")
-    with partial.open("wb") as out:
-        write(out)
-    os.replace(partial, path)
-
-
-def _site_run(message: Message, context: Context) -> tuple[SiteRun, ConfigRecord]:
+def open_site(context: Context, request: ConfigRecord) -> FederationSite:
+    """The site's party, rebuilt from its directory and the server's message (its agreed
+    configuration): its own data, model, prototypes and accountant, and its own ledger."""
     site = load_site(Path(str(context.node_config[SITE_DIR_KEY])))
-    request = message.content.config_records[TRAIN_RECORD]
-    return SiteRun(site, Path(str(context.node_config[ROSTER_KEY])), request), request
+    config = agreed_config(decode_config(request), site.path)
+    parts, metadata = read_site_data(Path(site.record.data))
+    model = new_model(config, metadata.n_features, metadata.n_actions)
+    roster = Path(str(context.node_config[ROSTER_KEY]))
+    client_id = position_of(read_roster(roster), site.entry, str(roster))
+    client = make_client(client_id, parts, config, metadata, initial_prototypes(model))
+    files = SiteFiles(site.path, PrivacyLedger(site.path / LEDGER_FILE), own_ledger=True)
+    party = FederationSite(client, config, metadata, model, files)
+    party.restore_newest_prototypes()
+    return party
+
+
+def _commit_previous(party: FederationSite, request: ConfigRecord) -> None:
+    """Commit the round the message reports the outcome of, under the W^g it broadcasts."""
+    previous = decode_commit(request)
+    if previous is not None:
+        round_index, outcome = previous
+        broadcast = decode_broadcast(request)
+        party.commit(RoundBroadcast(round_index, broadcast.shared, broadcast.centroids), outcome)
+
+
+def _answer_with_upload(message: Message, context: Context, site_dir: Path, vector: np.ndarray) -> Message:
+    """Store the instance's upload in the site's directory and answer its AdvertiseKeys."""
+    upload, participation = site_dir / UPLOAD_FILE, site_dir / SECAGG_PARTICIPATION_FILE
+    partial = site_dir / (UPLOAD_FILE + ".tmp")
+    with partial.open("wb") as out:
+        np.save(out, vector, allow_pickle=False)
+    os.replace(partial, upload)
+    # Where this instance's later stages find the upload and the participation log.
+    context.state[ROUND_FILES] = ConfigRecord({"upload": str(upload), "participation": str(participation)})
+    return answer_stage(
+        message, context, lambda site: np.load(upload, allow_pickle=False), lambda site: ParticipationLog(participation)
+    )
 
 
 def site_train(message: Message, context: Context) -> Message:
-    """Commit the previous round, train this one and store the upload; then, with something
-    to upload, answer the round's AdvertiseKeys in the same reply."""
-    started = time.perf_counter()
-    run, request = _site_run(message, context)
-    run.commit_previous(request)
-    run.start()
-    trained = run.train(_round(request))
-    # Where this round's secure aggregation stages find the upload and the participation log.
-    upload, participation = run.dir / UPLOAD_FILE, run.dir / SECAGG_PARTICIPATION_FILE
-    context.state[ROUND_FILES] = ConfigRecord({"upload": str(upload), "participation": str(participation)})
-    reply = ConfigRecord({"trained": trained, "seconds": time.perf_counter() - started})
-    if not trained:
-        return Message(RecordDict({TRAIN_RECORD: reply}), reply_to=message)
-    answer = answer_stage(
-        message, context, lambda site: np.load(upload, allow_pickle=False), lambda site: ParticipationLog(participation)
-    )
-    answer.content[TRAIN_RECORD] = reply
-    return answer
+    """Commit the previous round, train this one, and answer its first instance's
+    AdvertiseKeys with the upload (no reply to the protocol: nothing to upload)."""
+    request = message.content.config_records[TRAIN_RECORD]
+    party = open_site(context, request)
+    _commit_previous(party, request)
+    party.start()
+    if not party.train(decode_broadcast(request)):
+        return Message(RecordDict({TRAIN_RECORD: ConfigRecord({})}), reply_to=message)
+    return _answer_with_upload(message, context, party.files.directory, party.upload(decode_request(request)))
+
+
+def site_request(message: Message, context: Context) -> Message:
+    """Open a later instance of the round: the upload from the site's round in progress (no torch)."""
+    site_dir = load_site(Path(str(context.node_config[SITE_DIR_KEY]))).path
+    vector = upload_for(site_dir, decode_request(message.content.config_records[TRAIN_RECORD]))
+    return _answer_with_upload(message, context, site_dir, vector)
 
 
 def site_finish(message: Message, context: Context) -> Message:
     """Commit the last round, project, evaluate; the metrics stay in the site's directory."""
-    started = time.perf_counter()
-    run, request = _site_run(message, context)
-    run.commit_previous(request)
-    run.finish()
-    reply = ConfigRecord({"seconds": time.perf_counter() - started})
-    return Message(RecordDict({TRAIN_RECORD: reply}), reply_to=message)
+    request = message.content.config_records[TRAIN_RECORD]
+    party = open_site(context, request)
+    _commit_previous(party, request)
+    party.finish(decode_broadcast(request).shared)
+    return Message(RecordDict({TRAIN_RECORD: ConfigRecord({})}), reply_to=message)

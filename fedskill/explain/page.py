@@ -33,7 +33,6 @@ from audit.schema import (
     CLIENTS_DIR,
     LEDGER_FILE,
     SERVER_VIEW_DIR,
-    ExplanationRecord,
     explanation_file,
 )
 from fedskill.explain import FORMATS
@@ -45,6 +44,7 @@ from fedskill.explain.site import ExplainError, Site, load_site
 from fedskill.explain.trajectory import explain_trajectory, prototype_labels, segment_lines, trajectory_figure
 from fedskill.explain.usage import prototype_usage, usage_figure
 from fedskill.projection import Projection
+from fedskill.rounds.records import record_explanation
 
 DPI = 90
 
@@ -354,14 +354,13 @@ def write_explanation(
             slug = re.sub(r"[^a-z0-9]+", "-", figure.caption.lower()).strip("-")[:60]
             (output / f"{i}-{slug}.png").write_bytes(figure.png or b"")
     inside = output.resolve().is_relative_to(run_dir.resolve())
-    PrivacyLedger(run_dir / LEDGER_FILE).append_record(
-        ExplanationRecord(
-            client=client,
-            trajectory=next(part.trajectory for part in parts if part.trajectory is not None),
-            parts=[part.name for part in parts],
-            format=fmt,
-            file=explanation_file(client, number, ".npz"),
-            output=str(output.resolve().relative_to(run_dir.resolve())) if inside else str(output.resolve()),
-        )
+    record_explanation(
+        PrivacyLedger(run_dir / LEDGER_FILE),
+        client=client,
+        trajectory=next(part.trajectory for part in parts if part.trajectory is not None),
+        parts=[part.name for part in parts],
+        fmt=fmt,
+        file=explanation_file(client, number, ".npz"),
+        output=str(output.resolve().relative_to(run_dir.resolve())) if inside else str(output.resolve()),
     )
     return Explanation(number, data, output)

@@ -26,9 +26,11 @@ from fedskill.client import Client
 from fedskill.config import Config, load_config
 from fedskill.data.segments import SegmentSet
 from fedskill.data.types import SourceMetadata, Trajectory
+from fedskill.federation_builder import Federation, build_federation
 from fedskill.model import MODEL_KINDS, FedSkillModel
 from fedskill.projection import segment_representations
-from fedskill.train import Federation, RunDirError, build_federation, finished_rounds, load_latest_checkpoint
+from fedskill.rounds.checkpoints import load_latest_checkpoint
+from fedskill.run_dir import RunDirError, finished_rounds
 from fedskill.weights import set_shared_vector
 
 PADDING = -1  # the action "taken" at a window row before the trajectory's start

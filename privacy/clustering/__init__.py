@@ -11,6 +11,7 @@ from privacy.clustering.gmm import (
     DiagonalGaussianMixture,
     GaussianMixtureClient,
     GaussianMixtureResult,
+    gmm_iterations,
     max_abs_gmm_statistic,
     secure_gmm,
 )
@@ -18,6 +19,7 @@ from privacy.clustering.kmeans import (
     KMeansClient,
     KMeansResult,
     centroid_error_bound,
+    kmeans_iterations,
     max_abs_kmeans_statistic,
     secure_kmeans,
 )
@@ -33,6 +35,8 @@ __all__ = [
     "MatchRule",
     "assign",
     "centroid_error_bound",
+    "gmm_iterations",
+    "kmeans_iterations",
     "max_abs_gmm_statistic",
     "max_abs_kmeans_statistic",
     "secure_gmm",

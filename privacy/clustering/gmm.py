@@ -23,7 +23,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -31,7 +31,9 @@ from privacy.aggregation import AggregateResult, SumAggregator
 from privacy.clustering.kmeans import nearest_centroid
 from privacy.clustering.protocol import (
     ClusteringClient,
+    Collect,
     aggregate_round,
+    in_process_collect,
     pack,
     run_iterations,
     split_along_widest_coordinate,
@@ -196,26 +198,48 @@ def secure_gmm(
     min_responsibility: float = 1e-6,
     purpose: str = "gmm",
 ) -> GaussianMixtureResult:
-    """Run secure diagonal EM from ``init_means`` (K x h) with uniform weights.
+    """Run secure diagonal EM from ``init_means`` (K x h) with uniform weights, in one process.
 
     ``init_variances`` (scalar or K x h) skips the initial-variance aggregation
     (purpose ``f"{purpose}/init"``); each EM iteration is one aggregation with purpose
     ``f"{purpose}/iter{i}"``. Afterwards each client calls
     ``client.match(result.mixture)`` locally.
     """
-    means = np.array(init_means, dtype=np.float64)
-    if means.ndim != 2 or len(means) == 0:
-        raise ValueError(f"init_means must be a non-empty K x h array, got shape {means.shape}")
+    means = _checked_means(init_means)
+    start_run(clients, dim=means.shape[1])
+
+    def collect_spread(centroids: np.ndarray) -> AggregateResult:
+        return aggregate_round(clients, aggregator, lambda c: c.spread_upload(centroids), purpose=f"{purpose}/init")
+
+    return gmm_iterations(
+        collect_spread if init_variances is None else init_variances,
+        in_process_collect(clients, aggregator, GaussianMixtureClient.upload, purpose),
+        means,
+        max_iter=max_iter,
+        tol=tol,
+        reg_covar=reg_covar,
+        min_responsibility=min_responsibility,
+    )
+
+
+def gmm_iterations(
+    init_variances: float | np.ndarray | Callable[[np.ndarray], AggregateResult],
+    collect: Collect[DiagonalGaussianMixture],
+    init_means: np.ndarray,
+    *,
+    max_iter: int,
+    tol: float,
+    reg_covar: float,
+    min_responsibility: float,
+) -> GaussianMixtureResult:
+    """The server's side of secure EM from ``init_means``: each iteration's summed
+    statistics come from ``collect``, wherever the clients are. ``init_variances`` is
+    given, or collected: a function of the initial means that returns the clients' summed
+    ``spread_upload`` statistics."""
+    means = _checked_means(init_means)
     n_components, dim = means.shape
-    start_run(clients, dim=dim)
-    if init_variances is None:
-        spread = aggregate_round(
-            clients,
-            aggregator,
-            lambda client: client.spread_upload(means),
-            purpose=f"{purpose}/init",
-        )
-        init_variances = initial_variance(spread, dim, reg_covar)
+    if callable(init_variances):
+        init_variances = initial_variance(init_variances(means), dim, reg_covar)
     variances = np.array(np.broadcast_to(init_variances, means.shape), dtype=np.float64)
     if not np.all(variances > 0):
         raise ValueError("initial variances must be > 0")
@@ -227,7 +251,7 @@ def secure_gmm(
         converged=False,
     )
     step = functools.partial(gmm_server_step, tol=tol, reg_covar=reg_covar, min_responsibility=min_responsibility)
-    run = run_iterations(clients, aggregator, start, step, max_iter=max_iter, purpose=purpose)
+    run = run_iterations(collect, start, step, max_iter=max_iter)
     return GaussianMixtureResult(
         mixture=run.state.mixture,
         n_iter=run.n_iter,
@@ -235,6 +259,13 @@ def secure_gmm(
         converged=run.state.converged,
         included=run.included,
     )
+
+
+def _checked_means(init_means: np.ndarray) -> np.ndarray:
+    means = np.array(init_means, dtype=np.float64)
+    if means.ndim != 2 or len(means) == 0:
+        raise ValueError(f"init_means must be a non-empty K x h array, got shape {means.shape}")
+    return means
 
 
 def max_abs_gmm_statistic(

@@ -38,7 +38,9 @@ import numpy as np
 from privacy.aggregation import AggregateResult, SumAggregator
 from privacy.clustering.protocol import (
     ClusteringClient,
+    Collect,
     assign,
+    in_process_collect,
     pack,
     run_iterations,
     split_along_widest_coordinate,
@@ -160,22 +162,25 @@ def secure_kmeans(
     max_iter: int = 300,
     purpose: str = "kmeans",
 ) -> KMeansResult:
-    """Run secure Lloyd from ``init_centroids`` (K x h) over the clients' prototypes.
+    """Run secure Lloyd from ``init_centroids`` (K x h) over the clients' prototypes, in one process.
 
     One ``aggregator.aggregate`` call per iteration, with purpose ``f"{purpose}/iter{i}"``.
     Afterwards each client calls ``client.match(result.centroids)`` locally.
     """
-    centroids = np.array(init_centroids, dtype=np.float64)
-    if centroids.ndim != 2 or len(centroids) == 0:
-        raise ValueError(f"init_centroids must be a non-empty K x h array, got shape {centroids.shape}")
+    centroids = _checked_start(init_centroids)
     start_run(clients, dim=centroids.shape[1])
+    collect = in_process_collect(clients, aggregator, KMeansClient.upload, purpose)
+    return kmeans_iterations(collect, centroids, max_iter=max_iter)
+
+
+def kmeans_iterations(collect: Collect[np.ndarray], init_centroids: np.ndarray, *, max_iter: int) -> KMeansResult:
+    """The server's side of secure Lloyd from ``init_centroids``: each iteration's summed
+    statistics come from ``collect``, wherever the clients are."""
     run = run_iterations(
-        clients,
-        aggregator,
-        KMeansState(centroids=centroids, inertia=math.nan, converged=False),
+        collect,
+        KMeansState(centroids=_checked_start(init_centroids), inertia=math.nan, converged=False),
         kmeans_server_step,
         max_iter=max_iter,
-        purpose=purpose,
     )
     return KMeansResult(
         centroids=run.state.centroids,
@@ -184,6 +189,13 @@ def secure_kmeans(
         converged=run.state.converged,
         included=run.included,
     )
+
+
+def _checked_start(init_centroids: np.ndarray) -> np.ndarray:
+    centroids = np.array(init_centroids, dtype=np.float64)
+    if centroids.ndim != 2 or len(centroids) == 0:
+        raise ValueError(f"init_centroids must be a non-empty K x h array, got shape {centroids.shape}")
+    return centroids
 
 
 def max_abs_kmeans_statistic(k: int, dim: int, coordinate_bound: float) -> float:

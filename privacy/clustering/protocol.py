@@ -9,7 +9,8 @@ Three roles, exactly as in a deployment:
 - the *server* sees only the resulting ``AggregateResult`` and turns it into the next
   broadcast (a "server step": ``(state, AggregateResult) -> state``).
 
-``run_iterations`` composes the three for the in-process simulation. Nothing here knows
+``run_iterations`` is the server's loop over any ``Collect`` (how the sum of an
+iteration's uploads is obtained); ``in_process_collect`` is the in-process one. Nothing here knows
 what the statistics mean; ``kmeans`` and ``gmm`` supply the client uploads and the server
 steps.
 """
@@ -202,27 +203,42 @@ def aggregate_round(
     return aggregate
 
 
-def run_iterations(
-    clients: Sequence[ClusteringClient[ModelT]],
+Collect = Callable[[ModelT, int], AggregateResult]
+"""(broadcast, iteration from 1) -> the sum of the participating clients' uploads for it.
+In one process, ``in_process_collect``; across a network, the engine's transport (each
+client computes its upload where it is)."""
+
+
+def in_process_collect(
+    clients: Sequence[ClientT],
     aggregator: SumAggregator,
+    compute_upload: Callable[[ClientT, ModelT], np.ndarray],
+    purpose: str,
+) -> Collect[ModelT]:
+    """The clients' uploads of each iteration summed by ``aggregator``, under the purpose
+    ``f"{purpose}/iter{i}"``; a client missing from a sum is out for the rest of the run."""
+
+    def collect(model: ModelT, iteration: int) -> AggregateResult:
+        return aggregate_round(
+            clients, aggregator, lambda client: compute_upload(client, model), purpose=f"{purpose}/iter{iteration}"
+        )
+
+    return collect
+
+
+def run_iterations(
+    collect: Collect[ModelT],
     state: StateT,
     server_step: Callable[[StateT, AggregateResult], StateT],
     *,
     max_iter: int,
-    purpose: str,
 ) -> Iterations[StateT]:
     """Broadcast, upload, aggregate, update; until the server step reports
     convergence or ``max_iter`` iterations ran. The server step sees only sums."""
     if max_iter < 1:
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
     for iteration in range(1, max_iter + 1):
-        model = state.broadcast
-        aggregate = aggregate_round(
-            clients,
-            aggregator,
-            lambda client: client.upload(model),
-            purpose=f"{purpose}/iter{iteration}",
-        )
+        aggregate = collect(state.broadcast, iteration)
         state = server_step(state, aggregate)
         if state.converged:
             break

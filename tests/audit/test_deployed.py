@@ -213,7 +213,8 @@ def trained(tmp_path_factory):
     import torch
 
     from fedskill.config import config_from_dict
-    from fedskill.train import prepare_run_dir, train
+    from fedskill.run_dir import prepare_run_dir
+    from fedskill.train import train
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

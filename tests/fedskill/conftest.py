@@ -7,7 +7,8 @@ import importlib.util
 import pytest
 
 from fedskill.config import config_from_dict
-from fedskill.train import prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 # 610 trajectories: 366 for training, 122 per client; the public size the run derives from
 # its configuration (366 / 3, rounded up to two significant figures) is 130, not the count.

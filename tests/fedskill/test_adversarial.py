@@ -23,8 +23,10 @@ from fedskill.data.segments import segment_trajectories, shuffled_segment_batche
 from fedskill.data.sepsis import ACTION_SPACES, LEVELS, N_LIVE, SepsisDynamics, shipped_mdp
 from fedskill.data.types import DIED, SURVIVED, Trajectory
 from fedskill.dp_client import unit_gradients
+from fedskill.federation_builder import build_federation
 from fedskill.model import ACILModel, GAILModel, build_model
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 from fedskill.weights import get_shared_vector, shared_parameters
 from privacy.secagg import SecureAggregator
 

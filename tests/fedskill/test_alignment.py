@@ -5,7 +5,10 @@ import numpy as np
 import pytest
 
 from fedskill.config import ConfigError, config_from_dict
-from fedskill.train import build_federation, load_latest_checkpoint, prepare_run_dir, train
+from fedskill.federation_builder import build_federation
+from fedskill.rounds.checkpoints import load_latest_checkpoint
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 # Small data, a high learning rate and two local epochs: prototypes move far enough in
 # two rounds for the nearest rule to merge some of them (measured: 17, 19, 20 of 20

@@ -27,7 +27,8 @@ from audit import format_line, open_run, run_checks
 from audit.ledger import read_entries, scan_ledger, verify_chain
 from fedskill.config import config_from_dict
 from fedskill.explain import plot_prototype_segments
-from fedskill.train import prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 pytestmark = pytest.mark.slow  # each subprocess imports torch and opacus: ~10-20 s on a busy machine
 

@@ -24,7 +24,8 @@ from audit.schema import LEDGER_FILE, LedgerKind, explanation_file
 from fedskill.config import config_from_dict
 from fedskill.explain.curves import training_curves
 from fedskill.explain.site import load_site
-from fedskill.train import prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
 PART_TITLES = ("1. Representation space", "2. Prototypes", "3. Trajectory", "4. Prototype usage", "5. Training curves")

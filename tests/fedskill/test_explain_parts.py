@@ -37,8 +37,8 @@ from fedskill.explain.trajectory import (
     shown_features,
 )
 from fedskill.explain.usage import prototype_usage
+from fedskill.federation_builder import build_federation
 from fedskill.projection import project_prototypes, segment_representations
-from fedskill.train import build_federation
 from fedskill.training_curves import curve_point, read_training_curves, record_training_curves
 from fedskill.weights import set_shared_vector
 

@@ -10,9 +10,9 @@ from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.client import LocalUpdate
 from fedskill.config import ConfigError, config_from_dict
-from fedskill.federation import federated_round
-from fedskill.parties import SiteParty
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.federation_builder import build_federation
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 from privacy.aggregation import PlaintextAggregator
 from privacy.secagg import SecureAggregator
 
@@ -40,7 +40,7 @@ class CountingAggregator:
         return self.inner.aggregate({c: v for c, v in inputs.items() if c not in self.drop}, purpose=purpose)
 
 
-def _round(config, aggregator, seed=0):
+def _round(run, config, aggregator, seed=0):
     """One round from well-separated centroids, with fake local updates: each client's
     weights are random, its prototypes are the centroids in its own order plus noise."""
     federation = build_federation(config)
@@ -54,10 +54,8 @@ def _round(config, aggregator, seed=0):
         )
         for c in federation.clients
     }
-    workspace = federation.model
-    sites = [SiteParty(c, lambda model, w, r, on_step, u=updates[c.id]: u, workspace) for c in federation.clients]
     start = federation.server.centroids.copy()
-    federated_round(0, federation.server, sites, config, aggregator)
+    run(federation, updates, aggregator)
     return federation, updates, start, before
 
 
@@ -74,11 +72,13 @@ def _cost(points, centroids):
 
 @pytest.mark.parametrize("match", ["nearest", "one_to_one"])
 @pytest.mark.parametrize("secure", [False, True])
-def test_a_single_round_is_one_instance_whose_sum_is_the_plaintext_reference(match, secure, one_thread):
+def test_a_single_round_is_one_instance_whose_sum_is_the_plaintext_reference(
+    match, secure, one_thread, round_with_updates
+):
     config = _config(alignment="single", match=match)
     inner = SecureAggregator(roster=[0, 1, 2]) if secure else PlaintextAggregator()
     aggregator = CountingAggregator(inner)
-    federation, updates, start, _ = _round(config, aggregator)
+    federation, updates, start, _ = _round(round_with_updates, config, aggregator)
     assert aggregator.purposes == ["round1/weights+kmeans"]
 
     n = {c.id: c.fedavg_weight for c in federation.clients}
@@ -98,28 +98,30 @@ def test_a_single_round_is_one_instance_whose_sum_is_the_plaintext_reference(mat
         np.testing.assert_allclose(client.prototypes, federation.server.centroids[own], rtol=0, atol=1e-12)
 
 
-def test_the_loop_spends_one_instance_on_the_weights_and_one_per_lloyd_iteration(one_thread):
+def test_the_loop_spends_one_instance_on_the_weights_and_one_per_lloyd_iteration(one_thread, round_with_updates):
     aggregator = CountingAggregator(PlaintextAggregator())
-    _round(_config(), aggregator)
+    _round(round_with_updates, _config(), aggregator)
     assert aggregator.purposes[0] == "round1/weights"
     iterations = aggregator.purposes[1:]
     assert len(iterations) >= 2 and iterations == [f"round1/kmeans/iter{i}" for i in range(1, len(iterations) + 1)]
 
 
-def test_a_client_missing_from_the_single_sum_keeps_its_prototypes_and_is_not_averaged(one_thread):
+def test_a_client_missing_from_the_single_sum_keeps_its_prototypes_and_is_not_averaged(one_thread, round_with_updates):
     aggregator = CountingAggregator(PlaintextAggregator(), drop={2})
-    federation, updates, _, before = _round(_config(alignment="single"), aggregator)
+    federation, updates, _, before = _round(round_with_updates, _config(alignment="single"), aggregator)
     n = {c.id: c.fedavg_weight for c in federation.clients}
     expected = (n[0] * updates[0].shared + n[1] * updates[1].shared) / (n[0] + n[1])
     np.testing.assert_allclose(federation.server.shared, expected, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(federation.clients[2].prototypes, before[2])
 
 
-def test_single_averaging_is_the_loops_two_instances_in_one(one_thread):
+def test_single_averaging_is_the_loops_two_instances_in_one(one_thread, round_with_updates):
     results = {}
     for alignment in ("loop", "single"):
         aggregator = CountingAggregator(PlaintextAggregator())
-        federation, _, _, _ = _round(_config(alignment=alignment, prototype_aggregation="average"), aggregator)
+        federation, _, _, _ = _round(
+            round_with_updates, _config(alignment=alignment, prototype_aggregation="average"), aggregator
+        )
         results[alignment] = (aggregator.purposes, federation.server.shared, federation.clients[0].prototypes)
     assert results["loop"][0] == ["round1/weights", "round1/prototypes"]
     assert results["single"][0] == ["round1/weights+prototypes"]
@@ -160,7 +162,7 @@ def test_a_single_mode_run_has_one_instance_per_round_and_passes_the_audit(dp, t
 
 
 @pytest.mark.parametrize("alignment", ["loop", "single"])
-def test_a_model_without_prototypes_spends_one_instance_on_its_weights(alignment, one_thread):
+def test_a_model_without_prototypes_spends_one_instance_on_its_weights(alignment, one_thread, round_with_updates):
     config = config_from_dict(
         {
             "data": TINY["data"],
@@ -174,10 +176,8 @@ def test_a_model_without_prototypes_spends_one_instance_on_its_weights(alignment
         c.id: LocalUpdate(shared=rng.normal(size=federation.server.shared.shape), prototypes=None)
         for c in federation.clients
     }
-    workspace = federation.model
-    sites = [SiteParty(c, lambda model, w, r, on_step, u=updates[c.id]: u, workspace) for c in federation.clients]
     aggregator = CountingAggregator(PlaintextAggregator())
-    federated_round(0, federation.server, sites, config, aggregator)
+    round_with_updates(federation, updates, aggregator)
     assert aggregator.purposes == ["round1/weights"]
     n = {c.id: c.fedavg_weight for c in federation.clients}
     expected = sum(n[c] * u.shared for c, u in updates.items()) / sum(n.values())

@@ -13,8 +13,10 @@ import yaml
 from audit.ledger import read_entries
 from audit.schema import MODEL_KINDS_WITH_PROTOTYPES
 from fedskill.config import ModelConfig, ModelKind, config_from_dict
+from fedskill.federation_builder import build_federation
 from fedskill.model import MODEL_KINDS, BCModel, ConvBCModel, FedSkillModel, build_model
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 from fedskill.weights import shared_parameters
 from privacy.secagg import SecureAggregator
 

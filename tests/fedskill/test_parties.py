@@ -6,9 +6,10 @@ import pytest
 
 from fedskill.client import LocalUpdate
 from fedskill.config import config_from_dict
-from fedskill.federation import federated_round
-from fedskill.parties import RoundBroadcast, SiteParty
-from fedskill.train import build_federation
+from fedskill.federation_builder import build_federation
+from fedskill.rounds.messages import RoundBroadcast, Upload, UploadRequest
+from fedskill.rounds.server import FederationServer
+from fedskill.train import simulated_sites
 from privacy.aggregation import AggregateResult, PlaintextAggregator
 
 K = 4
@@ -32,12 +33,7 @@ class ForgedSum:
         return AggregateResult(sum=self.forged, included=tuple(sorted(inputs)))
 
 
-def _sites(federation, updates):
-    workspace = federation.model
-    return [SiteParty(c, lambda model, w, r, on_step, u=updates[c.id]: u, workspace) for c in federation.clients]
-
-
-def test_the_server_learns_the_weights_only_from_the_aggregators_sum(one_thread):
+def test_the_server_learns_the_weights_only_from_the_aggregators_sum(one_thread, round_with_updates):
     config = config_from_dict(
         {**TINY, "model": {"kind": "bc"}, "federation": {"clients": 3, "rounds": 1, "batch_size": 64}}
     )
@@ -47,7 +43,7 @@ def test_the_server_learns_the_weights_only_from_the_aggregators_sum(one_thread)
     updates = {c.id: LocalUpdate(shared=rng.normal(size=n_weights), prototypes=None) for c in federation.clients}
     forged = np.append(np.arange(n_weights, dtype=float), 2.0)  # [sum of n_c W_c | sum of n_c]
     aggregator = ForgedSum(forged)
-    federated_round(0, federation.server, _sites(federation, updates), config, aggregator)
+    round_with_updates(federation, updates, aggregator)
     # What the server holds now is the forged sum's mean, whatever the sites trained.
     np.testing.assert_array_equal(federation.server.shared, np.arange(n_weights) / 2.0)
     assert federation.server.rounds_done == 1
@@ -57,7 +53,7 @@ def test_the_server_learns_the_weights_only_from_the_aggregators_sum(one_thread)
         np.testing.assert_array_equal(aggregator.received[client.id], np.append(n_c * updates[client.id].shared, n_c))
 
 
-def test_a_site_with_nothing_to_upload_sends_nothing_and_keeps_its_prototypes(one_thread):
+def test_a_site_with_nothing_to_upload_sends_nothing_and_keeps_its_prototypes(one_thread, round_with_updates):
     config = config_from_dict(TINY)
     federation = build_federation(config)
     rng = np.random.default_rng(1)
@@ -69,7 +65,7 @@ def test_a_site_with_nothing_to_upload_sends_nothing_and_keeps_its_prototypes(on
     updates[1] = None  # e.g. a DP site whose budget is spent
     before = federation.clients[1].prototypes.copy()
     aggregator = RecordingPlaintext()
-    federated_round(0, federation.server, _sites(federation, updates), config, aggregator)
+    round_with_updates(federation, updates, aggregator)
     assert sorted(aggregator.senders) == [0, 2]
     np.testing.assert_array_equal(federation.clients[1].prototypes, before)
     for client in (federation.clients[0], federation.clients[2]):  # matched to the new centroids, locally
@@ -82,13 +78,16 @@ class RecordingPlaintext(PlaintextAggregator):
         return super().aggregate(inputs, purpose=purpose)
 
 
-def test_a_site_refuses_to_upload_before_it_trained(one_thread):
+def test_a_site_refuses_to_upload_before_it_trained(one_thread, tmp_path):
     config = config_from_dict(TINY)
     federation = build_federation(config)
-    site = SiteParty(federation.clients[0], lambda model, w, r, on_step: None, federation.model)
+    server = FederationServer(config, federation.server, tmp_path)
+    site = simulated_sites(federation, tmp_path, server)[0]
+    site.local_update = lambda broadcast, on_step: None
+    weights = UploadRequest(0, Upload.WEIGHTS)
     with pytest.raises(ValueError, match="site 0 has no update to upload"):
-        site.upload_weights()
+        site.upload(weights)
     broadcast = RoundBroadcast(0, federation.server.shared, federation.server.centroids)
-    assert not site.local_update(broadcast, lambda loss: None)
+    assert not site.train(broadcast)
     with pytest.raises(ValueError, match="site 0 has no update to upload"):
-        site.upload_weights()
+        site.upload(weights)

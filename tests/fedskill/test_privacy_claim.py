@@ -13,8 +13,11 @@ from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.config import ConfigError, config_from_dict
 from fedskill.dp_selftest import decomposability_selftest
-from fedskill.federation import RoundReport
-from fedskill.train import build_federation, prepare_run_dir, train
+from fedskill.federation_builder import build_federation
+from fedskill.rounds.algorithm import RoundReport
+from fedskill.rounds.site import selftest_record
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 from privacy.dp.calibration import default_delta
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -125,7 +128,7 @@ def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic(small_dp_
     result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
     assert not isinstance(result, tuple), "the self-test returns a typed result, not free text"
     assert result.passed and result.controls_detected and all(result.controls_detected.values())
-    entry = asdict(result.ledger_record())
+    entry = asdict(selftest_record(result))
     assert set(entry) == {
         "passed",
         "relative_change",

@@ -7,7 +7,7 @@ import subprocess
 from pathlib import Path
 
 import fedskill
-from fedskill import recording
+from fedskill import provenance
 
 
 def _git(*args: str, cwd: Path) -> str:
@@ -16,14 +16,14 @@ def _git(*args: str, cwd: Path) -> str:
 
 def test_the_commit_is_the_checkouts_head():
     package = Path(fedskill.__file__).resolve().parent
-    assert recording.git_commit() == _git("rev-parse", "HEAD", cwd=package)
+    assert provenance.git_commit() == _git("rev-parse", "HEAD", cwd=package)
 
 
 def test_no_commit_outside_a_checkout(tmp_path, monkeypatch):
     copy = tmp_path / "fedskill"
     copy.mkdir()
-    monkeypatch.setattr(recording, "__file__", str(shutil.copy(recording.__file__, copy)))
-    assert recording.git_commit() is None
+    monkeypatch.setattr(provenance, "__file__", str(shutil.copy(provenance.__file__, copy)))
+    assert provenance.git_commit() is None
 
 
 def test_no_commit_for_a_copy_installed_inside_another_checkout(tmp_path, monkeypatch):
@@ -32,11 +32,11 @@ def test_no_commit_for_a_copy_installed_inside_another_checkout(tmp_path, monkey
     _git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x", cwd=tmp_path)
     installed = tmp_path / "venv" / "site-packages" / "fedskill"
     installed.mkdir(parents=True)
-    monkeypatch.setattr(recording, "__file__", str(shutil.copy(recording.__file__, installed)))
-    assert recording.git_commit() is None
+    monkeypatch.setattr(provenance, "__file__", str(shutil.copy(provenance.__file__, installed)))
+    assert provenance.git_commit() is None
 
 
 def test_the_version_is_the_installed_distributions_or_none(monkeypatch):
-    assert recording.software_version() == importlib.metadata.version("fedskill-secure")
-    monkeypatch.setattr(recording, "DISTRIBUTION", "fedskill-secure-not-installed")
-    assert recording.software_version() is None
+    assert provenance.software_version() == importlib.metadata.version("fedskill-secure")
+    monkeypatch.setattr(provenance, "DISTRIBUTION", "fedskill-secure-not-installed")
+    assert provenance.software_version() is None

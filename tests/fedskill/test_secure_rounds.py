@@ -11,7 +11,8 @@ import torch
 
 from audit.ledger import read_entries
 from fedskill.config import config_from_dict
-from fedskill.train import prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 from privacy.secagg import SecureAggregator
 
 SMALL = {

@@ -19,16 +19,12 @@ from fedskill.data.sepsis import ACTION_SPACES, SurvivorPolicyReference, shipped
 from fedskill.data.source import SOURCES
 from fedskill.data.splits import mean_action_label, split_trajectories
 from fedskill.data.types import DIED, SURVIVED, SourceData, SourceMetadata, Trajectory
+from fedskill.federation_builder import build_federation, client_trajectories, load_source
 from fedskill.metrics import action_metrics, mean_metrics
+from fedskill.rounds.checkpoints import load_latest_checkpoint
+from fedskill.run_dir import prepare_run_dir
 from fedskill.summary import format_table
-from fedskill.train import (
-    build_federation,
-    client_trajectories,
-    load_latest_checkpoint,
-    load_source,
-    prepare_run_dir,
-    train,
-)
+from fedskill.train import train
 
 needs_mdp = pytest.mark.needs_mdp  # skipped without the MDP (conftest.py)
 

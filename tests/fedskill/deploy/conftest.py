@@ -15,7 +15,8 @@ import yaml
 from audit.schema import CHECKPOINT_GLOB, CHECKPOINTS_DIR, METRICS_FILE, site_checkpoint_file
 from fedskill.config import config_from_dict
 from fedskill.deploy.launch import SERVER_DIR, SITES_DIR
-from fedskill.train import prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 SITES = 3
 ROUNDS = 2

@@ -16,7 +16,8 @@ from fedskill.deploy.launch import SITE_DATA_DIR, prepare_flower_run
 from fedskill.deploy.roster import read_roster
 from fedskill.deploy.site import IDENTITY_FILE, load_site
 from fedskill.deploy.site_data import read_site_data
-from fedskill.train import RunDirError, client_trajectories, load_source
+from fedskill.federation_builder import client_trajectories, load_source
+from fedskill.run_dir import RunDirError
 
 TINY = {"data": {"n_trajectories": 120}, "federation": {"clients": 3, "rounds": 1}}
 

@@ -1,9 +1,9 @@
-"""What a run writes for its audit: the privacy ledger and everything the server received.
+"""What the server writes for the audit, and the record that opens every party's ledger.
 
 The ledger gets one typed record per event (``audit.schema``); ``server_view/`` gets one
 file per aggregation instance, holding every message the server received (raw protocol
-bytes, base64) and the decoded sum; each client's directory gets its private projection
-outputs, never read by the server. The layout: ``docs/audit.md``.
+bytes, base64) and the decoded sum. A site's own records are written by the site
+(``fedskill.rounds.site``). The layout: ``docs/audit.md``.
 
 The server view is the *entire* view: the audit checks from it alone that no individual
 upload was ever held unmasked and that no projected prototype ever reached the server.
@@ -12,69 +12,39 @@ upload was ever held unmasked and that no projected prototype ever reached the s
 from __future__ import annotations
 
 import base64
-import importlib.metadata
 import json
-import subprocess
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Protocol
+from typing import Any, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from audit.ledger import PrivacyLedger
+from audit.ledger import PrivacyLedger, read_entries
 from audit.schema import (
-    CLIENTS_DIR,
     LEDGER_FILE,
-    PROJECTION_FILE,
     SERVER_VIEW_DIR,
     SERVER_VIEW_GLOB,
+    ExplanationRecord,
     PlaintextInstanceRecord,
-    ProjectionRecord,
+    RunStartRecord,
     SecAggInstanceRecord,
-    client_file,
     server_view_name,
 )
-from fedskill.projection import Projection
+from fedskill.config import Config, config_to_dict
+from fedskill.dp_plan import public_units, run_delta
+from fedskill.evaluation import summarize_metrics
+from fedskill.provenance import git_commit, software_version
 from privacy.aggregation import AggregateResult
+from privacy.dp.record import adjacency
 from privacy.secagg import SecAggError
 from privacy.secagg.encoding import FixedPoint
 from privacy.secagg.graph import Graph
 from privacy.secagg.messages import decode
 
-DISTRIBUTION = "fedskill-secure"
-
-
-def software_version() -> str | None:
-    """The installed distribution's version, or None when the code runs uninstalled."""
-    try:
-        return importlib.metadata.version(DISTRIBUTION)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-def git_commit() -> str | None:
-    """HEAD of the git checkout this package was imported from, or None when it was not
-    imported from one (an installed copy, or no git)."""
-    source_root = Path(__file__).resolve().parent.parent
-    try:
-        # An installed copy may sit inside some other repository (a venv in a checkout):
-        # only a checkout whose top level holds this package describes the code that ran.
-        top, head = subprocess.run(
-            ["git", "rev-parse", "--show-toplevel", "HEAD"],
-            cwd=source_root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.split()
-    except (OSError, subprocess.SubprocessError, ValueError):
-        return None
-    return head if Path(top).resolve() == source_root else None
-
 
 class SecureInstance(Protocol):
     """What the server's record of a completed secure aggregation instance reads: a
     ``SimulationResult`` in the simulation, the server's own account in a deployment
-    (``fedskill.deploy.train_app``)."""
+    (``fedskill.deploy.training``)."""
 
     @property
     def sum(self) -> np.ndarray: ...
@@ -96,13 +66,46 @@ class SecureInstance(Protocol):
     def responded(self) -> Mapping[str, tuple[int, ...]]: ...
 
 
-class RunRecorder:
+def privacy_declaration(config: Config) -> dict:
+    """run_start's privacy block: what a DP run claims and what it takes as public, or
+    explicit nulls for a non-private one. Every value comes from the configuration."""
+    dp = config.dp
+    if dp.epsilon is None:
+        return dict.fromkeys(("unit", "adjacency", "target_epsilon", "delta", "accountant", "public_units"))
+    return {
+        "unit": dp.privacy_unit,
+        "adjacency": adjacency(dp.privacy_unit),
+        "target_epsilon": dp.epsilon,
+        "delta": run_delta(config),
+        "accountant": f"opacus.{dp.accountant}",
+        "public_units": public_units(config),  # each site's declared size: FedAvg weight, Poisson rate, step plan
+    }
+
+
+def open_ledger(ledger: PrivacyLedger, config: Config) -> None:
+    """The run_start record that opens a party's ledger, once (a resumed party's ledger is open)."""
+    if any(read_entries(ledger.path)):
+        return
+    ledger.append_record(
+        RunStartRecord(
+            config=config_to_dict(config),
+            secagg=config.secagg.enabled,
+            privacy=privacy_declaration(config),
+            software_version=software_version(),
+            git_commit=git_commit(),
+        )
+    )
+
+
+class ServerRecords:
+    """The server's ledger entries for its aggregation instances, and its view."""
+
     def __init__(self, run_dir: Path) -> None:
         self.run_dir = run_dir
         self.ledger = PrivacyLedger(run_dir / LEDGER_FILE)
         self.view_dir = run_dir / SERVER_VIEW_DIR
         self.view_dir.mkdir(exist_ok=True)
-        self.round = -1  # the index of the round in progress, from 0 as train.py counts
+        self.round = -1  # the index of the round in progress, from 0
         self._instance = len(list(self.view_dir.glob(SERVER_VIEW_GLOB)))
 
     @property
@@ -182,32 +185,24 @@ class RunRecorder:
             )
         )
 
-    def client_dir(self, client: int) -> Path:
-        directory = self.run_dir / CLIENTS_DIR / str(client)
-        directory.mkdir(parents=True, exist_ok=True)
-        return directory
 
-    def projection(self, client: int, projection: Projection, after_round: int) -> None:
-        """The ledger entry of a projection written to the client's own directory
-        (``write_projection``); only its size goes into the ledger. ``after_round``: the
-        last round's number (from 1)."""
-        self.ledger.append_record(
-            ProjectionRecord(
-                client=client,
-                n_prototypes=len(projection.prototypes),
-                after_round=after_round,
-                file=client_file(client, PROJECTION_FILE),
-            )
-        )
+def write_run_metrics(path: Path, rows: Mapping[str, dict], references: Sequence[Mapping[str, dict]]) -> dict:
+    """The run's ``metrics.json`` from every site's row (``FederationSite.finish``, by
+    client id) and each site's reference scores: their average Global and Local, the
+    references, and each DP site's epsilon and delta; the same in every engine."""
+    privacy = {client: row["privacy"] for client, row in rows.items() if "privacy" in row}
+    models = {client: {key: value for key, value in row.items() if key != "privacy"} for client, row in rows.items()}
+    metrics = summarize_metrics(models, references)
+    if privacy:
+        metrics["privacy"] = privacy
+    path.write_text(json.dumps(metrics, indent=2))
+    return metrics
 
 
-def write_projection(directory: Path, projection: Projection, windows: np.ndarray) -> None:
-    """``PROJECTION_FILE`` in a client's own directory: its projected prototypes and the
-    training segments they were projected onto."""
-    np.savez(
-        directory / PROJECTION_FILE,
-        prototypes=projection.prototypes,
-        segment_index=projection.segment_index,
-        segment_windows=windows,
-        representations=projection.prototypes,
+def record_explanation(
+    ledger: PrivacyLedger, *, client: int, trajectory: int, parts: list[str], fmt: str, file: str, output: str
+) -> None:
+    """The ledger entry of a site's explanation (``fedskill-secure explain``), read from its finished run."""
+    ledger.append_record(
+        ExplanationRecord(client=client, trajectory=trajectory, parts=parts, format=fmt, file=file, output=output)
     )
