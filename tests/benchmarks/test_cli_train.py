@@ -3,23 +3,14 @@ time, and a failing one raises with the command's error line."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
-import sys
 from pathlib import Path
 
+import cli_train
 import pytest
 import yaml
 
 from audit.schema import METRICS_FILE
-
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-# By path: site-packages holds an unrelated top-level "benchmarks" package.
-_spec = importlib.util.spec_from_file_location("cli_train", BENCHMARKS / "cli_train.py")
-assert _spec is not None and _spec.loader is not None
-cli_train = importlib.util.module_from_spec(_spec)
-sys.modules["cli_train"] = cli_train  # its dataclass looks its module up there
-_spec.loader.exec_module(cli_train)
 
 TINY = {
     "data": {"n_trajectories": 120},

@@ -1,31 +1,25 @@
-"""benchmarks/paper_tables.py: the Markdown rendered from a table's JSON, how an unfinished run
-is continued, and the --quick pipeline end to end (every cell, regenerable Markdown, a second
-invocation that trains nothing)."""
+"""benchmarks/paper_tables.py and its package benchmarks/tables/: the Markdown rendered from a
+table's JSON, how an unfinished run is continued, and the --quick pipeline end to end (every
+cell, regenerable Markdown, a second invocation that trains nothing)."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import shutil
-import sys
 from pathlib import Path
 
+import paper_tables
 import pytest
+from cli_train import RunTimes
+from tables.cells import PAPER_TABLE4, TABLE_IDS, TABLES, resolve, table3_rows
+from tables.records import cell_config, recorded_run
+from tables.render import render
+from tables.runs import StaleRun, run_dir, timing_file, train_one
 
 from audit.schema import CONFIG_FILE, METRICS_FILE
 from fedskill.config import save_config
 from fedskill.model import MODEL_KINDS
-
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-# The script imports its sibling cli_train by name, as it does when run from benchmarks/; by
-# path, because site-packages holds an unrelated top-level "benchmarks" package.
-sys.path.insert(0, str(BENCHMARKS))
-_spec = importlib.util.spec_from_file_location("paper_tables", BENCHMARKS / "paper_tables.py")
-assert _spec is not None and _spec.loader is not None
-paper_tables = importlib.util.module_from_spec(_spec)
-sys.modules["paper_tables"] = paper_tables  # its dataclasses look their module up there
-_spec.loader.exec_module(paper_tables)
-
 
 # -- the Markdown, from a small hand-made document ------------------------------------------
 
@@ -99,7 +93,7 @@ def _document() -> dict:
 
 
 def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
-    text = paper_tables.render(_document())
+    text = render(_document())
     lines = text.splitlines()
     bc = next(line for line in lines if line.startswith("| BC_Avg |"))
     assert "| 0.5000 ± 0.0100 | 0.5263 ± 0.0011 |" in bc and "| 0.7000 | 0.7640 ± 0.0002 |" in bc  # no std of one
@@ -108,7 +102,7 @@ def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
     document = _document()
     document["cells"]["sepsis-bc"]["runs"][0].update(how="resumed", wall_s=10.0, cpu_s=5.0)
     document["cells"]["sepsis-bc"].update(wall_s=_summary(150.0, 0.0, 4), cpu_s=_summary(140.0, 0.0, 4))
-    resumed = paper_tables.render(document)
+    resumed = render(document)
     assert "| 5/5 | 150 s (CPU 140 s), 4 of 5 timed whole |" in resumed
     fedskill = next(line for line in lines if line.startswith("| FedSkill |"))
     assert "| 0.5200 ± 0.0020 (2/5) | 0.5511 ± 0.0013 |" in fedskill and "| 2/5 |" in fedskill
@@ -118,14 +112,14 @@ def test_the_markdown_shows_ours_beside_the_papers_with_seed_counts() -> None:
 
 
 def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_baseline() -> None:
-    text = paper_tables.render(_document())
+    text = render(_document())
     assert "- `sepsis-gail`: unavailable: model kind gail is missing" in text
     assert "- `sepsis-fedskill`: 2/5 seeds; seed 2 failed (boom); seed 3 failed (boom); seed 4 failed (boom)" in text
     document = _document()
     for run in document["cells"]["sepsis-fedskill"]["runs"][2:]:
         run.update(status="missing")
         del run["error"]
-    assert "- `sepsis-fedskill`: 2/5 seeds; seeds 2, 3, 4 not trained yet" in paper_tables.render(document)
+    assert "- `sepsis-fedskill`: 2/5 seeds; seeds 2, 3, 4 not trained yet" in render(document)
     # Jaccard: FedSkill 0.52 against BC's 0.50 (GAIL has no figure) over the seeds both have,
     # FedSkill's 0 and 1; the paper: 0.5511 against GAIL's 0.5303.
     # The difference's spread is that of the per-seed differences: 0 here, every seed alike.
@@ -135,16 +129,16 @@ def test_the_markdown_lists_missing_cells_and_places_fedskill_against_the_best_b
 
 def test_a_changed_figure_changes_the_markdown() -> None:
     document = _document()
-    before = paper_tables.render(document)
+    before = render(document)
     document["cells"]["sepsis-bc"]["summary"]["global"]["jaccard"]["mean"] = 0.6
-    after = paper_tables.render(document)
+    after = render(document)
     assert before != after and "| 0.6000 ± 0.0100 |" in after
     for run, jaccard in zip(document["cells"]["sepsis-bc"]["runs"], (0.58, 0.62, 0.1, 0.1, 0.1)):
         run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": jaccard}}
     # Over the seeds both have, 0 and 1: BC's 0.60, whatever its seeds 2 to 4 say; the per-seed
     # differences -0.06 and -0.10 have a sample standard deviation of 0.0283.
     standing = "| Sepsis | Jaccard | 0.5200 | BC_Avg 0.6000 | -0.0800 ± 0.0283 | 2 of 2 | 0, 1 |"
-    assert standing in paper_tables.render(document)
+    assert standing in render(document)
 
 
 def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_both_have() -> None:
@@ -157,7 +151,7 @@ def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_bot
     for run, jaccard in zip(private["runs"], (0.40, 0.46)):  # seeds 0 and 1 only
         run["metrics"] = {"global": {"jaccard": jaccard, "mi_auc": 0.75, "ma_auc": 0.7}}
     document["cells"]["sepsis-bc-eps8"] = private
-    text = paper_tables.render(document)
+    text = render(document)
     # Seeds 0 and 1: 0.51 without DP, 0.43 with it; the changes -0.10 and -0.06 spread by 0.0283.
     jaccard, mi_auc = "0.5100 → 0.4300 (-0.0800 ± 0.0283, n = 2)", "0.8000 → 0.7500 (-0.0500 ± 0.0000, n = 2)"
     assert f"| Sepsis | BC_Avg | {jaccard} | {mi_auc} |" in text
@@ -166,25 +160,25 @@ def test_the_cost_of_epsilon_8_compares_each_method_with_itself_on_the_seeds_bot
 def test_the_agreement_with_the_papers_ordering_is_kendalls_tau_over_the_rows_both_have() -> None:
     document = _document()
     # BC 0.50 below FedSkill 0.52, as in the paper (0.5263 below 0.5511); GAIL has no figure.
-    assert "| Sepsis | Jaccard | 2 | +1.00 | 1 | FedSkill | FedSkill |" in paper_tables.render(document)
+    assert "| Sepsis | Jaccard | 2 | +1.00 | 1 | FedSkill | FedSkill |" in render(document)
     for run in document["cells"]["sepsis-bc"]["runs"]:
         run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": 0.6}}
-    assert "| Sepsis | Jaccard | 2 | -1.00 | 1 | BC_Avg | FedSkill |" in paper_tables.render(document)
+    assert "| Sepsis | Jaccard | 2 | -1.00 | 1 | BC_Avg | FedSkill |" in render(document)
     document["cells"]["sepsis-fedskill"]["runs"][:2] = []  # FedSkill without a finished seed: one row left
-    assert "| Sepsis | Jaccard | 1 | — | — | — | — |" in paper_tables.render(document)
+    assert "| Sepsis | Jaccard | 1 | — | — | — | — |" in render(document)
 
 
 def test_table_4_renders_its_rows_and_the_reference() -> None:
     document = {**_document(), "table": "4", "title": "Table 4: test"}
-    document["rows"] = [_row("Based Model", "sepsis-fedskill", "local", paper=paper_tables.PAPER_TABLE4["Based Model"])]
-    text = paper_tables.render(document)
+    document["rows"] = [_row("Based Model", "sepsis-fedskill", "local", paper=PAPER_TABLE4["Based Model"])]
+    text = render(document)
     assert "| Based Model | FedAvg | 0.5200 ± 0.0020 (2/5) | 0.5520 ± 0.0019 |" in text
     assert "| exact reference |" in text and "Where FedSkill stands" not in text
 
 
 def test_table_4_sets_each_row_against_the_base_model_paired_by_seed() -> None:
     document = {**_document(), "table": "4", "title": "Table 4: test"}
-    paper = paper_tables.PAPER_TABLE4
+    paper = PAPER_TABLE4
     document["rows"] = [
         _row("Based Model", "sepsis-fedskill", "local", paper=paper["Based Model"]),
         _row("(d) k = 1", "sepsis-bc", paper=paper["(d) k = 1"]),
@@ -192,7 +186,7 @@ def test_table_4_sets_each_row_against_the_base_model_paired_by_seed() -> None:
     # The base model has seeds 0 and 1 (0.52 each); the k = 1 row 0.50 and 0.56 on them.
     for run, jaccard in zip(document["cells"]["sepsis-bc"]["runs"], (0.50, 0.56)):
         run["metrics"] = {"global": {**run["metrics"]["global"], "jaccard": jaccard}}
-    text = paper_tables.render(document)
+    text = render(document)
     # Changes -0.02 and +0.04: mean +0.01, sample standard deviation 0.0424; the paper's
     # change is 0.5298 - 0.5520.
     assert "| (d) k = 1 | 0.5200 → 0.5300 (+0.0100 ± 0.0424, n = 2) | -0.0222 |" in text
@@ -209,32 +203,32 @@ class RecordingRunner:
 
     def __call__(self, arguments: list[str]) -> object:
         self.calls.append(arguments)
-        return paper_tables.RunTimes(wall_s=1.0, cpu_s=0.5)
+        return RunTimes(wall_s=1.0, cpu_s=0.5)
 
 
 def _quick_cell_config(seed: int = 0):
-    cell = next(row.cell for row in paper_tables.table3_rows(True) if row.cell.id == "gridworld-bc-fedavg")
-    return cell, paper_tables.resolve(cell, seed, True)
+    cell = next(row.cell for row in table3_rows(True) if row.cell.id == "gridworld-bc-fedavg")
+    return cell, resolve(cell, seed, True)
 
 
 def test_a_run_with_its_configuration_is_resumed(tmp_path: Path) -> None:
     cell, config = _quick_cell_config()
-    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run = run_dir(tmp_path, cell, 0)
     run.mkdir(parents=True)
     save_config(config, run / CONFIG_FILE)
     runner = RecordingRunner()
-    assert paper_tables.train_one(run, 0, config, runner) == "resumed"
+    assert train_one(run, 0, config, runner) == "resumed"
     assert runner.calls == [["train", "--resume", str(run), "--no-progress"]]
-    assert json.loads(paper_tables.timing_file(run).read_text())["how"] == "resumed"
+    assert json.loads(timing_file(run).read_text())["how"] == "resumed"
 
 
 def test_a_directory_without_a_configuration_is_removed_and_trained_afresh(tmp_path: Path) -> None:
     cell, config = _quick_cell_config()
-    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run = run_dir(tmp_path, cell, 0)
     run.mkdir(parents=True)
     (run / "leftover").write_text("x")
     runner = RecordingRunner()
-    assert paper_tables.train_one(run, 0, config, runner) == "restarted"
+    assert train_one(run, 0, config, runner) == "restarted"
     assert not run.exists()  # the runner stands for training, which would create it
     (arguments,) = runner.calls
     assert arguments[:3] == ["train", "--seed", "0"] and arguments[arguments.index("--config") + 1] == str(
@@ -245,12 +239,12 @@ def test_a_directory_without_a_configuration_is_removed_and_trained_afresh(tmp_p
 def test_a_run_made_with_another_configuration_is_refused(tmp_path: Path) -> None:
     cell, config = _quick_cell_config()
     _, other = _quick_cell_config(seed=1)
-    run = paper_tables.run_dir(tmp_path, cell, 0)
+    run = run_dir(tmp_path, cell, 0)
     run.mkdir(parents=True)
     save_config(other, run / CONFIG_FILE)
     runner = RecordingRunner()
-    with pytest.raises(paper_tables.StaleRun, match="seed is 1 there, 0 in the cell"):
-        paper_tables.train_one(run, 0, config, runner)
+    with pytest.raises(StaleRun, match="seed is 1 there, 0 in the cell"):
+        train_one(run, 0, config, runner)
     assert runner.calls == []
 
 
@@ -275,10 +269,10 @@ def test_quick_trains_every_cell_and_writes_regenerable_tables(
     printed = _main(capsys, "--out-root", quick_root, "--quick")
     results = quick_root / "results"
     assert printed["results"] == str(results)
-    for table in paper_tables.TABLE_IDS:
+    for table in TABLE_IDS:
         document = json.loads((results / f"table{table}.json").read_text(encoding="utf-8"))
         assert document == printed["tables"][table]
-        expected = {row.cell.id for row in paper_tables.TABLES[table](True)}
+        expected = {row.cell.id for row in TABLES[table](True)}
         assert set(document["cells"]) == expected
         for cell_id, cell in document["cells"].items():
             if cell["kind"] not in MODEL_KINDS:
@@ -290,7 +284,7 @@ def test_quick_trains_every_cell_and_writes_regenerable_tables(
                 assert cell["dataset"] == "sepsis" and importlib.util.find_spec("icu_sepsis") is None
         kinds = {cell["kind"] for cell in document["cells"].values()}
         assert set(document["unavailable_methods"]) == kinds - set(MODEL_KINDS)
-        assert (results / f"table{table}.md").read_text(encoding="utf-8") == paper_tables.render(document)
+        assert (results / f"table{table}.md").read_text(encoding="utf-8") == render(document)
     assert results.parent == quick_root  # never docs/results
 
 
@@ -355,11 +349,11 @@ def test_runs_recorded_in_the_json_are_not_trained_again_unless_their_configurat
 
 def test_a_recorded_run_with_another_configuration_is_stale() -> None:
     cell, _ = _quick_cell_config()
-    config = paper_tables.cell_config(cell, True)
+    config = cell_config(cell, True)
     run = {"seed": 0, "status": "done", "metrics": {}}
-    assert paper_tables.recorded_run(cell, 0, True, {(cell.id, 0): (config, run)}) is run
-    assert paper_tables.recorded_run(cell, 1, True, {(cell.id, 0): (config, run)}) is None
+    assert recorded_run(cell, 0, True, {(cell.id, 0): (config, run)}) is run
+    assert recorded_run(cell, 1, True, {(cell.id, 0): (config, run)}) is None
     changed = json.loads(json.dumps(config))
     changed["model"]["hidden"] = 7
-    stale = paper_tables.recorded_run(cell, 0, True, {(cell.id, 0): (changed, run)})
+    stale = recorded_run(cell, 0, True, {(cell.id, 0): (changed, run)})
     assert stale is not None and stale["status"] == "stale" and "model.hidden was 7" in stale["error"]
