@@ -41,20 +41,28 @@ import time
 from functools import partial
 from pathlib import Path
 from typing import Callable
+from unittest import mock
 
 import numpy as np
 import torch
 
-from fedskill.client import Client, LocalUpdate, local_update, round_generators
+from fedskill.client import Client, local_update, round_generators
 from fedskill.config import Config, dp_loss_settings, override
 from fedskill.data.segments import trajectory_batch
 from fedskill.dp_client import PrivateTrainer, data_independent_loss, unit_losses
-from fedskill.federation import federated_round
+from fedskill.evaluation import evaluate_client, reference_scores, summarize_metrics
+from fedskill.federation_builder import Federation, build_federation
 from fedskill.losses import evidence_loss, last_step
-from fedskill.model import ContextualPolicy
-from fedskill.parties import LocalTrainer, SiteParty
+from fedskill.model import ContextualPolicy, FedSkillModel, ImitationModel
 from fedskill.projection import Projection
-from fedskill.train import build_federation, evaluate, load_latest_checkpoint, prepare_run_dir, project_clients, train
+from fedskill.rounds.algorithm import run_round
+from fedskill.rounds.checkpoints import load_latest_checkpoint
+from fedskill.rounds.messages import RoundBroadcast
+from fedskill.rounds.server import FederationServer
+from fedskill.rounds.site import FederationSite
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import SimulatedSites, simulated_sites, train
+from fedskill.updates import LocalUpdate
 from fedskill.weights import get_shared_vector, set_shared_vector
 from privacy.aggregation import PlaintextAggregator
 
@@ -148,6 +156,20 @@ def _projection_distance(projections: dict[int, Projection]) -> float:
     return round(float(np.mean([p.distance.mean() for p in projections.values()])), 5)
 
 
+def _parties(federation: Federation) -> tuple[FederationServer, list[FederationSite]]:
+    """The round core's server and sites of ``federation`` (its state, not a copy), in a
+    fresh run directory of their own."""
+    run_dir = Path(tempfile.mkdtemp(prefix="dp-bench-parties-"))
+    server = FederationServer(federation.config, federation.server, run_dir)
+    return server, simulated_sites(federation, run_dir, server)
+
+
+def _project(server: FederationServer, sites: list[FederationSite]) -> dict[int, Projection]:
+    """Algorithm 2 at every site, under the server's W^g (none for a model kind without prototypes)."""
+    projections = {site.id: site.project(server.state.shared) for site in sites}
+    return {site: projection for site, projection in projections.items() if projection is not None}
+
+
 def run_train(config: Config) -> dict:
     """``fedskill-secure train`` with ``config``, in a fresh run directory."""
     run_dir = Path(tempfile.mkdtemp(prefix="dp-bench-")) / "run"
@@ -159,7 +181,7 @@ def run_train(config: Config) -> dict:
     load_latest_checkpoint(run_dir, federation)
     result = {
         "metrics": _average(metrics),
-        "projection_sq_distance": _projection_distance(project_clients(federation)),
+        "projection_sq_distance": _projection_distance(_project(*_parties(federation))),
         "seconds": round(seconds, 1),
     }
     if "privacy" in metrics:
@@ -181,15 +203,22 @@ EVIDENCE: dict[str, Callable[[Config], tuple[float, float]]] = {
 }
 
 
-def ablation_trainer(client: Client, config: Config, evidence: str, batch_units: int) -> LocalTrainer:
+SiteUpdate = Callable[[RoundBroadcast, Callable[[float], None]], LocalUpdate | None]
+"""A site's local training, ``FederationSite.local_update``: (W^g broadcast, on_step) -> its update."""
+
+
+def ablation_trainer(
+    client: Client, model: ImitationModel, config: Config, evidence: str, batch_units: int
+) -> SiteUpdate:
     """Non-private LocalUpdate on the DP mode's objective and unit batches, L_e varied."""
     per_unit_weight, coupled_weight = EVIDENCE[evidence](config)
     unit_config = dataclasses.replace(config.loss, l2=per_unit_weight)
     k = config.model.prototypes
 
-    def update(model, global_shared, round_index, on_step) -> LocalUpdate:
-        rng = round_generators(config.seed, round_index, client.id)
-        set_shared_vector(model, global_shared)
+    def update(broadcast: RoundBroadcast, on_step: Callable[[float], None]) -> LocalUpdate:
+        assert isinstance(model, FedSkillModel) and client.prototypes is not None  # the L_e ablation's model
+        rng = round_generators(config.seed, broadcast.round_index, client.id)
+        set_shared_vector(model, broadcast.shared)
         with torch.no_grad():
             model.prototypes.copy_(torch.from_numpy(client.prototypes))
         optimizer = torch.optim.Adam(model.parameters(), lr=config.federation.lr)
@@ -213,18 +242,32 @@ def ablation_trainer(client: Client, config: Config, evidence: str, batch_units:
 
 
 def run_ablation(config: Config, evidence: str, batch_units: int) -> dict:
-    """The federation's rounds, driven here (train() has no hook for another LocalUpdate)."""
+    """The federation's rounds, driven here (train() has no hook for another LocalUpdate):
+    the round core's, each site's local training replaced by the ablation's."""
     start = time.perf_counter()
     federation = build_federation(config)
-    sites = [
-        SiteParty(c, ablation_trainer(c, config, evidence, batch_units), federation.model) for c in federation.clients
+    server, sites = _parties(federation)
+    for site in sites:
+        site.local_update = ablation_trainer(  # type: ignore[method-assign, assignment]
+            site.client, site.model, config, evidence, batch_units
+        )
+    channel = SimulatedSites(sites, PlaintextAggregator())
+    # Without the sites' training-curve points (an evaluation after each round, which the
+    # rounds this drives had none of).
+    with mock.patch("fedskill.rounds.site.append_curve_point", lambda *args, **kwargs: None):
+        for round_index in range(config.federation.rounds):
+            run_round(server, channel, round_index)
+    projections = _project(server, sites)
+    meta, shared = federation.source.metadata, server.state.shared
+    rows = {
+        str(site.id): evaluate_client(site.model, shared, site.client, projections.get(site.id), config, meta)
+        for site in sites
+    }
+    references = [
+        reference_scores(federation.source.references, c.test_trajectories, config, meta) for c in federation.clients
     ]
-    aggregator = PlaintextAggregator()
-    for round_index in range(config.federation.rounds):
-        federated_round(round_index, federation.server, sites, config, aggregator)
-    projections = project_clients(federation)
     return {
-        "metrics": _average(evaluate(federation, projections)),
+        "metrics": _average(summarize_metrics(rows, references)),
         "projection_sq_distance": _projection_distance(projections),
         "seconds": round(time.perf_counter() - start, 1),
     }

@@ -13,7 +13,8 @@ epsilon, the mean over seeds and single's largest metric loss against loop.
 --time-aggregation times, in one process, only what the setting changes: the first
 round's aggregation instances and the server's and clients' clustering work, from the
 same local updates (trained once), with secure aggregation, the two settings
-interleaved so that machine load affects both alike.
+interleaved so that machine load affects both alike. The round is the round core's
+(``fedskill.rounds.algorithm.run_round``), with its sites' training-curve points left out.
 
 Each run is `fedskill-secure train` with the default configuration except
 federation.alignment, --seed and --epsilon; a run whose metrics.json exists is measured,
@@ -24,12 +25,15 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import re
 import tempfile
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Callable, ContextManager
+from unittest import mock
 
 import numpy as np
 import yaml
@@ -38,10 +42,13 @@ from cli_train import train_in_subprocess
 from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, LEDGER_FILE, METRICS_FILE, LedgerKind
 from fedskill.config import Config, override
-from fedskill.federation import federated_round
-from fedskill.parties import SiteParty
-from fedskill.recording import RunRecorder
-from fedskill.train import build_federation, build_local_training
+from fedskill.federation_builder import Federation, build_federation
+from fedskill.rounds.algorithm import run_round
+from fedskill.rounds.messages import RoundBroadcast
+from fedskill.rounds.server import FederationServer
+from fedskill.rounds.site import FederationSite
+from fedskill.train import SimulatedSites, simulated_sites
+from fedskill.updates import LocalUpdate
 from privacy.secagg import SecureAggregator
 
 METRICS = ("jaccard", "mi_auc", "ma_auc")
@@ -113,24 +120,47 @@ def aggregation_seconds(alignments: list[str], repeats: int) -> dict:
     update replaced by the one it computed once, and that round's instance count."""
     base = Config()
     federation = build_federation(base)
-    local = build_local_training(federation, base, RunRecorder(Path(tempfile.mkdtemp(prefix="bench-"))))
-    updates = {
-        site.id: site.trainer(federation.model, federation.server.shared, 0, lambda loss: None) for site in local.sites
-    }
-    replay = {c: (lambda model, shared, round_index, on_step, update=u: update) for c, u in updates.items()}
+    _, trained = parties(federation, base)
+    broadcast = RoundBroadcast(0, federation.server.shared, federation.server.centroids)
+    updates = {site.id: site.local_update(broadcast, lambda loss: None) for site in trained}
     best: dict[str, dict] = {}
     for _ in range(repeats):
         for alignment in alignments:
             config = override(base, {"federation.alignment": alignment})
-            server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
-            sites = [SiteParty(c, replay[c.id], federation.model) for c in clients]
-            aggregator = SecureAggregator(roster=[c.id for c in clients], params=config.secagg.params())
-            start = time.perf_counter()
-            federated_round(0, server, sites, config, aggregator)
-            seconds = time.perf_counter() - start
+            server, sites = parties(federation, config)
+            for site in sites:
+                site.local_update = replay(updates[site.id])  # type: ignore[method-assign, assignment]
+            aggregator = SecureAggregator(roster=[site.id for site in sites], params=config.secagg.params())
+            with without_curve_points():
+                start = time.perf_counter()
+                run_round(server, SimulatedSites(sites, aggregator), 0)
+                seconds = time.perf_counter() - start
             if seconds < best.get(alignment, {}).get("seconds", float("inf")):
                 best[alignment] = {"seconds": round(seconds, 3), "instances": aggregator.instances}  # its own count
     return best
+
+
+def without_curve_points() -> ContextManager[object]:
+    """The round core's commit without each site's training-curve point: an evaluation on
+    its data after the round, the same under both settings and no part of the aggregation
+    (about 0.4 s per site, several times the aggregation itself)."""
+    return mock.patch("fedskill.rounds.site.append_curve_point", lambda *args, **kwargs: None)
+
+
+def replay(update: LocalUpdate | None) -> Callable[[RoundBroadcast, Callable[[float], None]], LocalUpdate | None]:
+    """A site's local training replaced by ``update``, computed beforehand."""
+    return lambda broadcast, on_step: update
+
+
+def parties(federation: Federation, config: Config) -> tuple[FederationServer, list[FederationSite]]:
+    """The round core's server and sites on copies of ``federation``'s initial state (the
+    workspace model is shared), under ``config``, in a fresh run directory of their own."""
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-"))
+    copied = dataclasses.replace(
+        federation, config=config, server=copy.deepcopy(federation.server), clients=copy.deepcopy(federation.clients)
+    )
+    server = FederationServer(config, copied.server, run_dir)
+    return server, simulated_sites(copied, run_dir, server)
 
 
 def main() -> None:

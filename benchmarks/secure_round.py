@@ -4,7 +4,8 @@
 
 1. Wall time of one federated round (local updates + aggregation + alignment) with the
    plaintext aggregator and with secure aggregation, from the same state, on the default
-   configuration and with 20 clients.
+   configuration and with 20 clients: the round core's round
+   (``fedskill.rounds.algorithm.run_round``), its sites' training-curve points left out.
 2. End metrics of a full default training run with and without secure aggregation.
 Goals: every final metric within 0.005; a secure round at most 1.5x a
 plaintext round on the default configuration.
@@ -14,27 +15,28 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Callable
+from unittest import mock
 
 from fedskill.config import Config, override
-from fedskill.federation import federated_round
+from fedskill.federation_builder import build_federation
 from fedskill.metrics import METRIC_NAMES
-from fedskill.parties import SiteParty
-from fedskill.recording import RunRecorder
-from fedskill.train import build_federation, build_local_training, prepare_run_dir, train
+from fedskill.rounds.algorithm import run_round
+from fedskill.rounds.server import FederationServer
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import SimulatedSites, simulated_sites, train
 from privacy.aggregation import PlaintextAggregator, SumAggregator
 from privacy.secagg import SecureAggregator
 
 
 def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     federation = build_federation(config)
-    recorder = RunRecorder(Path(tempfile.mkdtemp(prefix="bench-round-")))
-    trainers = {site.id: site.trainer for site in build_local_training(federation, config, recorder).sites}
     aggregators: dict[str, Callable[[], SumAggregator]] = {
         "plaintext": PlaintextAggregator,
         "secure": lambda: SecureAggregator(roster=range(config.federation.clients), params=config.secagg.params()),
@@ -42,11 +44,19 @@ def round_seconds(config: Config, repeats: int = 2) -> dict[str, float]:
     best: dict[str, float] = {}
     for _ in range(repeats):  # interleaved, so machine load affects both alike
         for name, make in aggregators.items():
-            server, clients = copy.deepcopy(federation.server), copy.deepcopy(federation.clients)
-            sites = [SiteParty(c, trainers[c.id], federation.model) for c in clients]
-            start = time.perf_counter()
-            federated_round(0, server, sites, config, make())
-            best[name] = min(best.get(name, float("inf")), time.perf_counter() - start)
+            # From the same initial state (the workspace model is shared), in a run directory of its own.
+            run_dir = Path(tempfile.mkdtemp(prefix="bench-round-"))
+            copied = dataclasses.replace(
+                federation, server=copy.deepcopy(federation.server), clients=copy.deepcopy(federation.clients)
+            )
+            server = FederationServer(config, copied.server, run_dir)
+            channel = SimulatedSites(simulated_sites(copied, run_dir, server), make())
+            # Without each site's training-curve point, an evaluation after the round that
+            # is the same under both aggregators and no part of the round's protocol.
+            with mock.patch("fedskill.rounds.site.append_curve_point", lambda *args, **kwargs: None):
+                start = time.perf_counter()
+                run_round(server, channel, 0)
+                best[name] = min(best.get(name, float("inf")), time.perf_counter() - start)
     return {**best, "ratio": best["secure"] / best["plaintext"]}
 
 

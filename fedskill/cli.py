@@ -15,7 +15,7 @@ from pathlib import Path
 
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from audit.report import FORMATS
-from fedskill.config import MODEL_NEEDS, Config, ConfigError, load_config, override
+from fedskill.config import Config, ConfigError, load_config, override
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
@@ -249,12 +249,14 @@ def _print_privacy(metrics: dict, config: Config) -> None:
 
 def _train_flower(args: argparse.Namespace) -> int:
     """``train --engine flower``: every party a separate process on Flower's runtime, here."""
-    refused = {"--no-secagg": args.no_secagg, "--dropout-rate": args.dropout_rate is not None}
-    for flag, given in refused.items():
-        if given:
-            raise ConfigError(f"{flag} is for --engine simulation; --engine flower {FLOWER_REFUSALS[flag]}")
-    from fedskill.deploy.launch import prepare_flower_run, resume_flower_run, run_flower  # Flower: this engine only
+    # Flower: this engine only.
+    from fedskill.deploy.launch import SIMULATION_ONLY, prepare_flower_run, resume_flower_run, run_flower
     from fedskill.deploy.local import FederationError
+
+    given = {"--no-secagg": args.no_secagg, "--dropout-rate": args.dropout_rate is not None}
+    for flag, (key, why) in SIMULATION_ONLY.items():
+        if given[flag]:
+            raise ConfigError(f"{flag} is for --engine simulation; --engine flower {why}")
 
     if args.resume is not None:
         if any(value is not None for value in _new_run_options(args)):
@@ -264,15 +266,6 @@ def _train_flower(args: argparse.Namespace) -> int:
         print(f"resuming {out}")
     else:
         config = _configured(args)
-        if not config.secagg.enabled:
-            raise ConfigError(f"secagg.enabled false: --engine flower {FLOWER_REFUSALS['--no-secagg']}")
-        if config.federation.dropout_rate:
-            raise ConfigError(f"federation.dropout_rate: --engine flower {FLOWER_REFUSALS['--dropout-rate']}")
-        if "dynamics" in MODEL_NEEDS.get(config.model.kind, ()):
-            raise ConfigError(
-                f"model.kind {config.model.kind}: --engine flower does not give the sites the source's dynamics "
-                "its rollouts need; train it with --engine simulation"
-            )
         out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         run = prepare_flower_run(config, out)
     rounds = config.federation.rounds
@@ -308,13 +301,6 @@ def _train_flower(args: argparse.Namespace) -> int:
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
-
-
-# Why --engine flower refuses a simulation-only setting.
-FLOWER_REFUSALS = {
-    "--no-secagg": "aggregates with secure aggregation only",
-    "--dropout-rate": "has real dropouts (a site that does not answer in time); drop the simulated ones",
-}
 
 
 def self_command() -> str:
@@ -453,16 +439,7 @@ def main(argv: list[str] | None = None) -> int:
             "site": _site,
         }
         return commands[args.command](args)
-    except (
-        ConfigError,
-        DataFileError,
-        RunDirError,
-        CheckpointError,
-        SiteRefusal,
-        NotARunDir,
-        SiteError,
-        RosterError,
-    ) as err:
+    except USER_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:  # `train` says where it stopped; `audit` and `report` have nothing to resume

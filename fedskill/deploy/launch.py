@@ -31,8 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from audit.schema import CONFIG_FILE, METRICS_FILE
-from fedskill.config import Config, load_config, save_config
+from fedskill.config import MODEL_NEEDS, Config, ConfigError, load_config, save_config
 from fedskill.data.types import SourceData
 from fedskill.deploy.local import LocalFederation
 from fedskill.deploy.roster import build_roster, write_roster
@@ -74,11 +76,40 @@ class FlowerRun:
         return [self.out / SITES_DIR / f"site-{i}" for i in range(len(self.parts))]
 
 
+# The settings only the simulation has: flag, configuration key, why the Flower engine refuses it.
+SIMULATION_ONLY = {
+    "--no-secagg": ("secagg.enabled", "aggregates with secure aggregation only"),
+    "--dropout-rate": (
+        "federation.dropout_rate",
+        "has real dropouts (a site that does not answer in time); drop the simulated ones",
+    ),
+}
+
+
+def check_deployable(config: Config) -> None:
+    """Refuse, in one line, a configuration that only the simulation runs."""
+    simulated = {"--no-secagg": not config.secagg.enabled, "--dropout-rate": bool(config.federation.dropout_rate)}
+    for flag, (key, why) in SIMULATION_ONLY.items():
+        if simulated[flag]:
+            raise ConfigError(f"{key} {yaml.safe_dump(config_value(config, key)).split()[0]}: --engine flower {why}")
+    if "dynamics" in MODEL_NEEDS.get(config.model.kind, ()):
+        raise ConfigError(
+            f"model.kind {config.model.kind}: --engine flower does not give the sites the source's dynamics "
+            "its rollouts need; train it with --engine simulation"
+        )
+
+
+def config_value(config: Config, key: str) -> object:
+    section, name = key.split(".")
+    return getattr(getattr(config, section), name)
+
+
 def prepare_flower_run(config: Config, out: Path) -> FlowerRun:
     """Draw and split the data, then create every party's directory and the roster.
 
-    The data is read and checked first, and ``out`` must be new or an empty directory:
-    a bad configuration, bad data or a used ``out`` writes nothing."""
+    The configuration and the data are checked first, and ``out`` must be new or an empty
+    directory: a bad configuration, bad data or a used ``out`` writes nothing."""
+    check_deployable(config)
     source = load_source(config)
     parts = client_trajectories(source, config)
     check_evaluated(parts, source.metadata)

@@ -2,7 +2,7 @@
 
 The secure-aggregation transcripts are real: every instance is run with
 ``privacy.secagg.simulate`` and the server's view is written from its raw messages, as
-``fedskill.recording`` does. The reported epsilons are computed with dp_accounting's PLD
+``fedskill.rounds.records`` does. The reported epsilons are computed with dp_accounting's PLD
 accountant, so an untouched private run passes every check; each test then damages a
 copy in one way.
 

@@ -8,7 +8,6 @@ import stat
 
 import numpy as np
 import pytest
-import yaml
 
 from audit.schema import CONFIG_FILE, DATA_FILE
 from fedskill.config import config_from_dict
@@ -54,14 +53,10 @@ def test_a_used_out_directory_is_refused_and_left_alone(tmp_path):
     [
         (["--no-secagg"], "--no-secagg is for --engine simulation"),
         (["--dropout-rate", "0.1"], "--dropout-rate is for --engine simulation"),
-        (["--config", "gmm.yaml"], "federation.clustering gmm needs federation.alignment: loop"),
         (["--model", "gail"], "model.kind gail: --engine flower does not give the sites the source's dynamics"),
     ],
 )
 def test_the_flower_engine_refuses_what_it_cannot_run_in_one_line_writing_nothing(run_cli, tmp_path, flags, message):
-    (tmp_path / "gmm.yaml").write_text(
-        yaml.safe_dump({**TINY, "federation": {**TINY["federation"], "clustering": "gmm"}})
-    )
     result = run_cli("train", "--engine", "flower", *flags, "--out", tmp_path / "out", cwd=tmp_path)
     assert result.returncode == 2
     assert result.stderr.startswith("error: ") and message in result.stderr and result.stderr.count("\n") == 1
