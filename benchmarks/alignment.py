@@ -30,7 +30,7 @@ from audit.schema import (
     PROJECTION_FILE,
     site_checkpoint_file,
 )
-from fedskill.train import LEGACY_CLIENT_PROTOTYPES, SITE_PROTOTYPES
+from fedskill.rounds.checkpoints import LEGACY_CLIENT_PROTOTYPES, SITE_PROTOTYPES
 
 
 def measure(run_dir: Path) -> dict:

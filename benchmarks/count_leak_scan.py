@@ -26,7 +26,7 @@ from audit.ledger import read_entries
 from audit.schema import CONFIG_FILE, ENVELOPE_FIELDS, LEDGER_FILE, SERVER_VIEW_DIR, SERVER_VIEW_GLOB, server_view_file
 from fedskill.config import load_config
 from fedskill.dp_client import PRIVACY_UNITS
-from fedskill.train import build_federation
+from fedskill.federation_builder import build_federation
 
 
 def derived_from_counts(counts: list[int], batch: float) -> dict[str, float]:

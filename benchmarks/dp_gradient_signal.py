@@ -26,8 +26,8 @@ import torch
 
 from fedskill.config import Config, dp_loss_settings, override
 from fedskill.dp_client import PrivateTrainer, unit_gradients
+from fedskill.federation_builder import build_federation
 from fedskill.model import ImitationModel
-from fedskill.train import build_federation
 
 
 def gradient_signal(model: ImitationModel, trainer: PrivateTrainer, config: Config, units: np.ndarray) -> dict:

@@ -18,8 +18,10 @@ import time
 from pathlib import Path
 
 from fedskill.config import load_config, override
+from fedskill.federation_builder import load_source
 from fedskill.metrics import METRIC_NAMES
-from fedskill.train import load_source, prepare_run_dir, train
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 
 def main() -> None:

@@ -36,7 +36,9 @@ import numpy as np
 from fedskill.config import Config, load_config, override
 from fedskill.data.splits import action_share, mean_action_label
 from fedskill.data.types import Trajectory
-from fedskill.train import Federation, build_federation, prepare_run_dir, train
+from fedskill.federation_builder import Federation, build_federation
+from fedskill.run_dir import prepare_run_dir
+from fedskill.train import train
 
 SKEW_MEASURE = (
     "total-variation distance (half the L1 distance) between the client's share of training "
