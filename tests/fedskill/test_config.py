@@ -18,7 +18,7 @@ from fedskill.config import (
     config_to_dict,
     load_config,
 )
-from fedskill.data import sepsis
+from fedskill.data import sepsis_mdp
 from fedskill.data.source import SOURCES
 from fedskill.model import ACTIVATIONS
 
@@ -180,7 +180,7 @@ def test_the_shipped_sepsis_config_selects_the_sepsis_source():
 
 
 def test_a_source_that_is_not_installed_is_refused_before_anything_is_written(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(sepsis, "PACKAGE", "no_such_package_here")
+    monkeypatch.setattr(sepsis_mdp, "PACKAGE", "no_such_package_here")
     path = _write(tmp_path, "data:\n  source: sepsis\n")
     assert main(["train", "--config", str(path), "--out", str(tmp_path / "run")]) == 2
     (line,) = capsys.readouterr().err.splitlines()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from fedskill.data import sepsis
+from fedskill.data import sepsis_mdp
 from fedskill.data.sepsis import (
     ABSORBING,
     ACTION_SPACES,
@@ -91,7 +91,7 @@ def test_the_arrays_are_found_without_importing_the_package():
 
 
 def test_a_missing_package_says_how_to_install_it(monkeypatch):
-    monkeypatch.setattr(sepsis, "PACKAGE", "no_such_package_here")
+    monkeypatch.setattr(sepsis_mdp, "PACKAGE", "no_such_package_here")
     with pytest.raises(SourceUnavailable, match="--no-deps -r requirements/sepsis.txt"):
         dynamics_path()
     with pytest.raises(SourceUnavailable, match="--no-deps -r requirements/sepsis.txt"):
@@ -100,7 +100,7 @@ def test_a_missing_package_says_how_to_install_it(monkeypatch):
 
 @needs_mdp
 def test_other_arrays_than_the_pinned_releases_are_refused(monkeypatch):
-    monkeypatch.setattr(sepsis, "DYNAMICS_SHA256", "0" * 64)
+    monkeypatch.setattr(sepsis_mdp, "DYNAMICS_SHA256", "0" * 64)
     with pytest.raises(ValueError, match=f"not the icu-sepsis {RELEASE} MDP"):
         SepsisMDP.load()
 
