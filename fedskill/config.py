@@ -25,6 +25,7 @@ from fedskill.data.sepsis import DEFAULT_N_TRAJECTORIES as SEPSIS_N_TRAJECTORIES
 from fedskill.data.sepsis import SepsisActions
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceOffer, SourceUnavailable
+from fedskill.dp_plan import public_units, run_delta, training_plan
 from privacy.clustering import MatchRule
 from privacy.dp.calibration import MAX_EPSILON, SIGMA_MAX, default_delta, least_epsilon
 from privacy.secagg import SecAggParams
@@ -268,7 +269,7 @@ class DPConfig:
     # Each site's size in privacy units, declared public: it sets the FedAvg weight, the
     # Poisson rate, the steps per epoch and the default delta, so that none of them is
     # computed from a site's data. None: derived from the configuration alone (trajectory
-    # units only; see fedskill.dp_client.public_units).
+    # units only; see fedskill.dp_plan.public_units).
     public_units: int | None = checked(None, at_least(1))
     expected_batch_units: float = checked(256.0, at_least(1))  # Poisson sampling rate = this / public_units
     # Where DP-SGD wants other values than non-private training (measured sweep in
@@ -513,9 +514,6 @@ def _check_dp_figures(config: Config, epsilon: float, source: _Source) -> None:
     that means something for the site's public size, and a target epsilon the accountant
     can calibrate the noise for (``calibrate_noise_multiplier``; ``least_epsilon`` is one
     accountant call at SIGMA_MAX, tenths of a second, cached)."""
-    # Imported here: fedskill.dp_client imports this module.
-    from fedskill.dp_client import public_units, run_delta, training_plan
-
     dp = config.dp
     units = public_units(config)
     if dp.delta is not None and dp.delta >= 1 / units:

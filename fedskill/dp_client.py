@@ -33,7 +33,6 @@ data: their gradients are added after clipping and noising (``SecureDPOptimizer`
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -53,7 +52,7 @@ from fedskill.adversarial import (
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.data.splits import SPLIT_FRACTIONS
+from fedskill.dp_plan import run_delta, training_plan
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
@@ -64,7 +63,7 @@ from fedskill.losses import (
 )
 from fedskill.model import GAILModel, ImitationModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
-from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan, default_delta
+from privacy.dp import PrivacyEngine, SecureRandom
 from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
 
 
@@ -72,36 +71,6 @@ from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, se
 class PrivacyUnit:
     count: Callable[[SegmentSet], int]
     batch: Callable[[SegmentSet, np.ndarray], UnitBatch]
-
-
-def public_units(config: Config) -> int:
-    """Each site's size in privacy units, as the run treats it: public.
-
-    ``dp.public_units`` when the consortium declares it; otherwise the configuration's
-    planned training trajectories per site (the selected source's trajectory count times
-    the training fraction, over the sites), rounded up to two significant figures: 2900
-    for the grid-world default's 8517 training trajectories over 3 sites, 2300 for the
-    sepsis cohort's 6851. Either way it is fixed before any data is read, so what it
-    determines (FedAvg weights, the Poisson rate, the step plan, the default delta)
-    reveals nothing about a site's data.
-    """
-    if config.dp.public_units is not None:
-        return config.dp.public_units
-    planned = config.data.planned_trajectories * SPLIT_FRACTIONS[0] / config.federation.clients
-    step = 10 ** max(math.floor(math.log10(planned)) - 1, 0)
-    return int(math.ceil(planned / step) * step)
-
-
-def training_plan(config: Config) -> TrainingPlan:
-    """Each client's DP-SGD step plan for the run, from public figures only."""
-    dp, fed = config.dp, config.federation
-    return TrainingPlan(public_units(config), dp.expected_batch_units, fed.rounds, fed.local_epochs)
-
-
-def run_delta(config: Config) -> float:
-    """The delta every client of the run is held to: ``dp.delta``, or the default for the
-    public size (``default_delta``)."""
-    return config.dp.delta if config.dp.delta is not None else default_delta(public_units(config))
 
 
 PRIVACY_UNITS: dict[str, PrivacyUnit] = {
