@@ -68,18 +68,21 @@ from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, se
 
 
 @dataclass(frozen=True)
-class PrivacyUnit:
+class UnitBatcher:
+    """How a site's training segments are handled in one kind of privacy unit
+    (``dp.privacy_unit``): how many units they hold, and the batch of the sampled ones."""
+
     count: Callable[[SegmentSet], int]
     batch: Callable[[SegmentSet, np.ndarray], UnitBatch]
 
 
-PRIVACY_UNITS: dict[str, PrivacyUnit] = {
+PRIVACY_UNITS: dict[str, UnitBatcher] = {
     # Rows as wide as a typical trajectory: the rare long one continues in an extra row
     # instead of padding every row of the batch to its length.
-    "trajectory": PrivacyUnit(
+    "trajectory": UnitBatcher(
         lambda s: s.n_trajectories, lambda s, index: trajectory_batch(s, index, s.typical_row_width)
     ),
-    "segment": PrivacyUnit(lambda s: s.n_segments, segment_batch),
+    "segment": UnitBatcher(lambda s: s.n_segments, segment_batch),
 }
 
 
@@ -166,10 +169,13 @@ def prototype_grad_sample(
 
 
 @dataclass(frozen=True)
-class RoundOutcome:
+class RoundSteps:
+    """The DP-SGD steps one client took in a round, or why it took none: what its
+    ``dp_round`` ledger entry records."""
+
     steps: int
     skipped: bool
-    reason: str
+    reason: str  # "trained", or why the round was skipped
 
 
 class PrivateTrainer:
@@ -200,7 +206,7 @@ class PrivateTrainer:
             mechanism=dp.accountant,
             random=random,
         )
-        self._outcomes: dict[int, RoundOutcome] = {}
+        self._rounds: dict[int, RoundSteps] = {}
 
     @property
     def epsilon(self) -> float:
@@ -224,7 +230,7 @@ class PrivateTrainer:
         """
         decision = self.engine.check_round()
         if not decision.allowed:
-            self._outcomes[round_index] = RoundOutcome(0, True, decision.reason)
+            self._rounds[round_index] = RoundSteps(0, True, decision.reason)
             # Said even without a progress bar: the client stops contributing to the model.
             tqdm.write(
                 f"round {round_index + 1}/{self.config.federation.rounds}: client {self.client.id} does not train "
@@ -240,7 +246,7 @@ class PrivateTrainer:
         proximal = fed.mu if fed.algorithm == "fedprox" else 0.0
         if isinstance(model, GAILModel):
             steps = self._adversarial_steps(model, rng, proximal, dict(zip(shared_parameters(model), anchor)), on_step)
-            self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+            self._rounds[round_index] = RoundSteps(steps, False, "trained")
             return LocalUpdate(shared=get_shared_vector(model), prototypes=None)
         # A model without prototypes trained with FedAvg has no term that reads no data.
         has_data_independent_loss = model.has_prototypes or proximal > 0
@@ -260,7 +266,7 @@ class PrivateTrainer:
             engine.spend(1)  # counted as soon as taken, before anything can be released
             steps += 1
             on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
-        self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+        self._rounds[round_index] = RoundSteps(steps, False, "trained")
         return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
 
     def _adversarial_steps(
@@ -312,8 +318,8 @@ class PrivateTrainer:
     def ledger_fields(self, round_index: int) -> dict[str, Any]:
         """The ``dp_round`` ledger entry for ``round_index``; a round this trainer was not
         asked to train (the client dropped out) is recorded as skipped, spending nothing."""
-        outcome = self._outcomes.get(round_index, RoundOutcome(0, True, "did not train (dropped out)"))
-        return self.engine.record(self.client.id, round_index, outcome.steps, outcome.skipped, outcome.reason).fields()
+        taken = self._rounds.get(round_index, RoundSteps(0, True, "did not train (dropped out)"))
+        return self.engine.record(self.client.id, round_index, taken.steps, taken.skipped, taken.reason).fields()
 
     def state_dict(self) -> dict[str, Any]:
         return self.engine.state_dict()
