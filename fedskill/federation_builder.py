@@ -42,6 +42,13 @@ def load_source(config: Config) -> SourceData:
     return SOURCES[data.source](**data.source_settings()).load(data.seed)
 
 
+def source_dynamics(config: Config) -> Dynamics | None:
+    """The configured source's world, public: what a deployed site plays the adversarial
+    baselines' policy in, without the source's draw."""
+    data = config.data
+    return SOURCES[data.source](**data.source_settings()).dynamics()
+
+
 Parts = tuple[list[Trajectory], list[Trajectory], list[Trajectory]]  # a client's training, validation, test
 
 

@@ -137,6 +137,10 @@ class FilesSource:
                 if column not in names:
                     raise DataFileError(f"{path}: column {column!r}: missing")
 
+    def dynamics(self) -> None:
+        """Recorded data: no world to play a policy in."""
+        return None
+
     def load(self, seed: int) -> SourceData:
         """The files' trajectories, ids 0..n-1 in file order, then trajectory_id order. The
         seed is unused: the files are the data."""

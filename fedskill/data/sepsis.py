@@ -49,7 +49,7 @@ from fedskill.data.sepsis_mdp import (
     shipped_mdp,
     simulate_cohort,
 )
-from fedskill.data.types import SURVIVED, SourceData, SourceMetadata, SourceOffer, Trajectory
+from fedskill.data.types import SURVIVED, Dynamics, SourceData, SourceMetadata, SourceOffer, Trajectory
 
 __all__ = [
     "ABSORBING",
@@ -203,6 +203,9 @@ class SepsisSource:
             evaluation_subset="survivors",
         )
 
+    def dynamics(self) -> Dynamics:
+        return SepsisDynamics(shipped_mdp(), ACTION_SPACES[self.actions], self.max_steps)
+
     def load(self, seed: int) -> SourceData:
         mdp = shipped_mdp()
         cohort = simulate_cohort(mdp, self.n_trajectories, seed, self.max_steps)
@@ -215,5 +218,5 @@ class SepsisSource:
                 f"{int(cohort.truncated.sum())} of {self.n_trajectories} stays outlasted their record of "
                 f"{self.max_steps} actions; their outcome is the stay's",
             ),
-            dynamics=SepsisDynamics(mdp, space, self.max_steps),
+            dynamics=self.dynamics(),
         )

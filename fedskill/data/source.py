@@ -29,7 +29,7 @@ from fedskill.data.gridworld import (
 from fedskill.data.gridworld import METADATA as GRIDWORLD_METADATA
 from fedskill.data.references import OracleReference, WindowBayesReference
 from fedskill.data.sepsis import SepsisSource
-from fedskill.data.types import SourceData, SourceOffer
+from fedskill.data.types import Dynamics, SourceData, SourceOffer
 
 
 class DataSource(Protocol):
@@ -46,6 +46,12 @@ class DataSource(Protocol):
 
     def load(self, seed: int) -> SourceData:
         """The source's data for ``seed``: the same settings and seed give the same data."""
+        ...
+
+    def dynamics(self) -> Dynamics | None:
+        """The source's world for the adversarial baselines' rollouts, or None: public (it
+        depends on the settings alone, never on drawn data), so that a deployed site can
+        hold it without the source's draw."""
         ...
 
 
@@ -67,8 +73,11 @@ class GridworldSource:
             trajectories=tuple(generate_gridworld(self.n_trajectories, seed=seed, exploration=self.exploration)),
             metadata=GRIDWORLD_METADATA,
             references=(OracleReference(expert), WindowBayesReference(expert)),
-            dynamics=GridworldDynamics(expert.world),
+            dynamics=self.dynamics(),
         )
+
+    def dynamics(self) -> Dynamics:
+        return GridworldDynamics(Expert(self.exploration).world)
 
 
 SOURCES: dict[str, type[DataSource]] = {"gridworld": GridworldSource, "sepsis": SepsisSource, "files": FilesSource}

@@ -34,7 +34,7 @@ from typing import Any
 import yaml
 
 from audit.schema import CONFIG_FILE, METRICS_FILE
-from fedskill.config import MODEL_NEEDS, Config, ConfigError, load_config, save_config
+from fedskill.config import Config, ConfigError, load_config, save_config
 from fedskill.data.types import SourceData
 from fedskill.deploy.local import LocalFederation
 from fedskill.deploy.roster import build_roster, write_roster
@@ -92,11 +92,6 @@ def check_deployable(config: Config) -> None:
     for flag, (key, why) in SIMULATION_ONLY.items():
         if simulated[flag]:
             raise ConfigError(f"{key} {yaml.safe_dump(config_value(config, key)).split()[0]}: --engine flower {why}")
-    if "dynamics" in MODEL_NEEDS.get(config.model.kind, ()):
-        raise ConfigError(
-            f"model.kind {config.model.kind}: --engine flower does not give the sites the source's dynamics "
-            "its rollouts need; train it with --engine simulation"
-        )
 
 
 def config_value(config: Config, key: str) -> object:

@@ -67,7 +67,7 @@ from fedskill.deploy.secagg_app import (
 )
 from fedskill.deploy.site import SiteError, load_site
 from fedskill.deploy.site_data import read_site_data
-from fedskill.federation_builder import initial_prototypes, initial_server, make_client, new_model
+from fedskill.federation_builder import initial_prototypes, initial_server, make_client, new_model, source_dynamics
 from fedskill.rounds.algorithm import NoUploads, run_round
 from fedskill.rounds.checkpoints import restore_server
 from fedskill.rounds.messages import RoundBroadcast, RoundOutcome, Upload, UploadRequest
@@ -320,7 +320,7 @@ def open_site(context: Context, request: ConfigRecord) -> FederationSite:
     model = new_model(config, metadata.n_features, metadata.n_actions)
     roster = Path(str(context.node_config[ROSTER_KEY]))
     client_id = position_of(read_roster(roster), site.entry, str(roster))
-    client = make_client(client_id, parts, config, metadata, initial_prototypes(model))
+    client = make_client(client_id, parts, config, metadata, initial_prototypes(model), source_dynamics(config))
     files = SiteFiles(site.path, PrivacyLedger(site.path / LEDGER_FILE), own_ledger=True)
     party = FederationSite(client, config, metadata, model, files)
     party.restore_newest_prototypes()

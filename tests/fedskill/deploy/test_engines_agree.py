@@ -47,14 +47,20 @@ def _checkpoints(directory: Path) -> list[dict]:
     return [torch.load(p, weights_only=True) for p in sorted((directory / CHECKPOINTS_DIR).glob(CHECKPOINT_GLOB))]
 
 
-@pytest.mark.parametrize("alignment", ["single", "loop"])
-@pytest.mark.parametrize("clustering", ["kmeans", "gmm"])
-def test_both_engines_train_the_same_federation(tmp_path, one_thread, alignment, clustering):
-    if alignment == "single" and clustering == "gmm":
-        pytest.skip("federation.alignment single aligns by one K-means step (the config refuses gmm)")
-    config = config_from_dict(
-        {**TINY, "federation": {**TINY["federation"], "alignment": alignment, "clustering": clustering}}
-    )
+# (model.kind, federation.alignment, federation.clustering); single aligns by one K-means
+# step, so it has no GMM; GAIL (no prototypes) plays its policy in the source's public world.
+CASES = [
+    ("fedskill", "single", "kmeans"),
+    ("fedskill", "loop", "kmeans"),
+    ("fedskill", "loop", "gmm"),
+    ("gail", "single", "kmeans"),
+]
+
+
+@pytest.mark.parametrize("kind, alignment, clustering", CASES)
+def test_both_engines_train_the_same_federation(tmp_path, one_thread, kind, alignment, clustering):
+    federation = {**TINY["federation"], "alignment": alignment, "clustering": clustering}
+    config = config_from_dict({**TINY, "model": {**TINY["model"], "kind": kind}, "federation": federation})
     simulated = prepare_run_dir(config, tmp_path / "simulation")
     train(config, simulated, progress=False)
     run = prepare_flower_run(config, tmp_path / "flower")
@@ -72,7 +78,8 @@ def test_both_engines_train_the_same_federation(tmp_path, one_thread, alignment,
     server, reference = _checkpoints(run.server_dir), _checkpoints(simulated)
     assert len(server) == len(reference) == config.federation.rounds
     for flower, simulation in zip(server, reference):
-        for key in ("shared", "centroids"):
+        assert flower.keys() == simulation.keys()
+        for key in set(flower) - {"rounds_done"}:
             np.testing.assert_allclose(flower[key].numpy(), simulation[key].numpy(), rtol=0, atol=1e-6)
 
     simulation_ledger = list(read_entries(simulated / LEDGER_FILE))

@@ -53,7 +53,6 @@ def test_a_used_out_directory_is_refused_and_left_alone(tmp_path):
     [
         (["--no-secagg"], "--no-secagg is for --engine simulation"),
         (["--dropout-rate", "0.1"], "--dropout-rate is for --engine simulation"),
-        (["--model", "gail"], "model.kind gail: --engine flower does not give the sites the source's dynamics"),
     ],
 )
 def test_the_flower_engine_refuses_what_it_cannot_run_in_one_line_writing_nothing(run_cli, tmp_path, flags, message):
