@@ -33,7 +33,6 @@ data: their gradients are added after clipping and noising (``SecureDPOptimizer`
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -53,7 +52,7 @@ from fedskill.adversarial import (
 from fedskill.client import Client, LocalUpdate, round_generators
 from fedskill.config import Config, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.data.splits import SPLIT_FRACTIONS
+from fedskill.dp_plan import run_delta, training_plan
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
@@ -64,53 +63,26 @@ from fedskill.losses import (
 )
 from fedskill.model import GAILModel, ImitationModel, ModelOutput, PrototypeLayer
 from fedskill.weights import get_shared_vector, set_shared_vector, shared_parameters
-from privacy.dp import PrivacyEngine, SecureRandom, TrainingPlan, default_delta
+from privacy.dp import PrivacyEngine, SecureRandom
 from privacy.dp.grad_sample import per_unit_gradients, register_grad_sampler, set_grad_samples
 
 
 @dataclass(frozen=True)
-class PrivacyUnit:
+class UnitBatcher:
+    """How a site's training segments are handled in one kind of privacy unit
+    (``dp.privacy_unit``): how many units they hold, and the batch of the sampled ones."""
+
     count: Callable[[SegmentSet], int]
     batch: Callable[[SegmentSet, np.ndarray], UnitBatch]
 
 
-def public_units(config: Config) -> int:
-    """Each site's size in privacy units, as the run treats it: public.
-
-    ``dp.public_units`` when the consortium declares it; otherwise the configuration's
-    planned training trajectories per site (the selected source's trajectory count times
-    the training fraction, over the sites), rounded up to two significant figures: 2900
-    for the grid-world default's 8517 training trajectories over 3 sites, 2300 for the
-    sepsis cohort's 6851. Either way it is fixed before any data is read, so what it
-    determines (FedAvg weights, the Poisson rate, the step plan, the default delta)
-    reveals nothing about a site's data.
-    """
-    if config.dp.public_units is not None:
-        return config.dp.public_units
-    planned = config.data.planned_trajectories * SPLIT_FRACTIONS[0] / config.federation.clients
-    step = 10 ** max(math.floor(math.log10(planned)) - 1, 0)
-    return int(math.ceil(planned / step) * step)
-
-
-def training_plan(config: Config) -> TrainingPlan:
-    """Each client's DP-SGD step plan for the run, from public figures only."""
-    dp, fed = config.dp, config.federation
-    return TrainingPlan(public_units(config), dp.expected_batch_units, fed.rounds, fed.local_epochs)
-
-
-def run_delta(config: Config) -> float:
-    """The delta every client of the run is held to: ``dp.delta``, or the default for the
-    public size (``default_delta``)."""
-    return config.dp.delta if config.dp.delta is not None else default_delta(public_units(config))
-
-
-PRIVACY_UNITS: dict[str, PrivacyUnit] = {
+PRIVACY_UNITS: dict[str, UnitBatcher] = {
     # Rows as wide as a typical trajectory: the rare long one continues in an extra row
     # instead of padding every row of the batch to its length.
-    "trajectory": PrivacyUnit(
+    "trajectory": UnitBatcher(
         lambda s: s.n_trajectories, lambda s, index: trajectory_batch(s, index, s.typical_row_width)
     ),
-    "segment": PrivacyUnit(lambda s: s.n_segments, segment_batch),
+    "segment": UnitBatcher(lambda s: s.n_segments, segment_batch),
 }
 
 
@@ -197,10 +169,13 @@ def prototype_grad_sample(
 
 
 @dataclass(frozen=True)
-class RoundOutcome:
+class RoundSteps:
+    """The DP-SGD steps one client took in a round, or why it took none: what its
+    ``dp_round`` ledger entry records."""
+
     steps: int
     skipped: bool
-    reason: str
+    reason: str  # "trained", or why the round was skipped
 
 
 class PrivateTrainer:
@@ -231,7 +206,7 @@ class PrivateTrainer:
             mechanism=dp.accountant,
             random=random,
         )
-        self._outcomes: dict[int, RoundOutcome] = {}
+        self._rounds: dict[int, RoundSteps] = {}
 
     @property
     def epsilon(self) -> float:
@@ -255,7 +230,7 @@ class PrivateTrainer:
         """
         decision = self.engine.check_round()
         if not decision.allowed:
-            self._outcomes[round_index] = RoundOutcome(0, True, decision.reason)
+            self._rounds[round_index] = RoundSteps(0, True, decision.reason)
             # Said even without a progress bar: the client stops contributing to the model.
             tqdm.write(
                 f"round {round_index + 1}/{self.config.federation.rounds}: client {self.client.id} does not train "
@@ -271,7 +246,7 @@ class PrivateTrainer:
         proximal = fed.mu if fed.algorithm == "fedprox" else 0.0
         if isinstance(model, GAILModel):
             steps = self._adversarial_steps(model, rng, proximal, dict(zip(shared_parameters(model), anchor)), on_step)
-            self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+            self._rounds[round_index] = RoundSteps(steps, False, "trained")
             return LocalUpdate(shared=get_shared_vector(model), prototypes=None)
         # A model without prototypes trained with FedAvg has no term that reads no data.
         has_data_independent_loss = model.has_prototypes or proximal > 0
@@ -291,7 +266,7 @@ class PrivateTrainer:
             engine.spend(1)  # counted as soon as taken, before anything can be released
             steps += 1
             on_step(float(unit_losses.sum()) / engine.plan.expected_batch_units)
-        self._outcomes[round_index] = RoundOutcome(steps, False, "trained")
+        self._rounds[round_index] = RoundSteps(steps, False, "trained")
         return LocalUpdate(shared=get_shared_vector(model), prototypes=model.trained_prototypes())
 
     def _adversarial_steps(
@@ -343,8 +318,8 @@ class PrivateTrainer:
     def ledger_fields(self, round_index: int) -> dict[str, Any]:
         """The ``dp_round`` ledger entry for ``round_index``; a round this trainer was not
         asked to train (the client dropped out) is recorded as skipped, spending nothing."""
-        outcome = self._outcomes.get(round_index, RoundOutcome(0, True, "did not train (dropped out)"))
-        return self.engine.record(self.client.id, round_index, outcome.steps, outcome.skipped, outcome.reason).fields()
+        taken = self._rounds.get(round_index, RoundSteps(0, True, "did not train (dropped out)"))
+        return self.engine.record(self.client.id, round_index, taken.steps, taken.skipped, taken.reason).fields()
 
     def state_dict(self) -> dict[str, Any]:
         return self.engine.state_dict()
