@@ -49,7 +49,7 @@ def test_the_scan_covers_the_documents_and_the_packages() -> None:
         "docs/dp.md",
         "docs/secagg.md",
         "docs/results/README.md",
-        "fedskill/config.py",
+        "fedskill/config/schema.py",
         "privacy/dp/calibration.py",
     } <= names
     assert any(name.startswith("audit/") for name in names)

@@ -26,8 +26,6 @@ import ast
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("fedskill", "privacy", "audit")
 ROUND_CORE = ("fedskill.rounds", "audit")  # these modules and the modules under them may write a run's records

@@ -321,7 +321,7 @@ def open_site(context: Context, request: ConfigRecord) -> FederationSite:
     roster = Path(str(context.node_config[ROSTER_KEY]))
     client_id = position_of(read_roster(roster), site.entry, str(roster))
     client = make_client(client_id, parts, config, metadata, initial_prototypes(model), source_dynamics(config))
-    files = SiteFiles(site.path, PrivacyLedger(site.path / LEDGER_FILE), own_ledger=True)
+    files = SiteFiles(site.path, PrivacyLedger(site.path / LEDGER_FILE), own_run=True)
     party = FederationSite(client, config, metadata, model, files)
     party.restore_newest_prototypes()
     return party

@@ -11,7 +11,7 @@ Its stage methods are the site's side of a round (``fedskill.rounds.algorithm``)
 
 Every engine calls these and nothing else writes a site's records. Where they go is the
 engine's choice (``SiteFiles``): a simulation's sites share the run's one ledger, which
-the server opens and closes; a deployed site keeps its own.
+the server opens and closes, and its one metrics.json; a deployed site keeps its own.
 """
 
 from __future__ import annotations
@@ -80,7 +80,9 @@ class SiteRefusal(ValueError):
 class SiteFiles:
     directory: Path  # the site's own: checkpoints, accountant, participation log, curves, projection
     ledger: PrivacyLedger  # where its ledger entries go
-    own_ledger: bool  # False: the run's one ledger, which the server opens and closes (the simulation)
+    # True: the site keeps its own run records, its ledger (which it opens and closes) and its
+    # metrics.json (a deployed site); False: the simulation's run directory holds them for every site.
+    own_run: bool
 
 
 class FederationSite:
@@ -107,7 +109,7 @@ class FederationSite:
         """Open the site's own ledger; a DP site's decomposability self-test, once per
         ledger; and the steps of an attempt a crash interrupted, which its accountant holds
         and no ledger entry does."""
-        if self.files.own_ledger:
+        if self.files.own_run:
             open_ledger(self.files.ledger, self.config)
         if self.private is None:
             return
@@ -232,9 +234,10 @@ class FederationSite:
         row = evaluate_client(self.model, shared, self.client, projection, self.config, self.metadata)
         if self.private is not None:
             row["privacy"] = {"epsilon": self.private.epsilon, "delta": self.private.delta}
-        (self.files.directory / METRICS_FILE).write_text(json.dumps({"client": self.id, **row}, indent=2))
-        if self.files.own_ledger and not self._entries(LedgerKind.RUN_END):
-            self.files.ledger.append_record(RunEndRecord(rounds_done=self.config.federation.rounds))
+        if self.files.own_run:
+            (self.files.directory / METRICS_FILE).write_text(json.dumps({"client": self.id, **row}, indent=2))
+            if not self._entries(LedgerKind.RUN_END):
+                self.files.ledger.append_record(RunEndRecord(rounds_done=self.config.federation.rounds))
         return row
 
     def _write_projection(self, projection: Projection) -> None:

@@ -190,7 +190,7 @@ def test_an_interrupted_projection_resumes_without_projecting_a_client_twice(tmp
             raise KeyboardInterrupt
         plot_prototype_segments(*args, **kwargs)
 
-    monkeypatch.setattr("fedskill.train.plot_prototype_segments", plot_then_interrupt)
+    monkeypatch.setattr("fedskill.rounds.site.plot_prototype_segments", plot_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         train(config, run, progress=False)
     monkeypatch.undo()
