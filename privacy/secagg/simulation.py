@@ -16,9 +16,10 @@ encodings. With ``seed=None`` (what production code passes) it is seeded from th
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass
-from typing import Generic, Hashable, Iterable, Mapping, Sequence, TypeVar
+from typing import Any, Generic, Hashable, Iterable, Mapping, Sequence, TypeVar
 
 import numpy as np
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -28,7 +29,7 @@ from .client import Client, MaskingReport
 from .config import SessionConfig
 from .constants import SESSION_ID_BYTES, STAGE_LABELS, Stage
 from .encoding import FixedPoint, check_vector
-from .errors import ConfigurationError, InputError
+from .errors import ConfigurationError, InputError, SecAggError
 from .graph import Graph
 from .params import SecAggParams
 from .participation import UnmaskGuard
@@ -141,6 +142,10 @@ def new_session(
     ``federation_size`` defaults to the roster's size. The server of a deployment calls this
     itself and sends the result to the clients (:func:`snapshot.encode_config`).
     """
+    if not isinstance(params, SecAggParams):
+        raise ConfigurationError(f"params must be a SecAggParams, not a {type(params).__name__}")
+    if federation_size is not None and not _is_whole(federation_size):
+        raise ConfigurationError(f"federation_size must be a whole number of clients, not {federation_size!r}")
     num_clients = len(roster)
     return SessionConfig(
         session_id=crypto.random_bytes(SESSION_ID_BYTES),
@@ -180,10 +185,9 @@ def setup(
     :class:`InputError` for bad inputs.
     """
     start = time.perf_counter()
-    if len(inputs) == 0:
-        raise InputError("no inputs to aggregate")
-    first = check_vector(inputs[0])
-    vectors = [first] + [check_vector(x, first.shape[0]) for x in inputs[1:]]
+    vectors = _input_vectors(inputs)
+    if seed is not None and not (_is_whole(seed) and seed >= 0):
+        raise ConfigurationError(f"seed must be None or a non-negative whole number, not {seed!r}")
     num_clients = len(vectors)
     if identities is None:
         identities = [crypto.new_identity_key() for _ in range(num_clients)]
@@ -331,13 +335,62 @@ def simulate(
     return Router(deployment, drop).run()
 
 
+def _is_whole(value: object) -> bool:
+    """An integer (Python's or numpy's), not a bool, a float or a string of digits."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _input_vectors(inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Every input as ``check_vector`` makes it, all of the first one's length; an
+    :class:`InputError` naming the input for anything that is not a vector of numbers (a
+    string was converted character by character, or digit strings silently to numbers)."""
+    if isinstance(inputs, (str, bytes)):
+        raise InputError(f"inputs must be a sequence of vectors, one per client, not a {type(inputs).__name__}")
+    if len(inputs) == 0:
+        raise InputError("no inputs to aggregate")
+    vectors: list[np.ndarray] = []
+    for i, x in enumerate(inputs):
+        vectors.append(_input_vector(i, x, vectors[0].shape[0] if vectors else None))
+    return vectors
+
+
+def _input_vector(i: int, x: Any, length: int | None) -> np.ndarray:
+    what = f"inputs[{i}] must be a vector of numbers"
+    if isinstance(x, (str, bytes)):
+        raise InputError(f"{what}, not a {type(x).__name__}")
+    try:
+        array = np.asarray(x)
+    except (TypeError, ValueError) as err:  # e.g. rows of different lengths
+        raise InputError(f"{what}: {err}") from None
+    if array.dtype.kind in "SU" or (
+        array.dtype.kind == "O" and any(isinstance(v, (str, bytes)) for v in array.reshape(-1))
+    ):
+        raise InputError(f"{what}, not strings")
+    if array.dtype.kind not in "biufO":  # complex (its imaginary part would be dropped), dates, records
+        raise InputError(f"{what}, not {array.dtype}")
+    try:
+        return check_vector(array, length)
+    except SecAggError:
+        raise
+    except (TypeError, ValueError) as err:  # an object array holding something that is not a number
+        raise InputError(f"{what}: {err}") from None
+
+
 def _parse_drop(drop: DropSchedule, num_clients: int) -> dict[Stage, frozenset[int]]:
+    if not isinstance(drop, Mapping):
+        raise ConfigurationError(f"drop must map stage labels to clients, not a {type(drop).__name__}")
     by_label = {stage.label: stage for stage in Stage}
     parsed = {}
     for label, clients in drop.items():
         if label not in by_label:
             raise ConfigurationError(f"unknown stage {label!r} in drop; stages are {STAGE_LABELS}")
-        ids = frozenset(int(c) for c in clients)
+        if isinstance(clients, (str, bytes)) or not isinstance(clients, Iterable):
+            raise ConfigurationError(f"drop[{label!r}] must be client indices, not a {type(clients).__name__}")
+        members = list(clients)
+        wrong = next((c for c in members if not _is_whole(c)), None)
+        if wrong is not None:
+            raise ConfigurationError(f"drop[{label!r}] must be client indices, not {wrong!r}")
+        ids = frozenset(int(c) for c in members)
         if any(not 0 <= c < num_clients for c in ids):
             raise ConfigurationError(f"drop[{label!r}] names clients outside 0..{num_clients - 1}")
         parsed[by_label[label]] = ids

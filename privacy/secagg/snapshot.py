@@ -27,6 +27,7 @@ Formats (big-endian):
 
 from __future__ import annotations
 
+import math
 from typing import AbstractSet, Callable, Mapping
 
 import numpy as np
@@ -47,7 +48,7 @@ from .client import (
 from .config import GRAPH_KINDS, SessionConfig
 from .constants import DIGEST_BYTES, KEY_BYTES, SESSION_ID_BYTES, SIGNATURE_BYTES
 from .encoding import FixedPoint
-from .errors import MalformedMessage
+from .errors import ConfigurationError, MalformedMessage
 from .messages import KeyEntry, survivors_payload
 from .shamir import ELEMENT_BYTES, element_from_bytes, element_to_bytes
 from .wire import U8, U32, Layout, Reader, Writer, fixed
@@ -108,6 +109,9 @@ def decode_config(raw: bytes) -> SessionConfig:
     reader.finish()
     if kind not in (_COUNT, _FRACTION) or graph >= len(GRAPH_KINDS):
         raise MalformedMessage("unknown threshold kind or graph in the session configuration")
+    if kind == _COUNT and not (math.isfinite(spec) and spec.is_integer()):
+        # int() would raise an untyped ValueError (NaN) or OverflowError, or cut 2.5 to 2.
+        raise ConfigurationError(f"threshold count must be a whole number, not {spec!r}")
     return SessionConfig(
         session_id=session_id,
         roster=roster,

@@ -18,8 +18,10 @@ from hypothesis import strategies as st
 from privacy.secagg import (
     BadSignature,
     BothSharesRequested,
+    ConfigurationError,
     DecryptionError,
     InconsistentRequest,
+    InputError,
     MalformedMessage,
     Misaddressed,
     ProtocolError,
@@ -30,6 +32,7 @@ from privacy.secagg import (
     WrongSession,
     WrongStage,
     crypto,
+    simulate,
 )
 from privacy.secagg.constants import SERVER, Stage
 from privacy.secagg.messages import (
@@ -362,3 +365,55 @@ def test_survivor_list_payload_binds_session_key_set_and_list():
     assert payload != survivors_payload(session, keys, (0, 1, 3))
     assert payload != survivors_payload(bytes([1]) * 16, keys, (0, 1, 2))
     assert payload != survivors_payload(session, bytes([1]) * 32, (0, 1, 2))
+
+
+# -- what a caller passes to simulate ----------------------------------------------------
+
+_VECTOR = np.linspace(-1, 1, 4)
+
+
+@pytest.mark.parametrize(
+    ("inputs", "match"),
+    [
+        ("abcd", r"^inputs must be a sequence of vectors, one per client, not a str"),
+        (b"abcd", r"^inputs must be a sequence of vectors, one per client, not a bytes"),
+        ([_VECTOR, "abcd", _VECTOR], r"^inputs\[1\] must be a vector of numbers, not a str"),
+        ([_VECTOR, _VECTOR, ["0.5", "1", "2", "3"]], r"^inputs\[2\] must be a vector of numbers, not strings"),
+        ([np.array([1.0, "x", 2.0, 3.0], dtype=object)] * 3, r"^inputs\[0\] must be a vector of numbers"),
+        ([_VECTOR, _VECTOR, _VECTOR.astype(complex)], r"^inputs\[2\] must be a vector of numbers, not complex128"),
+    ],
+)
+def test_inputs_that_are_not_vectors_of_numbers_are_an_input_error(inputs, match):
+    """A string was an untyped ValueError; numeric strings were converted, complex values cut."""
+    with pytest.raises(InputError, match=match):
+        simulate(inputs, SecAggParams(threshold=2))
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"params": "threshold=2"}, r"^params must be a SecAggParams, not a str"),
+        ({"federation_size": "3"}, r"^federation_size must be a whole number of clients, not '3'"),
+        ({"federation_size": 3.0}, r"^federation_size must be a whole number of clients, not 3.0"),
+        ({"seed": "7"}, r"^seed must be None or a non-negative whole number, not '7'"),
+        ({"seed": -1}, r"^seed must be None or a non-negative whole number, not -1"),
+        ({"drop": "advertise"}, r"^drop must map stage labels to clients, not a str"),
+        ({"drop": {"share": "12"}}, r"^drop\['share'\] must be client indices, not a str"),
+        ({"drop": {"share": ["1"]}}, r"^drop\['share'\] must be client indices, not '1'"),
+        ({"drop": {"share": [1.5]}}, r"^drop\['share'\] must be client indices, not 1.5"),
+    ],
+)
+def test_options_of_the_wrong_type_are_a_configuration_error(options, match):
+    """Each was an untyped ValueError, TypeError or AttributeError, or ("12") read as clients 1 and 2."""
+    arguments = {"params": SecAggParams(threshold=2), **options}
+    params = arguments.pop("params")
+    with pytest.raises(ConfigurationError, match=match):
+        simulate([_VECTOR] * 3, params, **arguments)
+
+
+def test_well_typed_options_still_run():
+    result = simulate(
+        [_VECTOR] * 3, SecAggParams(threshold=2), federation_size=np.int64(3), seed=np.uint32(0), drop={"unmask": (2,)}
+    )
+    assert result.included == (0, 1, 2)
+    np.testing.assert_allclose(result.sum, 3 * _VECTOR, atol=result.quantization_bound)

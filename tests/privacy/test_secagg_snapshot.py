@@ -3,6 +3,9 @@ in memory; configurations and snapshots refuse malformed bytes (privacy/secagg/s
 
 from __future__ import annotations
 
+import math
+import struct
+
 import numpy as np
 import pytest
 
@@ -89,3 +92,31 @@ def test_a_decoded_config_is_checked_like_a_built_one():
     object.__setattr__(insecure, "threshold_spec", 1)  # 1 of 3: not a majority
     with pytest.raises(ConfigurationError, match="strict majority"):
         decode_config(encode_config(insecure))
+
+
+# From the end of a configuration: threshold kind u8 | value f64 | graph u8 | degree u32 |
+# bits u8 | clip f64 | frac_bits u32 | length u32 (the module's format).
+_THRESHOLD_KIND_FROM_END = 1 + 8 + 1 + 4 + 1 + 8 + 4 + 4
+
+
+def _with_threshold(raw: bytes, kind: int, value: float) -> bytes:
+    at = len(raw) - _THRESHOLD_KIND_FROM_END
+    return raw[:at] + struct.pack(">Bd", kind, value) + raw[at + 9 :]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 2.5])
+def test_a_count_threshold_that_is_not_a_whole_number_is_a_configuration_error(value):
+    """A NaN or infinite count was an untyped ValueError or OverflowError; 2.5 was read as 2."""
+    _, deployment = _deployment(n=3)
+    raw = encode_config(deployment.config)
+    assert decode_config(_with_threshold(raw, 0, 2.0)).threshold_spec == 2  # the helper edits the right bytes
+    with pytest.raises(ConfigurationError, match=r"^threshold count must be a whole number, not "):
+        decode_config(_with_threshold(raw, 0, value))
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, 0.0, 1.5])
+def test_a_fraction_threshold_outside_0_1_is_a_configuration_error(value):
+    _, deployment = _deployment(n=3)
+    raw = encode_config(deployment.config)
+    with pytest.raises(ConfigurationError, match=r"^threshold must be a count or a fraction in \(0, 1\]"):
+        decode_config(_with_threshold(raw, 1, value))
