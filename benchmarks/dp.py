@@ -8,7 +8,7 @@
 Sections of the output:
 - ``step_time``: milliseconds per local step of client 0 (the interval between consecutive
   steps, so per-round work is excluded and reported apart), non-private
-  (``fedskill.client.local_update``, a batch of ``federation.batch_size`` segments) and DP
+  (``fedskill.local_update.local_update``, a batch of ``federation.batch_size`` segments) and DP
   (``PrivateTrainer``), as medians over interleaved one-epoch repeats, and their ratio;
   ``dp_like_for_like_ratio_paired`` is the ratio within each repeat, whose kinds run
   seconds apart, so that the machine's speed drifting between repeats cancels (median,
@@ -46,12 +46,12 @@ from unittest import mock
 import numpy as np
 import torch
 
-from fedskill.client import Client, local_update, round_generators
 from fedskill.config import Config, dp_loss_settings, override
 from fedskill.data.segments import trajectory_batch
 from fedskill.dp_client import PrivateTrainer, data_independent_loss, unit_losses
 from fedskill.evaluation import evaluate_client, reference_scores, summarize_metrics
 from fedskill.federation_builder import Federation, build_federation
+from fedskill.local_update import SiteData, local_update, round_generators
 from fedskill.losses import evidence_loss, last_step
 from fedskill.model import ContextualPolicy, FedSkillModel, ImitationModel
 from fedskill.projection import Projection
@@ -208,7 +208,7 @@ SiteUpdate = Callable[[RoundBroadcast, Callable[[float], None]], LocalUpdate | N
 
 
 def ablation_trainer(
-    client: Client, model: ImitationModel, config: Config, evidence: str, batch_units: int
+    client: SiteData, model: ImitationModel, config: Config, evidence: str, batch_units: int
 ) -> SiteUpdate:
     """Non-private LocalUpdate on the DP mode's objective and unit batches, L_e varied."""
     per_unit_weight, coupled_weight = EVIDENCE[evidence](config)

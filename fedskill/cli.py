@@ -20,7 +20,7 @@ from fedskill.data.files import DataFileError, new_file_format, random_sites, tr
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
 from fedskill.deploy.roster import RosterError, build_roster, position_of, read_roster, write_roster
-from fedskill.deploy.site import IDENTITY_FILE, PUBLIC_FILE, SiteError, init_site, load_site, public_entry_file
+from fedskill.deploy.site_identity import IDENTITY_FILE, PUBLIC_FILE, SiteError, init_site, load_site, public_entry_file
 from fedskill.dp_plan import public_units
 from fedskill.federation_builder import build_federation
 from fedskill.rounds.checkpoints import CheckpointError

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from audit.report import FORMATS
 from fedskill.data.source import SOURCES
-from fedskill.deploy.site import PUBLIC_FILE
+from fedskill.deploy.site_identity import PUBLIC_FILE
 from fedskill.explain import FORMATS as EXPLAIN_FORMATS
 
 DESCRIPTION = "The `fedskill-secure` command line."

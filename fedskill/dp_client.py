@@ -1,4 +1,4 @@
-"""LocalUpdate with DP-SGD: the private counterpart of ``fedskill.client.local_update``.
+"""LocalUpdate with DP-SGD: the private counterpart of ``fedskill.local_update.local_update``.
 
 One ``PrivateTrainer`` per client, created once and kept for the whole run (its privacy
 state travels with the run's checkpoints through ``state_dict``). Each round it
@@ -41,7 +41,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fedskill.adversarial import (
+from fedskill.config import Config, LossConfig, dp_loss_settings
+from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
+from fedskill.dp_plan import run_delta, training_plan
+from fedskill.gail_acil import (
     Rollouts,
     discriminator_inputs,
     discriminator_unit_losses,
@@ -49,10 +52,7 @@ from fedskill.adversarial import (
     policy_loss,
     roll_out,
 )
-from fedskill.client import Client, LocalUpdate, round_generators
-from fedskill.config import Config, LossConfig, dp_loss_settings
-from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.dp_plan import run_delta, training_plan
+from fedskill.local_update import LocalUpdate, SiteData, round_generators
 from fedskill.losses import (
     clustering_loss,
     diversity_loss,
@@ -137,7 +137,7 @@ def unit_gradients(
     clips and noises, and what the start-up self-test checks. ``losses`` replaces l(u)
     only for the self-test's negative controls; None is the trainer's own ``unit_losses``."""
     loss = unit_losses if losses is None else losses
-    if isinstance(model, GAILModel):  # only the discriminators read the site's data (fedskill.adversarial)
+    if isinstance(model, GAILModel):  # only the discriminators read the site's data (fedskill.gail_acil)
         inputs = discriminator_inputs(model, batch)
         return per_unit_gradients(
             model.discriminators(), inputs, lambda logits: loss(logits, batch, config), batch.continues
@@ -186,7 +186,7 @@ class PrivateTrainer:
     ``os.urandom``, so DP runs are not bit-reproducible, by design.
     """
 
-    def __init__(self, client: Client, config: Config, random: SecureRandom | None = None) -> None:
+    def __init__(self, client: SiteData, config: Config, random: SecureRandom | None = None) -> None:
         dp = config.dp
         if dp.epsilon is None:
             raise ValueError("PrivateTrainer needs dp.epsilon; without it train non-privately")

@@ -16,12 +16,12 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from fedskill.client import Client
 from fedskill.config import Config
 from fedskill.data.splits import action_share
 from fedskill.data.types import ReferencePredictor, SourceMetadata, Trajectory
 from fedskill.data.windows import scored_steps
 from fedskill.explain.prototypes import prototype_counts
+from fedskill.local_update import SiteData
 from fedskill.metrics import action_metrics, mean_metrics
 from fedskill.model import ImitationModel
 from fedskill.projection import Projection
@@ -40,7 +40,7 @@ def _model_metrics(
 def evaluate_client(
     model: ImitationModel,
     shared: np.ndarray,
-    client: Client,
+    client: SiteData,
     projection: Projection | None,
     config: Config,
     metadata: SourceMetadata,

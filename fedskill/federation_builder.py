@@ -9,7 +9,6 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from fedskill.client import Client
 from fedskill.config import Config, ConfigError, dp_model_settings
 from fedskill.data.segments import segment_trajectories
 from fedskill.data.source import SOURCES
@@ -22,6 +21,7 @@ from fedskill.data.splits import (
 )
 from fedskill.data.types import Dynamics, SourceData, SourceMetadata, Trajectory
 from fedskill.dp_plan import public_units
+from fedskill.local_update import SiteData
 from fedskill.model import ImitationModel, build_model
 from fedskill.rounds.server import ServerState
 from fedskill.weights import get_shared_vector
@@ -31,7 +31,7 @@ from fedskill.weights import get_shared_vector
 class Federation:
     config: Config
     model: ImitationModel  # a workspace module of the kind model.kind: weights are loaded into it per client
-    clients: list[Client]
+    clients: list[SiteData]
     server: ServerState
     source: SourceData  # the data drawn: its names, evaluation subset, exact references, notes
 
@@ -151,13 +151,13 @@ def make_client(
     metadata: SourceMetadata,
     initial: np.ndarray | None,
     dynamics: Dynamics | None = None,
-) -> Client:
-    """Client ``i`` of the run, on its training, validation and test trajectories ``part``;
+) -> SiteData:
+    """SiteData ``i`` of the run, on its training, validation and test trajectories ``part``;
     ``dynamics``: the source's, for the model kinds that roll out a policy (gail, acil)."""
     train, validation, test = part
     # A DP run weights every site by its public size: the true count is not DP.
     public_weight = float(public_units(config)) if config.dp.epsilon is not None else None
-    return Client(
+    return SiteData(
         id=i,
         train_trajectories=train,
         test_trajectories=test,

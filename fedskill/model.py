@@ -7,7 +7,7 @@ fedskill: window (m x d) -> segment encoder -> r (h) -> prototype layer -> skill
 convbc:   window (m x d) -> segment encoder -> r (h) -------+-> contextual policy -> action logits
 bc:       s_t (the window's last row) ---------------------------> policy MLP -> action logits
 gail:     bc's policy, and a discriminator MLP D(s, a) (acil: and a second one), trained
-          adversarially on the policy's rollouts (fedskill.adversarial)
+          adversarially on the policy's rollouts (fedskill.gail_acil)
 
 They share their parts: the same encoder, the same 3-layer MLP of width
 ``model.hidden`` and activation ``model.activation`` (the paper's "same 3-layer MLP with the
@@ -215,7 +215,7 @@ def discriminator_mlp(state_dim: int, hidden: int, n_actions: int, activation: s
 
 class GAILModel(ImitationModel):
     """GAIL (paper section 4.2.1; Ho and Ermon, 2016): BC's policy, and a discriminator
-    telling the expert's (state, action) steps from the policy's own (``fedskill.adversarial``
+    telling the expert's (state, action) steps from the policy's own (``fedskill.gail_acil``
     trains both). Evaluation, like BC's, reads the policy alone."""
 
     has_prototypes = False

@@ -25,7 +25,6 @@ from tqdm import tqdm
 from audit.ledger import read_entries
 from audit.schema import CLIENTS_DIR, LEDGER_FILE, METRICS_FILE, SECAGG_PARTICIPATION_FILE
 from fedskill.config import Config
-from fedskill.dropout import DropoutInjector
 from fedskill.evaluation import reference_scores
 from fedskill.federation_builder import Federation, build_federation
 from fedskill.rounds.algorithm import NoUploads, RoundReport, run_round
@@ -35,6 +34,7 @@ from fedskill.rounds.records import ServerRecords, write_run_metrics
 from fedskill.rounds.server import FederationServer
 from fedskill.rounds.site import FederationSite, SiteFiles
 from fedskill.run_dir import RunDirError, write_data_names
+from fedskill.simulated_dropouts import DropoutInjector
 from privacy.aggregation import AggregateResult, PlaintextAggregator, SumAggregator
 from privacy.secagg import ParticipationLog, ParticipationLogError, SecureAggregator
 

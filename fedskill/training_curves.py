@@ -30,11 +30,11 @@ import numpy as np
 import torch
 
 from audit.schema import TRAINING_CURVES_FILE, client_file
-from fedskill.client import Client
 from fedskill.config import Config, dp_loss_settings
 from fedskill.data.segments import segment_batch
 from fedskill.data.types import Trajectory
 from fedskill.data.windows import scored_steps
+from fedskill.local_update import SiteData
 from fedskill.losses import LossTerms, fedskill_loss
 from fedskill.metrics import action_metrics
 from fedskill.model import ImitationModel
@@ -50,7 +50,7 @@ class CurvePoint:
     validation: dict[str, float] | None  # metrics on the validation steps; None: the site has none
 
 
-def training_loss(model: ImitationModel, client: Client, config: Config) -> dict[str, float]:
+def training_loss(model: ImitationModel, client: SiteData, config: Config) -> dict[str, float]:
     """Each loss term's mean over the client's training segments, in batches, in order."""
     segments = client.train_segments
     loss_config = dp_loss_settings(config) if config.dp.epsilon is not None else config.loss
@@ -75,7 +75,7 @@ def validation_metrics(model: ImitationModel, trajectories: Sequence[Trajectory]
 
 
 def curve_point(
-    model: ImitationModel, shared: np.ndarray, client: Client, config: Config, round_number: int
+    model: ImitationModel, shared: np.ndarray, client: SiteData, config: Config, round_number: int
 ) -> CurvePoint:
     """The client's point after round ``round_number``: W^g ``shared`` with its own prototypes."""
     set_shared_vector(model, shared)
@@ -90,7 +90,7 @@ def curve_point(
 def record_training_curves(
     model: ImitationModel,
     shared: np.ndarray,
-    clients: Sequence[Client],
+    clients: Sequence[SiteData],
     config: Config,
     round_index: int,
     run_dir: Path,
@@ -104,7 +104,7 @@ def record_training_curves(
 
 
 def append_curve_point(
-    model: ImitationModel, shared: np.ndarray, client: Client, config: Config, round_index: int, path: Path
+    model: ImitationModel, shared: np.ndarray, client: SiteData, config: Config, round_index: int, path: Path
 ) -> None:
     """Append the client's point after round ``round_index`` (from 0) to its file ``path``."""
     point = curve_point(model, shared, client, config, round_index + 1)

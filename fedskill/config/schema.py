@@ -43,7 +43,7 @@ ModelKind = Literal["fedskill", "bc", "convbc", "gail", "acil"]
 
 # What a model kind needs from data.source beyond trajectories (``DataSource.offers``): the
 # adversarial baselines play their policy in the source's world, and ACIL learns from its
-# negative trajectories too (fedskill.adversarial).
+# negative trajectories too (fedskill.gail_acil).
 MODEL_NEEDS: dict[ModelKind, tuple[SourceOffer, ...]] = {"gail": ("dynamics",), "acil": ("dynamics", "negatives")}
 # Why, and what to use instead, as the error says it: "{kind}" stands for the model kind,
 # "{flag}" for how the user set it (--model or 'model.kind').
@@ -129,7 +129,7 @@ class ModelConfig:
     activation: Activation = "relu"  # the policy MLP's nonlinearity
     hard_selection: bool = False  # Gumbel-Softmax hard skill selection instead of soft combination
     gumbel_tau: float = checked(1.0, POSITIVE)
-    # --- read by gail and acil only (fedskill.adversarial) ---
+    # --- read by gail and acil only (fedskill.gail_acil) ---
     rollouts: int = checked(64, at_least(1))  # episodes the policy plays per local step
     discount: float = checked(0.9, PROBABILITY_BELOW_ONE)  # gamma of the policy gradient's reward-to-go
     policy_lr: float = checked(0.001, POSITIVE)  # Adam's step for the policy (the discriminators': federation.lr)

@@ -123,7 +123,7 @@ SourceOffer = Literal["dynamics", "negatives"]
 
 
 class Dynamics(Protocol):
-    """A source's world, for the adversarial baselines (``fedskill.adversarial``) to play
+    """A source's world, for the adversarial baselines (``fedskill.gail_acil``) to play
     their policy in: vectorised over episodes, every draw from the caller's generator.
 
     World states are opaque ids (``reset`` and ``step`` return them); ``features`` turns

@@ -2,8 +2,8 @@
 keys, and one secure aggregation instance, or a whole training run, with the server and
 every site as separate processes on Flower's deployment runtime.
 
-- :mod:`fedskill.deploy.site`: ``fedskill-secure site init``'s site directory; the one
-  place a site's private key is read (:func:`~fedskill.deploy.site.load_site`).
+- :mod:`fedskill.deploy.site_identity`: ``fedskill-secure site init``'s site directory; the one
+  place a site's private key is read (:func:`~fedskill.deploy.site_identity.load_site`).
 - :mod:`fedskill.deploy.roster`: the roster the coordinator builds from the sites' public
   entries, and the checks a site makes before trusting it.
 - :mod:`fedskill.deploy.inputs`: the input vector a site contributes to an instance, and

@@ -2,7 +2,7 @@
 
 A site taking part in the one-instance deployment (:mod:`fedskill.deploy.secagg_app`)
 keeps its input vector as ``input.npy`` (:data:`INPUT_FILE`) in its site directory
-(:mod:`fedskill.deploy.site`), next to its identity. :func:`write_input` puts it there,
+(:mod:`fedskill.deploy.site_identity`), next to its identity. :func:`write_input` puts it there,
 :func:`load_input` reads it back as data only (never pickle).
 
 :func:`create_sites` makes a whole federation's site directories and roster on one
@@ -18,7 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from fedskill.deploy.roster import build_roster, write_roster
-from fedskill.deploy.site import SiteError, init_site, public_entry_file
+from fedskill.deploy.site_identity import SiteError, init_site, public_entry_file
 
 INPUT_FILE = "input.npy"
 ROSTER_FILE = "roster.json"  # where create_sites writes the roster, under its root

@@ -38,8 +38,8 @@ from fedskill.config import Config, ConfigError, load_config, save_config
 from fedskill.data.types import SourceData
 from fedskill.deploy.local import LocalFederation
 from fedskill.deploy.roster import build_roster, write_roster
-from fedskill.deploy.site import init_site, public_entry_file
 from fedskill.deploy.site_data import write_site_data
+from fedskill.deploy.site_identity import init_site, public_entry_file
 from fedskill.deploy.training import ROUNDS_LOG, RUNTIME_DIR
 from fedskill.evaluation import reference_scores
 from fedskill.federation_builder import Parts, check_evaluated, client_trajectories, load_source

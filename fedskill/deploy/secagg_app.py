@@ -14,7 +14,7 @@ byte messages, each inside a ``ConfigRecord`` of a ``query.secagg`` message:
   keeps that node as client i's channel for the rest of the instance.
 - The server reads the roster (``roster.json``, :mod:`fedskill.deploy.roster`) named by its
   run config. Each site's SuperNode is given its site directory (``site-dir``, made by
-  ``fedskill-secure site init``; its key is read by :func:`~fedskill.deploy.site.load_site`
+  ``fedskill-secure site init``; its key is read by :func:`~fedskill.deploy.site_identity.load_site`
   only) and its own copy of the roster (``roster``) in its node config, and takes part only
   in an instance whose roster is exactly that one (:func:`client_index`).
 - The SuperNode runs a fresh ClientApp process for every message, so the client's state
@@ -56,7 +56,7 @@ from privacy.secagg.wire import read_header
 
 from .inputs import load_input
 from .roster import Roster, RosterError, position_of, read_roster
-from .site import Site, load_site
+from .site_identity import Site, load_site
 
 ACTION = "query.secagg"
 RECORD = "secagg"  # the ConfigRecord carrying the protocol's bytes, in messages and in context.state

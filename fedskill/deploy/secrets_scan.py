@@ -27,8 +27,8 @@ from audit.schema import ACCOUNTANT_FILE, PROJECTION_FILE
 from privacy.secagg import crypto
 
 from .launch import SERVER_DIR, SITES_DIR
-from .site import load_site
 from .site_data import TRAJECTORIES_FILE
+from .site_identity import load_site
 
 
 @dataclass(frozen=True)

@@ -65,8 +65,8 @@ from fedskill.deploy.secagg_app import (
     run_config_positive,
     wait_for_nodes,
 )
-from fedskill.deploy.site import SiteError, load_site
 from fedskill.deploy.site_data import read_site_data
+from fedskill.deploy.site_identity import SiteError, load_site
 from fedskill.federation_builder import initial_prototypes, initial_server, make_client, new_model, source_dynamics
 from fedskill.rounds.algorithm import NoUploads, run_round
 from fedskill.rounds.checkpoints import restore_server

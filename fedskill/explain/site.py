@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from audit.schema import CONFIG_FILE, PROJECTION_FILE, client_file
-from fedskill.client import Client
 from fedskill.config import Config, load_config
 from fedskill.data.segments import SegmentSet
 from fedskill.data.types import SourceMetadata, Trajectory
 from fedskill.federation_builder import Federation, build_federation
+from fedskill.local_update import SiteData
 from fedskill.model import MODEL_KINDS, FedSkillModel
 from fedskill.projection import segment_representations
 from fedskill.rounds.checkpoints import load_latest_checkpoint
@@ -68,7 +68,7 @@ class Site:
     run_dir: Path
     config: Config
     metadata: SourceMetadata
-    client: Client
+    client: SiteData
     model: FedSkillModel  # W^g with the projected prototypes, in evaluation mode
     prototype_segments: np.ndarray  # (k,): the training segment each projected prototype is
     train_representations: np.ndarray  # (N, h): every training segment's representation

@@ -29,7 +29,7 @@ from audit.schema import (
     checkpoint_name,
     site_checkpoint_file,
 )
-from fedskill.client import Client
+from fedskill.local_update import SiteData
 
 if TYPE_CHECKING:  # the server imports this module to checkpoint itself
     from fedskill.rounds.server import ServerState
@@ -100,7 +100,7 @@ def _site_layout(prototype_shape: tuple[int, ...]) -> Layout:
     return {"rounds_done": ((), torch.int64), SITE_PROTOTYPES: (prototype_shape, torch.float64)}
 
 
-def _prototype_shape(clients: Sequence[Client]) -> tuple[int, ...] | None:
+def _prototype_shape(clients: Sequence[SiteData]) -> tuple[int, ...] | None:
     """(k, h), every site's; None for a model kind without prototypes."""
     prototypes = clients[0].prototypes
     return None if prototypes is None else prototypes.shape
@@ -149,7 +149,7 @@ def read_site_checkpoint(path: Path, prototype_shape: tuple[int, ...]) -> np.nda
 
 def _sites_prototypes(
     run_dir: Path,
-    clients: Sequence[Client],
+    clients: Sequence[SiteData],
     shape: tuple[int, ...],
     server_path: Path,
     server_state: dict[str, torch.Tensor],
@@ -181,7 +181,7 @@ class Checkpointed(Protocol):
     """A simulated run's parties: the server's state and every site's client."""
 
     server: ServerState
-    clients: list[Client]
+    clients: list[SiteData]
 
 
 def load_latest_checkpoint(run_dir: Path, federation: Checkpointed) -> list[tuple[Path, str]]:

@@ -39,7 +39,6 @@ from audit.schema import (
     RunEndRecord,
     checkpoint_name,
 )
-from fedskill.client import Client, local_update
 from fedskill.config import Config
 from fedskill.data.types import SourceMetadata
 from fedskill.dp_client import PrivateTrainer
@@ -53,6 +52,7 @@ from fedskill.dp_selftest import (
 )
 from fedskill.evaluation import evaluate_client
 from fedskill.explain.prototypes import plot_prototype_segments
+from fedskill.local_update import SiteData, local_update
 from fedskill.model import FedSkillModel, ImitationModel
 from fedskill.projection import Projection, project_prototypes
 from fedskill.rounds.checkpoints import read_site_checkpoint, save_site_checkpoint
@@ -87,7 +87,7 @@ class SiteFiles:
 
 class FederationSite:
     def __init__(
-        self, client: Client, config: Config, metadata: SourceMetadata, model: ImitationModel, files: SiteFiles
+        self, client: SiteData, config: Config, metadata: SourceMetadata, model: ImitationModel, files: SiteFiles
     ) -> None:
         self.client, self.config, self.metadata, self.model, self.files = client, config, metadata, model, files
         files.directory.mkdir(parents=True, exist_ok=True)

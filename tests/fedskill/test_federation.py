@@ -8,9 +8,9 @@ from scipy.optimize import linear_sum_assignment
 
 from audit.ledger import read_entries
 from fedskill.cli import main
-from fedskill.client import LocalUpdate
 from fedskill.config import ConfigError, config_from_dict
 from fedskill.federation_builder import build_federation
+from fedskill.local_update import LocalUpdate
 from fedskill.run_dir import prepare_run_dir
 from fedskill.train import train
 from privacy.aggregation import PlaintextAggregator

@@ -22,7 +22,7 @@ from privacy.secagg import SecureAggregator
 
 BASELINES = ("bc", "convbc")
 # The kinds whose small secure grid-world run the tests below share: GAIL's too
-# (tests/fedskill/test_adversarial.py has its own parts, and ACIL's sepsis run).
+# (tests/fedskill/test_gail_acil.py has its own parts, and ACIL's sepsis run).
 SECURE_RUN_KINDS = (*BASELINES, "gail")
 WINDOW, STATE_DIM, N_ACTIONS = 5, 3, 4
 

@@ -4,9 +4,9 @@ them, and a site uploads only what it trained."""
 import numpy as np
 import pytest
 
-from fedskill.client import LocalUpdate
 from fedskill.config import config_from_dict
 from fedskill.federation_builder import build_federation
+from fedskill.local_update import LocalUpdate
 from fedskill.rounds.messages import RoundBroadcast, Upload, UploadRequest
 from fedskill.rounds.server import FederationServer
 from fedskill.train import simulated_sites

@@ -7,7 +7,7 @@ import pytest
 
 from fedskill.deploy.inputs import INPUT_FILE, create_sites, load_input, write_input
 from fedskill.deploy.roster import position_of, read_roster
-from fedskill.deploy.site import SiteError, load_site
+from fedskill.deploy.site_identity import SiteError, load_site
 
 
 def test_create_sites_makes_site_directories_listed_in_order_by_their_roster(tmp_path):

@@ -13,8 +13,8 @@ from audit.schema import CONFIG_FILE, DATA_FILE
 from fedskill.config import config_from_dict
 from fedskill.deploy.launch import SITE_DATA_DIR, prepare_flower_run
 from fedskill.deploy.roster import read_roster
-from fedskill.deploy.site import IDENTITY_FILE, load_site
 from fedskill.deploy.site_data import read_site_data
+from fedskill.deploy.site_identity import IDENTITY_FILE, load_site
 from fedskill.federation_builder import client_trajectories, load_source
 from fedskill.run_dir import RunDirError
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fedskill.deploy.roster import RosterEntry, RosterError, check_roster, position_of, read_roster
-from fedskill.deploy.site import IDENTITY_FILE, PUBLIC_FILE, Site, init_site, load_site
+from fedskill.deploy.site_identity import IDENTITY_FILE, PUBLIC_FILE, Site, init_site, load_site
 from privacy.secagg import BadSignature, SecureAggregator, crypto
 
 NAMES = ("hospital-a", "hospital-b", "hospital-c")

@@ -9,7 +9,7 @@ import pytest
 
 from audit.schema import CONFIG_FILE
 from fedskill.config import Config, save_config
-from fedskill.deploy.site import SiteError
+from fedskill.deploy.site_identity import SiteError
 from fedskill.deploy.training import agreed_config
 
 

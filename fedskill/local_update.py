@@ -1,6 +1,6 @@
-"""A client (one hospital): its private data, its own prototypes, and LocalUpdate.
+"""A site's private data and its own prototypes (``SiteData``), and LocalUpdate on them.
 
-What a client keeps between rounds is only its prototypes (the server never needs them; a
+What a site keeps between rounds is only its prototypes (the server never needs them; a
 model kind without prototypes, ``fedskill.model``, keeps nothing); the shared
 encoder and policy weights arrive from the server every round. Training randomness comes
 from generators seeded by (run seed, round, client), so any round can be replayed exactly,
@@ -15,10 +15,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from fedskill.adversarial import AdversarialStep
 from fedskill.config import Config
 from fedskill.data.segments import SegmentSet, UnitBatch, shuffled_segment_batches
 from fedskill.data.types import Dynamics, Trajectory
+from fedskill.gail_acil import AdversarialStep
 from fedskill.losses import fedskill_loss
 from fedskill.model import GAILModel, ImitationModel
 from fedskill.updates import LocalUpdate
@@ -26,7 +26,10 @@ from fedskill.weights import get_shared_vector, set_shared_vector, shared_parame
 
 
 @dataclass
-class Client:
+class SiteData:
+    """One site's (a hospital's) training, validation and test data and its prototypes; it
+    never leaves the site (its party, ``fedskill.rounds.site.FederationSite``, holds it)."""
+
     id: int
     train_trajectories: list[Trajectory]
     test_trajectories: list[Trajectory]
@@ -48,7 +51,7 @@ def round_generators(seed: int, round_index: int, client_id: int) -> np.random.G
 
 
 def local_update(
-    client: Client,
+    client: SiteData,
     model: ImitationModel,
     global_shared: np.ndarray,
     config: Config,
@@ -56,7 +59,7 @@ def local_update(
     on_step: Callable[[float], None] = lambda loss: None,
 ) -> LocalUpdate:
     """E local epochs of Adam on L (plus FedProx's mu/2 ||w - W||^2 when selected); for
-    the adversarial kinds, L is the step of ``fedskill.adversarial``."""
+    the adversarial kinds, L is the step of ``fedskill.gail_acil``."""
     rng = round_generators(config.seed, round_index, client.id)
     set_shared_vector(model, global_shared)
     model.load_prototypes(client.prototypes)
@@ -78,7 +81,7 @@ def local_update(
 
 
 def _objective(
-    client: Client, model: ImitationModel, config: Config, rng: np.random.Generator
+    client: SiteData, model: ImitationModel, config: Config, rng: np.random.Generator
 ) -> tuple[SegmentSet, Callable[[UnitBatch], torch.Tensor]]:
     """The segments a local epoch runs over, and the loss of one batch of them: the
     losses of paper section 3.2.4, or the adversarial step of GAIL and ACIL."""

@@ -34,7 +34,7 @@ The three losses touch disjoint parameters (the rewards are detached), so one Ad
 their sum is the three updates at once, the policy's with its own, smaller step
 (``model.policy_lr``; measured: at ``federation.lr`` the policy gradient's noise, before
 the discriminator tells the two sides apart, throws the policy from one action to
-another). FedProx's term is added as for the other kinds by ``fedskill.client.local_update``.
+another). FedProx's term is added as for the other kinds by ``fedskill.local_update.local_update``.
 The discriminators are federated with the policy: they are part of the shared weights W.
 
 Our own code rather than the ``imitation`` library: its GAIL trains through a

@@ -1,4 +1,4 @@
-"""GAIL and ACIL (fedskill.adversarial): the models, the rollouts, the rewards, learning,
+"""GAIL and ACIL (fedskill.gail_acil): the models, the rollouts, the rewards, learning,
 secure aggregation of every network, GAIL and ACIL under DP, and the refusals. GAIL's small grid-world secure run
 shares the bc/convbc tests' fixture (tests/fedskill/test_model.py)."""
 
@@ -9,14 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from fedskill.adversarial import (
-    AdversarialStep,
-    Rollouts,
-    discriminator_inputs,
-    discriminator_unit_losses,
-    rewards_to_go,
-    roll_out,
-)
 from fedskill.config import LossConfig, ModelConfig, config_from_dict
 from fedskill.data.gridworld import EPISODE_ROOMS, N_FREE_CELLS, FourRooms, GridworldDynamics
 from fedskill.data.segments import segment_trajectories, shuffled_segment_batches, trajectory_batch
@@ -24,6 +16,14 @@ from fedskill.data.sepsis import ACTION_SPACES, LEVELS, N_LIVE, SepsisDynamics, 
 from fedskill.data.types import DIED, SURVIVED, Trajectory
 from fedskill.dp_client import unit_gradients
 from fedskill.federation_builder import build_federation
+from fedskill.gail_acil import (
+    AdversarialStep,
+    Rollouts,
+    discriminator_inputs,
+    discriminator_unit_losses,
+    rewards_to_go,
+    roll_out,
+)
 from fedskill.model import ACILModel, GAILModel, build_model
 from fedskill.run_dir import prepare_run_dir
 from fedskill.train import train

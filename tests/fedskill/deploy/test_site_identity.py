@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fedskill.deploy.site import IDENTITY_FILE, PUBLIC_FILE, SITE_FILE, SiteError, init_site, load_site
+from fedskill.deploy.site_identity import IDENTITY_FILE, PUBLIC_FILE, SITE_FILE, SiteError, init_site, load_site
 from privacy.secagg import crypto
 
 
