@@ -144,10 +144,12 @@ def log_likelihood_ratio(y: torch.Tensor, mechanism: Mechanism) -> torch.Tensor:
     return torch.logaddexp(log_absent, math.log(q) + exponent).sum(dim=1)
 
 
-def statistics_of(mechanism: Mechanism, present: bool, trials: int, random: SecureRandom) -> np.ndarray:
+def statistics_of(
+    mechanism: Mechanism, present: bool, trials: int, random: SecureRandom, block_values: int = BLOCK_VALUES
+) -> np.ndarray:
     """The test statistic S of ``trials`` independent runs of the mechanism in one world."""
     steps = CanarySteps(mechanism, random)
-    per_block = max(1, BLOCK_VALUES // mechanism.steps)
+    per_block = max(1, block_values // mechanism.steps)
     out = np.empty(trials)
     for start in range(0, trials, per_block):
         k = min(per_block, trials - start)
@@ -327,6 +329,294 @@ def trials_needed(epsilon: float, delta: float, confidence: float = CONFIDENCE) 
     return 2 * n
 
 
+# -- the white-box audit: every trial evaluates, thresholds fixed before any draw ----------
+#
+# The auditor sees the canary coordinate of every step's released (clipped, summed, noised)
+# gradient, as above. What differs from ``audit_claim``: the thresholds are not chosen on
+# half of the trials but in advance, from the exact distribution of S computed numerically
+# from (q, sigma, T) alone (``llr_distribution``), so they are independent of every trial
+# and all trials measure; world 0 (whose rare false positives decide the bound) gets more
+# trials than world 1; and a few thresholds are tried with a union bound (each
+# Clopper-Pearson interval at confidence 1 - 0.05 / K), so a model error in the planning
+# costs a little, not the soundness.
+
+WHITE_BOX_THRESHOLDS = 5  # tried at once, each at confidence 1 - (1 - CONFIDENCE) / this
+WHITE_BOX_SPACING = 0.25  # between the planned thresholds, in units of S
+WHITE_BOX_BLOCK_VALUES = 1 << 20
+WHITE_BOX_PRESENT_FRACTION = 0.1  # world-1 trials per world-0 trial
+FFT_POINTS = 1 << 21  # the grid of the numerical distribution of S
+WHITE_BOX_TRIALS = 100_000_000  # without the canary; ~10 minutes at 72 steps on 2 cores
+PLAN_ROUNDS = 2  # the audited plan: 2 rounds x 3 local epochs x 12 steps = 72 steps
+
+
+def llr_distribution(mechanism: Mechanism, points: int = FFT_POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distribution of S = sum_t f(y_t) in both worlds on a grid, computed (not sampled):
+    one step's f(y) under N(0, s^2) binned, its world-1 law the same bins tilted by e^f
+    (f is the exact per-step log-likelihood ratio, so p1 = e^f p0), each raised to the T-th
+    convolution power by FFT. Returns the grid of S and the two probability vectors."""
+    from scipy.stats import norm
+
+    c, steps = mechanism.max_grad_norm, mechanism.steps
+    std = mechanism.noise_multiplier * c
+    y = np.linspace(-10.0 * std, 10.0 * std + c, 400_001)
+    weight = norm.pdf(y, 0.0, std)
+    f = log_likelihood_ratio(torch.from_numpy(y).view(-1, 1), mechanism).numpy()
+    width = max((f.max() - f.min()) * steps / (points - 1), 1e-4)
+    bins = np.round((f - f.min()) / width).astype(np.int64)
+    p0 = np.bincount(bins, weights=weight)
+    p0 /= p0.sum()
+    grid = f.min() + width * np.arange(len(p0))
+    log_p1 = np.where(p0 > 0, np.log(np.maximum(p0, 1e-300)) + grid, -np.inf)
+    p1 = np.exp(log_p1 - log_p1.max())
+    p1 /= p1.sum()
+    length = (len(p0) - 1) * steps + 1
+    size = 1 << math.ceil(math.log2(length))
+    out = []
+    for step in (p0, p1):
+        total = np.maximum(np.fft.irfft(np.fft.rfft(step, size) ** steps, size)[:length], 0.0)
+        out.append(total / total.sum())
+    return steps * f.min() + width * np.arange(length), out[0], out[1]
+
+
+@dataclass(frozen=True)
+class WhiteBoxPlan:
+    thresholds: tuple[float, ...]
+    predicted_bound: float  # expected bound at the planned counts, from the computed distribution
+    predicted_fpr: float
+    predicted_power: float
+    exact_epsilon: float  # sup over thresholds of the computed tradeoff: what the test could reach
+
+
+def plan_white_box(
+    mechanism: Mechanism, delta: float, absent: int, present: int, confidence: float = CONFIDENCE
+) -> WhiteBoxPlan:
+    """Thresholds for ``absent`` and ``present`` trials, from (q, sigma, T, delta) alone."""
+    grid, p0, p1 = llr_distribution(mechanism)
+    fpr = np.concatenate([np.cumsum(p0[::-1])[::-1][1:], [0.0]])  # P0(S > grid)
+    fnr = np.minimum(np.cumsum(p1), 1.0)  # P1(S <= grid)
+    resolved = fpr > 1e-12  # below, the FFT's rounding dominates
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exact = np.where(resolved, np.log(np.maximum(1 - delta - fnr, 0.0)) - np.log(fpr), -np.inf)
+    level = 1.0 - (1.0 - confidence) / WHITE_BOX_THRESHOLDS
+    # The expected bound where it can be large: thresholds whose FPR is measurable at all.
+    where = np.flatnonzero(resolved & (fpr < 0.1))
+    if len(where) == 0:  # world 0's S is (nearly) a point, as with almost no noise: any gap above it
+        where = np.flatnonzero(fpr < 0.1)
+    where = where[:: max(1, len(where) // 20_000)]
+    expected, _ = epsilon_bounds(fpr[where] * absent, absent, fnr[where] * present, present, delta, level)
+    best = int(where[np.nanargmax(expected)])
+    expected_best = float(np.nanmax(expected))
+    offsets = (np.arange(WHITE_BOX_THRESHOLDS) - WHITE_BOX_THRESHOLDS // 2) * WHITE_BOX_SPACING
+    return WhiteBoxPlan(
+        tuple(float(grid[best] + o) for o in offsets),
+        expected_best,
+        float(fpr[best]),
+        float(1.0 - fnr[best]),
+        float(np.nanmax(exact)),
+    )
+
+
+def gdp_epsilon(mu: float, delta: float) -> float:
+    """The epsilon at ``delta`` of mu-Gaussian DP (Dong, Roth and Su 2019):
+    delta(eps) = Phi(-eps/mu + mu/2) - e^eps Phi(-eps/mu - mu/2), solved for eps."""
+    from scipy.optimize import brentq
+    from scipy.stats import norm
+
+    if not mu > 0:
+        return 0.0
+    if not math.isfinite(mu):
+        return math.inf
+
+    def excess(eps: float) -> float:
+        return norm.cdf(-eps / mu + mu / 2) - math.exp(min(eps + norm.logcdf(-eps / mu - mu / 2), 700.0)) - delta
+
+    if excess(0.0) <= 0:
+        return 0.0
+    high = 1.0
+    while excess(high) > 0:
+        high *= 2
+        if high > 1e4:
+            return math.inf
+    return float(brentq(excess, 0.0, high, xtol=1e-6))
+
+
+@dataclass(frozen=True)
+class Tally:
+    """What the white-box audit keeps of one world's trials: the count above each threshold
+    and the moments of S (the trials themselves are not kept: there are tens of millions)."""
+
+    trials: int
+    above: np.ndarray  # per threshold, trials with S > tau
+    total: float
+    total_squares: float
+
+    @staticmethod
+    def of(statistics: np.ndarray, thresholds: np.ndarray) -> "Tally":
+        ordered = np.sort(statistics)
+        above = len(ordered) - np.searchsorted(ordered, thresholds, side="right")
+        return Tally(len(ordered), above, float(ordered.sum()), float(np.square(ordered).sum()))
+
+    def __add__(self, other: "Tally") -> "Tally":
+        return Tally(
+            self.trials + other.trials,
+            self.above + other.above,
+            self.total + other.total,
+            self.total_squares + other.total_squares,
+        )
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.trials
+
+    @property
+    def variance(self) -> float:
+        return max(self.total_squares / self.trials - self.mean**2, 0.0)
+
+
+def tally_of(mechanism: Mechanism, present: bool, trials: int, thresholds: np.ndarray, random: SecureRandom) -> Tally:
+    """``trials`` runs in one world, drawn in blocks by the trainer's sampling and noise."""
+    per_chunk = max(1, (64 * WHITE_BOX_BLOCK_VALUES) // mechanism.steps)
+    tally = Tally(0, np.zeros(len(thresholds), dtype=np.int64), 0.0, 0.0)
+    for start in range(0, trials, per_chunk):
+        k = min(per_chunk, trials - start)
+        tally = tally + Tally.of(statistics_of(mechanism, present, k, random, WHITE_BOX_BLOCK_VALUES), thresholds)
+    return tally
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no infinity: an unbounded estimate is printed as null."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _worker_white_box(task: tuple[Mechanism, bool, int, np.ndarray]) -> Tally:
+    """In a worker process, with its own CSPRNG key: never a copy of the parent's stream."""
+    torch.set_num_threads(1)
+    mechanism, present, trials, thresholds = task
+    return tally_of(mechanism, present, trials, thresholds, SecureRandom())
+
+
+def white_box_audit(
+    mechanism: Mechanism,
+    claimed_epsilon: float,
+    delta: float,
+    trials: int,
+    present_trials: int | None = None,
+    random: SecureRandom | None = None,
+    confidence: float = CONFIDENCE,
+    jobs: int = 1,
+) -> dict:
+    """The white-box audit: ``trials`` runs of the mechanism without the canary and
+    ``present_trials`` (default a tenth) with it, every one evaluated at thresholds fixed
+    in advance (``plan_white_box``). ``jobs`` > 1 draws them in that many processes, each
+    with a fresh CSPRNG key; ``random`` (a fixed key, for tests) only in this process."""
+    present_trials = present_trials or max(4, math.ceil(trials * WHITE_BOX_PRESENT_FRACTION))
+    if trials < 4 or present_trials < 4:
+        raise AuditError(f"the white-box audit needs at least 4 trials per world, got {trials}, {present_trials}")
+    start = time.perf_counter()
+    plan = plan_white_box(mechanism, delta, trials, present_trials, confidence)
+    planned = time.perf_counter() - start
+    thresholds = np.asarray(plan.thresholds)
+    if jobs > 1 and random is None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        def chunks(n: int) -> list[int]:
+            parts = max(1, min(8 * jobs, n // 1000))
+            return [n // parts + (i < n % parts) for i in range(parts)]
+
+        tasks = [(mechanism, False, k, thresholds) for k in chunks(trials)]
+        tasks += [(mechanism, True, k, thresholds) for k in chunks(present_trials)]
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork")) as pool:
+            drawn = list(pool.map(_worker_white_box, tasks))
+        split = len(chunks(trials))
+        absent, present = sum(drawn[1:split], drawn[0]), sum(drawn[split + 1 :], drawn[split])
+    else:
+        random = random or SecureRandom()
+        absent = tally_of(mechanism, False, trials, thresholds, random)
+        present = tally_of(mechanism, True, present_trials, thresholds, random)
+    drawn_seconds = time.perf_counter() - start - planned
+    level = 1.0 - (1.0 - confidence) / len(plan.thresholds)
+    fp, fn = absent.above, present.trials - present.above
+    by_fpr, _ = epsilon_bounds(fp, trials, fn, present_trials, delta, level)
+    best = int(np.argmax(by_fpr))
+    bound = max(0.0, float(by_fpr[best]))
+    per_threshold = [
+        {
+            "threshold": tau,
+            "false_positives": int(fp[i]),
+            "fpr": fp[i] / trials,
+            "fpr_upper": float(clopper_pearson(fp[i], trials, level)[1]),
+            "true_positives": int(present.above[i]),
+            "power": 1.0 - fn[i] / present_trials,
+            "fnr_upper": float(clopper_pearson(fn[i], present_trials, level)[1]),
+            "epsilon_lower_bound": max(0.0, float(by_fpr[i])),
+        }
+        for i, tau in enumerate(plan.thresholds)
+    ]
+    # The Gaussian-DP estimate: under mu-GDP, S is N(-mu^2/2, mu^2) without the canary and
+    # N(mu^2/2, mu^2) with it, so mu = (mean1 - mean0) / std.
+    std = math.sqrt((absent.variance + present.variance) / 2.0)
+    mu = (present.mean - absent.mean) / std if std > 0 else math.inf
+    gdp = gdp_epsilon(mu, delta)
+    # The same assumption read at the best threshold instead (Nasr et al. 2023): under mu-GDP
+    # FPR = 1 - Phi(t) and FNR = Phi(t - mu), so mu = Phi^-1(1 - FPR) - Phi^-1(FNR).
+    from scipy.stats import norm
+
+    chosen = per_threshold[best]
+    fpr_hat, fnr_hat = max(chosen["fpr"], 0.5 / trials), min(1.0 - chosen["power"], 1.0 - 0.5 / present_trials)
+    mu_tail = float(norm.isf(fpr_hat) - norm.ppf(fnr_hat))
+    return {
+        "audit": "white-box",
+        "observes": (
+            "the canary coordinate of every step's released gradient (clipped, summed, noised), with the other "
+            "units' contribution to it zero (Dirac canary, Nasr et al. 2023)"
+        ),
+        "claimed_epsilon": claimed_epsilon,
+        "delta": delta,
+        "sample_rate": mechanism.sample_rate,
+        "noise_multiplier": mechanism.noise_multiplier,
+        "max_grad_norm": mechanism.max_grad_norm,
+        "steps": mechanism.steps,
+        "trials_without_canary": trials,
+        "trials_with_canary": present_trials,
+        "epsilon_lower_bound": bound,
+        "ratio_to_claim": bound / claimed_epsilon if claimed_epsilon > 0 else math.inf,
+        "lower_bound_within_claim": bound <= claimed_epsilon,
+        "confidence": confidence,
+        "bound": (
+            f"max over {len(plan.thresholds)} thresholds fixed before any draw of log((1-delta-FNR_upper)/FPR_upper), "
+            f"each Clopper-Pearson two-sided at {level:.4f} "
+            f"(union bound: all hold with probability >= {confidence:.0%})"
+        ),
+        "best_threshold": per_threshold[best],
+        "thresholds": per_threshold,
+        "planned": {
+            "predicted_bound": plan.predicted_bound,
+            "predicted_fpr": plan.predicted_fpr,
+            "predicted_power": plan.predicted_power,
+            "exact_epsilon_of_the_test": plan.exact_epsilon,
+            "source": "the exact distribution of S from (q, sigma, T) by FFT, no trial read",
+        },
+        "gdp_estimate": {
+            "assumption": (
+                "NOT a sound bound: assumes the mechanism is mu-Gaussian-DP, so that S is normal in both worlds; "
+                "mu = (mean of S with the canary - mean without) / pooled std, converted to epsilon at delta"
+            ),
+            "mu": _finite(mu),
+            "epsilon": _finite(gdp),
+            "mean_without": absent.mean,
+            "mean_with": present.mean,
+            "std_without": math.sqrt(absent.variance),
+            "std_with": math.sqrt(present.variance),
+            "mu_at_best_threshold": _finite(mu_tail),
+            "epsilon_at_best_threshold": _finite(gdp_epsilon(mu_tail, delta)),
+        },
+        "max_measurable_epsilon": float(epsilon_bounds(0, trials, 0, present_trials, delta, level)[0]),
+        "seconds": round(time.perf_counter() - start, 1),
+        "seconds_drawing": round(drawn_seconds, 1),
+    }
+
+
 # -- the run directory --------------------------------------------------------------------
 
 
@@ -421,6 +711,26 @@ def _parser() -> argparse.ArgumentParser:
         default=min(4, os.cpu_count() or 1),
         help="processes drawing trials (default: up to 4, one per core)",
     )
+    which = parser.add_argument_group("which audits (default: both for the plan, the split-half one otherwise)")
+    which.add_argument("--white-box", action="store_true", help="add the white-box audit to a RUN_DIR or explicit one")
+    which.add_argument("--white-box-only", action="store_true", help="only the white-box audit")
+    which.add_argument(
+        "--split-half-only", "--black-box-only", action="store_true", help="only the split-half audit (as before)"
+    )
+    which.add_argument(
+        "--white-box-trials",
+        type=int,
+        default=WHITE_BOX_TRIALS,
+        help=f"white-box trials without the canary (default {WHITE_BOX_TRIALS:,}; a tenth as many with it)",
+    )
+    plan = parser.add_argument_group("neither RUN_DIR nor explicit settings: the project's DP plan")
+    plan.add_argument("--target-epsilon", type=float, default=8.0, help="the plan's target epsilon (default 8)")
+    plan.add_argument(
+        "--rounds",
+        type=int,
+        default=PLAN_ROUNDS,
+        help=f"federation.rounds of the default grid-world config (default {PLAN_ROUNDS}: 72 steps)",
+    )
     explicit = parser.add_argument_group("without a run directory")
     explicit.add_argument("--sample-rate", type=float, help="Poisson rate q")
     explicit.add_argument("--noise-multiplier", type=float, help="sigma")
@@ -429,6 +739,33 @@ def _parser() -> argparse.ArgumentParser:
     explicit.add_argument("--epsilon", type=float, help="claimed epsilon (default: the PRV accountant's)")
     explicit.add_argument("--max-grad-norm", type=float, default=1.0, help="clipping norm C (default 1)")
     return parser
+
+
+def plan_claim(target_epsilon: float, rounds: int) -> tuple[Claim, dict]:
+    """The mechanism of the default grid-world configuration at ``target_epsilon`` with
+    ``rounds`` rounds, as a DP run would calibrate it (``fedskill.dp_plan``)."""
+    from fedskill.config import load_config, override
+    from fedskill.dp_plan import run_delta, training_plan
+    from privacy.dp.accountant import epsilon_of
+    from privacy.dp.calibration import calibrate_noise_multiplier
+
+    config = override(load_config(None), {"federation.rounds": rounds, "dp.epsilon": target_epsilon})
+    plan, delta = training_plan(config), run_delta(config)
+    sigma = calibrate_noise_multiplier(target_epsilon, delta, plan.sample_rate, plan.total_steps)
+    mechanism = Mechanism(plan.sample_rate, sigma, config.dp.max_grad_norm, plan.total_steps)
+    epsilon = epsilon_of([(sigma, plan.sample_rate, plan.total_steps)], delta)
+    source = {
+        "source": (
+            f"fedskill.dp_plan.training_plan of the default grid-world config with federation.rounds={rounds}, "
+            f"sigma from privacy.dp.calibration.calibrate_noise_multiplier({target_epsilon}, delta)"
+        ),
+        "public_units": plan.public_units,
+        "expected_batch_units": plan.expected_batch_units,
+        "rounds": plan.rounds,
+        "local_epochs": plan.local_epochs,
+        "target_epsilon": target_epsilon,
+    }
+    return Claim(0, mechanism, delta, epsilon, "opacus.prv"), source
 
 
 def _explicit_claim(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Claim:
@@ -456,10 +793,16 @@ def _explicit_claim(args: argparse.Namespace, parser: argparse.ArgumentParser) -
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.white_box_only and args.split_half_only:
+        parser.error("--white-box-only and --split-half-only exclude each other")
     start = time.perf_counter()
+    load_before = os.getloadavg()
+    explicit = any(getattr(args, name) is not None for name in ("sample_rate", "noise_multiplier", "steps", "delta"))
     try:
         if args.trials < 4:
             raise AuditError(f"--trials must be at least 4, got {args.trials}")
+        if args.run_dir is None and not explicit:
+            return _audit_plan(args, start, load_before)
         if args.run_dir is None:
             claims = [_explicit_claim(args, parser)]
         else:
@@ -468,7 +811,17 @@ def main(argv: list[str] | None = None) -> int:
                 claims = [c for c in claims if c.client == args.client]
                 if not claims:
                     raise AuditError(f"client {args.client} has no DP-SGD steps in {args.run_dir}")
-        clients = audit_claims(claims, args.trials, args.power_scale, args.jobs)
+        clients = [] if args.white_box_only else audit_claims(claims, args.trials, args.power_scale, args.jobs)
+        white_box = []
+        if args.white_box or args.white_box_only:
+            seen: dict[tuple, dict] = {}
+            for claim in claims:
+                key = (claim.mechanism, claim.delta)
+                if key not in seen:
+                    seen[key] = white_box_audit(
+                        claim.mechanism, claim.epsilon, claim.delta, args.white_box_trials, jobs=args.jobs
+                    )
+                white_box.append({"client": claim.client, **seen[key], "claimed_epsilon": claim.epsilon})
     except AuditError as err:
         print(f"dp_audit: error: {err}", file=sys.stderr)
         return 2
@@ -486,12 +839,72 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "clients": clients,
         "passed": all(c["passed"] for c in clients),
-        "runtime_seconds": round(time.perf_counter() - start, 1),
     }
+    if white_box:
+        result["white_box"] = white_box
+    result["machine"] = _machine(load_before)
+    result["runtime_seconds"] = round(time.perf_counter() - start, 1)
     text = json.dumps(result, indent=2)
     if args.run_dir is not None:
         (args.run_dir / DP_AUDIT_FILE).write_text(text + "\n")
     print(text)
+    return 0
+
+
+def _machine(load_before: tuple[float, float, float]) -> dict:
+    import platform
+
+    return {
+        "cpus": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "load_average_1_5_15_min_at_start": [round(x, 2) for x in load_before],
+        "load_average_1_5_15_min_at_end": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def _audit_plan(args: argparse.Namespace, start: float, load_before: tuple[float, float, float]) -> int:
+    """Both audits of the project's plan: the default grid-world at ``--target-epsilon``."""
+    claim, source = plan_claim(args.target_epsilon, args.rounds)
+    m = claim.mechanism
+    result: dict = {
+        "mechanism": {
+            **source,
+            "sample_rate": m.sample_rate,
+            "noise_multiplier": m.noise_multiplier,
+            "max_grad_norm": m.max_grad_norm,
+            "steps": m.steps,
+            "delta": claim.delta,
+        },
+        "claimed_epsilon": claim.epsilon,
+        "accountant": claim.accountant,
+    }
+    if not args.white_box_only:
+        split = audit_claim(m, claim.epsilon, claim.delta, args.trials, args.power_scale, jobs=args.jobs)
+        result["split_half"] = {
+            "audit": (
+                "split-half (the earlier audit): the same canary coordinate, thresholds chosen on half of each "
+                "world's trials, bound on the other half"
+            ),
+            "epsilon_lower_bound": split["epsilon_lower_bound"],
+            "trials_per_world": split["trials_per_world"],
+            "clopper_pearson": split["test"],
+            "passed": split["passed"],
+            "details": split,
+        }
+    if not args.split_half_only:
+        white = white_box_audit(m, claim.epsilon, claim.delta, args.white_box_trials, jobs=args.jobs)
+        result["white_box"] = {
+            "epsilon_lower_bound": white["epsilon_lower_bound"],
+            "ratio_to_claim": white["ratio_to_claim"],
+            "trials_without_canary": white["trials_without_canary"],
+            "trials_with_canary": white["trials_with_canary"],
+            "clopper_pearson": white["best_threshold"],
+            "gdp_estimate_epsilon": white["gdp_estimate"]["epsilon"],
+            "details": white,
+        }
+    result["machine"] = _machine(load_before)
+    result["runtime_seconds"] = round(time.perf_counter() - start, 1)
+    print(json.dumps(result, indent=2))
     return 0
 
 

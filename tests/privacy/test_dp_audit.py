@@ -258,3 +258,67 @@ def test_errors_are_one_line_without_a_traceback(tmp_path, capsys):
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "is not a directory" in err[0] and "no dp_round entries" in err[1]
     assert not (non_dp / "dp_audit.json").exists()
+
+
+# -- the white-box audit ------------------------------------------------------------------
+
+
+def test_the_computed_distribution_of_the_statistic_gives_the_accountants_epsilon():
+    # The thresholds are planned from S's exact distribution; its tradeoff's best epsilon is
+    # the mechanism's own, so it must agree with the accountant (PRV, an upper bound).
+    q, sigma, steps, delta = 0.3, 1.0, 10, 1e-5
+    plan = dp_audit.plan_white_box(dp_audit.Mechanism(q, sigma, 1.0, steps), delta, 100_000, 10_000)
+    claimed = accountant_epsilon(q, sigma, steps, delta)
+    assert claimed - 0.1 <= plan.exact_epsilon <= claimed + 0.02
+    assert plan.predicted_bound < plan.exact_epsilon
+    assert len(plan.thresholds) == dp_audit.WHITE_BOX_THRESHOLDS
+
+
+def test_a_small_white_box_run_stays_below_the_claim():
+    q, sigma, steps, delta = 0.3, 1.0, 10, 1e-5
+    claimed = accountant_epsilon(q, sigma, steps, delta)  # about 4.2
+    mechanism = dp_audit.Mechanism(q, sigma, 1.0, steps)
+    result = dp_audit.white_box_audit(mechanism, claimed, delta, 40_000, random=key(3))
+    assert 0.0 < result["epsilon_lower_bound"] <= claimed
+    assert result["lower_bound_within_claim"]
+    assert (result["trials_without_canary"], result["trials_with_canary"]) == (40_000, 4_000)
+    best = result["best_threshold"]
+    assert best["fpr_upper"] >= best["fpr"] and best["epsilon_lower_bound"] == result["epsilon_lower_bound"]
+    # The bound is the DP inequality at the union-bounded Clopper-Pearson ends.
+    level = 1 - 0.05 / dp_audit.WHITE_BOX_THRESHOLDS
+    assert best["fpr_upper"] == pytest.approx(
+        float(dp_audit.clopper_pearson(best["false_positives"], 40_000, level)[1])
+    )
+    assert result["epsilon_lower_bound"] == pytest.approx(math.log((1 - delta - best["fnr_upper"]) / best["fpr_upper"]))
+    gdp = result["gdp_estimate"]
+    assert "NOT a sound bound" in gdp["assumption"] and gdp["mu"] > 0 and gdp["epsilon"] > 0
+
+
+def test_without_noise_the_white_box_statistic_separates_the_worlds():
+    # sigma 1e-3: a step that samples the canary is unmistakable, and with q 0.5 over 20
+    # steps every world-1 trial but (1/2)^20 of them samples it; no world-0 trial looks so.
+    mechanism = dp_audit.Mechanism(0.5, 1e-3, 1.0, 20)
+    result = dp_audit.white_box_audit(mechanism, 1.0, 1e-5, 20_000, present_trials=20_000, random=key(4))
+    best = result["best_threshold"]
+    assert best["false_positives"] == 0 and best["power"] == 1.0
+    assert result["epsilon_lower_bound"] == pytest.approx(result["max_measurable_epsilon"])
+    assert result["epsilon_lower_bound"] > 8.0 and not result["lower_bound_within_claim"]
+
+
+def test_the_gdp_conversion_matches_known_values():
+    # mu-GDP at delta: mu 1 gives epsilon 3.77 at delta 1e-5 (solved the other way round here).
+    from scipy.stats import norm
+
+    for mu, delta in [(1.0, 1e-5), (2.0, 3e-5)]:
+        eps = dp_audit.gdp_epsilon(mu, delta)
+        assert norm.cdf(-eps / mu + mu / 2) - math.exp(eps) * norm.cdf(-eps / mu - mu / 2) == pytest.approx(delta)
+    assert dp_audit.gdp_epsilon(0.0, 1e-5) == 0.0
+
+
+def test_the_white_box_audit_on_the_command_line(capsys):
+    argv = ["--sample-rate", "0.3", "--noise-multiplier", "2", "--steps", "10", "--delta", "1e-5"]
+    assert dp_audit.main(argv + ["--white-box-only", "--white-box-trials", "2000", "--jobs", "1"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["clients"] == [] and printed["machine"]["cpus"] >= 1
+    (white,) = printed["white_box"]
+    assert white["trials_without_canary"] == 2000 and white["epsilon_lower_bound"] <= white["claimed_epsilon"]
