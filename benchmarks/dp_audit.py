@@ -1,6 +1,9 @@
-"""White-box canary audit of DP-SGD as the trainer runs it; prints one JSON object.
+"""White-box canary audits of DP-SGD as the trainer runs it; prints one JSON object.
 
+    python benchmarks/dp_audit.py                         # the plan: default grid-world, epsilon 8, both audits
+    python benchmarks/dp_audit.py --white-box-only --white-box-trials 30000000 [--rounds 40]
     python benchmarks/dp_audit.py RUN_DIR                 # every DP client of a run
+    python benchmarks/dp_audit.py RUN_DIR --white-box     # and the white-box audit of each mechanism
     python benchmarks/dp_audit.py RUN_DIR --client 0 --trials 100000
     python benchmarks/dp_audit.py --sample-rate 0.09 --noise-multiplier 2.0 --steps 1440 \\
         --delta 1e-4 [--epsilon 8]                        # explicit settings, no run
@@ -46,6 +49,28 @@ What a pass shows: this implementation of Poisson sampling and noise (CSPRNG, fl
 leaks no more than the accountant says, as far as this canary and this test at this
 trial count can tell. It is a lower bound, not a proof, and it does not test the
 per-unit gradients and clipping of a real model (the canary is clipped by construction).
+
+The white-box audit (``white_box_audit``; the default with no RUN_DIR, with ``--white-box``
+beside the above). The same canary, observation, statistic and bound, measured where the
+bound is decided: for an epsilon-8 claim the useful tests have FPR near 1e-7, so the
+split-half audit's tens of thousands of trials cannot resolve them. Here the thresholds
+are fixed before any trial is drawn, from the exact distribution of S computed from
+(q, sigma, T) alone (one step's law of the per-step log-likelihood ratio, raised to the T-th
+convolution power by FFT, ``llr_distribution``; its tradeoff reproduces the accountant's
+epsilon, a test checks it), so every trial measures; world 0 gets ten times the trials of
+world 1 (its rare false positives decide the bound); and 5 thresholds around the planned
+best are each bounded at Clopper-Pearson confidence 1 - 0.05 / 5, so the largest of the
+five is a 95% lower bound (union bound). The trials are drawn by the same ``CanarySteps``
+(the trainer's sampling and ``add_noise``), ``--white-box-trials`` of them without the
+canary (100 million by default: about 10 minutes at 72 steps on 2 cores), in ``--jobs``
+processes with fresh CSPRNG keys; only counts and moments are kept. Beside the bound, and
+labelled as resting on an assumption the mechanism does not meet exactly, a Gaussian-DP
+estimate: mu from S's means and pooled standard deviation, converted to epsilon at delta.
+
+With no RUN_DIR and no explicit settings the audited mechanism is the project's plan
+(``fedskill.dp_plan.training_plan`` of the default grid-world configuration with
+``federation.rounds`` = ``--rounds``, 2 by default: 72 steps; sigma from
+``privacy.dp.calibration.calibrate_noise_multiplier`` at ``--target-epsilon`` 8).
 """
 
 from __future__ import annotations
