@@ -184,7 +184,7 @@ class SecAggInstanceRecord:
     bits: int
     clip: float
     frac_bits: int
-    clip_events: int
+    clip_events: int | None  # None: a deployment's sites count them, each in its own log
     included: list[int]  # clients whose inputs are in the decoded sum
     completed: bool
     error: str | None
@@ -231,11 +231,14 @@ class ExplanationRecord:
     so that check 3 can search the server's view for them."""
 
     client: int
-    trajectory: int  # the id of the trajectory explained step by step (the site's own numbering)
+    # The trajectory explained step by step: the id the user gave (``--trajectory``, the site's
+    # own numbering), or None when the default rule chose it. That rule picks from the site's
+    # data, so its pick is never recorded: None says only that it was the default.
+    trajectory: int | None
     parts: list[str]  # the parts of the output, in order
     format: str  # "html" (one page) or "png" (a folder of figures)
     file: str  # explanation_file(client, n, ".npz"), relative to the run directory
-    output: str  # where the page or the figures were written, as given
+    output: str  # where the page or the figures were written, relative to the run directory (in EXPLANATIONS_DIR)
 
 
 LedgerRecord = (

@@ -29,6 +29,7 @@ import numpy as np
 
 from fedskill.deploy.inputs import create_sites
 from fedskill.deploy.local import LocalFederation
+from fedskill.deploy.secagg_app import SITE_LOG
 from fedskill.deploy.secaggplus_reference import SECAGGPLUS_APP_DIR
 
 POLL_SECONDS = 3.0  # the SuperNode's polling interval (flwr 1.42)
@@ -66,6 +67,10 @@ def main() -> None:
         reference_result = json.loads((root / "reference" / "result.json").read_text())
         reference_error = float(np.max(np.abs(np.load(root / "reference" / "sum.npy") - np.sum(inputs, axis=0))))
         result = json.loads((root / "out" / "result.json").read_text())
+        # Each site's own seconds per stage, from its own log: its replies carry none.
+        site_seconds = [
+            [json.loads(line)["seconds"] for line in (site / SITE_LOG).read_text().splitlines()] for site in sites
+        ]
         error = float(np.max(np.abs(np.load(root / "out" / "sum.npy") - np.sum(inputs, axis=0))))
     stages = result["stages"]
     print(
@@ -80,7 +85,7 @@ def main() -> None:
                 "serverapp_seconds": result["seconds"],
                 "polling_floor_seconds": POLL_SECONDS * len(stages),
                 "stage_seconds": {label: stage["seconds"] for label, stage in stages.items()},
-                "client_seconds": {label: stage["client_seconds"] for label, stage in stages.items()},
+                "site_seconds_per_stage": dict(zip(stages, map(list, zip(*site_seconds)))),
                 "bytes_to_site": {label: stage["sent_bytes"] for label, stage in stages.items()},
                 "bytes_from_site": {label: stage["received_bytes"] for label, stage in stages.items()},
                 "nodes": result["nodes"],

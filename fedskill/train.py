@@ -160,6 +160,7 @@ def _train(
         tqdm.write(f"resuming {run_dir} {where}")
     server.start()
     for site in sites:
+        site.rewind(server.state.rounds_done)  # a crash between the sites' commits and the server's
         site.start()
     steps = sum(_steps_per_round(site) for site in sites)
     for round_index in range(server.state.rounds_done, fed.rounds):

@@ -12,12 +12,13 @@ of the masked inputs covered the site's. Only a deployed site's audit checks thi
 
 from __future__ import annotations
 
-from privacy.secagg.errors import MalformedMessage
+from privacy.secagg.errors import MalformedMessage, ParticipationLogError
 from privacy.secagg.messages import MaskedInput, Message, UnmaskResponse, decode
+from privacy.secagg.participation import ParticipationLog
 
 from ..findings import Finding, Verdict
 from ..run_dir import Run, included
-from ..schema import LedgerKind, server_view_file
+from ..schema import SECAGG_PARTICIPATION_FILE, LedgerKind, server_view_file
 from ..server_view import InstanceView, ViewMessage
 from ..uniformity import ALPHA, assess
 
@@ -37,7 +38,7 @@ def check_masking(run: Run) -> Verdict:
     own = ""
     if run.site is not None and not run.simulation:
         site_findings, site_masked = _site_inputs(run)
-        findings += site_findings
+        findings += site_findings + _participation(run)
         ids = ", ".join(map(str, sorted(run.site.clients))) or "none named in its ledger"
         own = f" ({site_masked} of them the site's, client {ids})"
     return Verdict.from_findings(
@@ -46,6 +47,37 @@ def check_masking(run: Run) -> Verdict:
         f"(alpha {ALPHA:g} per test), only sums of two or more clients decoded, "
         "no client's self-mask and mask-key shares both revealed",
     )
+
+
+def _participation(run: Run) -> list[Finding]:
+    """A deployed site's participation log against the server's view: every sum the site
+    helped unmask is one the server published, and no purpose was decoded for two survivor
+    sets (the difference of the two sums would reveal uploads)."""
+    site = run.audited_site()
+    where = site.location(SECAGG_PARTICIPATION_FILE)
+    try:
+        unmasked = ParticipationLog(site.path / SECAGG_PARTICIPATION_FILE).purposes()
+    except ParticipationLogError as error:
+        return [Finding(where, str(error))]
+    decoded: dict[str, dict[tuple[int, ...], str]] = {}  # purpose -> survivor set -> the first file holding it
+    for view in run.server_view.instances:
+        if not view.plaintext and view.decoded_sum is not None:
+            decoded.setdefault(view.purpose, {}).setdefault(tuple(view.included), view.file)
+    findings = [
+        Finding(
+            where,
+            f"the site helped unmask {purpose} for clients {list(survivors)}; no sum in the server's view",
+        )
+        for purpose, survivors in sorted(unmasked.items())
+        if survivors not in decoded.get(purpose, {})
+    ]
+    for purpose, sets in sorted(decoded.items()):
+        if len(sets) > 1:
+            files = ", ".join(sets.values())
+            findings.append(
+                Finding(files, f"{purpose} was decoded for {len(sets)} survivor sets; their difference reveals uploads")
+            )
+    return findings
 
 
 def _site_inputs(run: Run) -> tuple[list[Finding], int]:

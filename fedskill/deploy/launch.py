@@ -36,7 +36,7 @@ import yaml
 from audit.schema import CONFIG_FILE, METRICS_FILE
 from fedskill.config import Config, ConfigError, load_config, save_config
 from fedskill.data.types import SourceData
-from fedskill.deploy.local import LocalFederation
+from fedskill.deploy.local import LocalFederation, site_roster
 from fedskill.deploy.roster import build_roster, write_roster
 from fedskill.deploy.site_data import write_site_data
 from fedskill.deploy.site_identity import init_site, public_entry_file
@@ -120,6 +120,8 @@ def prepare_flower_run(config: Config, out: Path) -> FlowerRun:
         init_site(site_dir, data_dir.absolute(), name=f"site-{i}")
         save_config(config, site_dir / CONFIG_FILE)  # the configuration this site agrees to train under
     write_roster(build_roster(public_entry_file(site) for site in run.site_dirs), run.roster)
+    for site_dir in run.site_dirs:  # each site receives the roster once and trusts only its copy
+        site_roster(site_dir, run.roster)
     return run
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -74,11 +75,23 @@ def free_port() -> int:
         return port
 
 
+SITE_ROSTER_FILE = "roster.json"  # in a site's directory: its own copy of the roster
+
+
+def site_roster(site_dir: Path, roster: Path) -> Path:
+    """The site's own copy of the coordinator's ``roster``, made once (as it receives it)."""
+    own = site_dir / SITE_ROSTER_FILE
+    if not own.exists():
+        shutil.copyfile(roster, own)
+    return own
+
+
 class LocalFederation:
     """A SuperLink and one SuperNode per site directory, on 127.0.0.1; use as a context manager.
 
-    Every site is given ``roster`` as its own copy of the roster: on one machine the sites
-    share the file that, in a real federation, each receives and checks itself.
+    Every site is given its own copy of ``roster`` in its directory (``SITE_ROSTER_FILE``,
+    made once, as a site receives it in a real federation) and trusts only that copy: a
+    server that edits its own file changes nothing any site trusts.
     """
 
     def __init__(
@@ -142,7 +155,8 @@ class LocalFederation:
         node_ports = []
         for i, site in enumerate(self.site_dirs):
             node_ports.append(free_port())
-            node_config = f"{SITE_DIR_KEY}={json.dumps(str(site))} {ROSTER_KEY}={json.dumps(str(self.roster))}"
+            own_roster = site_roster(site, self.roster)
+            node_config = f"{SITE_DIR_KEY}={json.dumps(str(site))} {ROSTER_KEY}={json.dumps(str(own_roster))}"
             self.supernodes.append(
                 self._spawn(
                     f"SuperNode {i} ({site})",

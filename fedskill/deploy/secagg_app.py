@@ -62,6 +62,7 @@ ACTION = "query.secagg"
 RECORD = "secagg"  # the ConfigRecord carrying the protocol's bytes, in messages and in context.state
 SITE_DIR_KEY = "site-dir"  # the SuperNode's --node-config key naming its site directory
 ROSTER_KEY = "roster"  # and the one naming the site's own copy of the roster (checked with `site check`)
+SITE_LOG = "secagg_stages.jsonl"  # in a site's directory: its seconds and clipping counts per stage, never sent
 
 server_app = ServerApp()
 client_app = ClientApp()
@@ -129,8 +130,6 @@ class StageRecord:
     seconds: float = 0.0
     sent: dict[int, int] = field(default_factory=dict)  # node -> bytes of the server's message to it
     received: dict[int, int] = field(default_factory=dict)  # node -> bytes of its reply
-    client_seconds: dict[int, float] = field(default_factory=dict)  # node -> its ClientApp's seconds
-    clip_events: dict[int, int] = field(default_factory=dict)  # node -> coordinates it clipped (MaskedInput)
     failed: dict[int, str] = field(default_factory=dict)  # node -> why it dropped (error reply, refusal)
     accepted: tuple[int, ...] = ()  # client indices whose message the server accepted
 
@@ -139,7 +138,6 @@ class StageRecord:
             "seconds": self.seconds,
             "sent_bytes": _by_node(self.sent),
             "received_bytes": _by_node(self.received),
-            "client_seconds": _by_node(self.client_seconds),
             "failed": _by_node(self.failed),
             "accepted": list(self.accepted),
         }
@@ -165,11 +163,11 @@ class Opening:
 class InstanceDriver:
     """Steps one :class:`Server` through the stages, as broadcasts and replies over ``grid``."""
 
-    def __init__(self, grid: Grid, config: SessionConfig, settings: ServerSettings) -> None:
+    def __init__(self, grid: Grid, config: SessionConfig, settings: ServerSettings, context: bytes = b"") -> None:
         self.grid = grid
         self.config = config
         self.settings = settings
-        self.server = Server(config)
+        self.server = Server(config, context)
         self.node_of: dict[int, int] = {}  # client index -> node id, fixed by its signed advertised keys
         self.stages: dict[str, StageRecord] = {}
 
@@ -215,9 +213,6 @@ class InstanceDriver:
             answer = reply.content.config_records[RECORD]
             raw = _bytes(answer, "message")
             record.received[node] = len(raw)
-            record.client_seconds[node] = _number(answer, "seconds")
-            if "clip_events" in answer:
-                record.clip_events[node] = int(_number(answer, "clip_events"))
             try:
                 sender = index_of[node] if stage is not Stage.ADVERTISE else read_header(raw)[0].sender
                 if stage is Stage.ADVERTISE and sender in self.node_of:
@@ -291,35 +286,92 @@ def client_answer(message: Message, context: Context) -> Message:
     return answer_stage(message, context, lambda site: load_input(site.path))
 
 
+@dataclass(frozen=True)
+class Agreement:
+    """What a site of a training run checks an instance against at AdvertiseKeys, by itself:
+    the purpose it derives from the round it is in, and the secure aggregation settings of
+    its own configuration. Nothing of it is taken from the server."""
+
+    purpose: str
+    params: SecAggParams
+    context: bytes = b""  # bound into its survivor-list signature: the round's model as it received it
+
+
+class InstanceRefused(SecAggError):
+    """An instance whose purpose or public parameters are not the ones the site agreed to."""
+
+
+def check_agreed(config: SessionConfig, server_purpose: str, agreement: Agreement) -> None:
+    """Refuse an instance the server names otherwise than the site does, or whose threshold,
+    graph, degree or encoding differ from what the site's own settings give for its roster."""
+    if server_purpose != agreement.purpose:
+        raise InstanceRefused(
+            f"the server names this instance {server_purpose!r}; this site derives {agreement.purpose!r} "
+            "from the round it is in; refusing to take part"
+        )
+    expected = new_session(agreement.params, config.roster, config.length)
+    for name in ("federation_size", "threshold_spec", "graph", "degree", "encoding"):
+        sent, agreed = getattr(config, name), getattr(expected, name)
+        if sent != agreed:
+            raise InstanceRefused(
+                f"the instance's {name} is {sent}, not the {agreed} this site's secagg settings give; "
+                "refusing to take part"
+            )
+
+
+def check_opening(message: Message, context: Context, agreement: Agreement) -> None:
+    """Refuse an instance's opening message (AdvertiseKeys) whose roster is not the site's
+    own copy (:func:`client_index`) or that ``agreement`` does not allow
+    (:func:`check_agreed`), before the site does anything for it."""
+    request = message.content.config_records[RECORD]
+    config = decode_config(_bytes(request, "config"))
+    site = load_site(Path(str(context.node_config[SITE_DIR_KEY])))
+    roster_path = Path(str(context.node_config[ROSTER_KEY]))
+    client_index(config, read_roster(roster_path), site, str(roster_path))
+    check_agreed(config, str(request.get("purpose", "")), agreement)
+
+
 def answer_stage(
     message: Message,
     context: Context,
     read_input: Callable[[Site], np.ndarray],
     participation: Callable[[Site], ParticipationLog] | None = None,
+    agreement: Agreement | None = None,
 ) -> Message:
     """Answer one stage with the site's own client, restored from and saved to ``context.state``.
 
     ``read_input`` reads the site's input vector from its directory. ``participation``, if
     given, opens the site's participation log: before it answers Unmask, the site checks
     (and records) that it helps unmask the instance's purpose for this survivor set only.
+    A site with a participation log takes an instance only under an ``agreement``: the
+    purpose it derived itself, and its own settings (:func:`check_agreed`).
+
+    The reply holds the protocol's message only: no timing, no clipping count (the site
+    keeps those in its own ``SITE_LOG``).
     """
     started = time.perf_counter()
     site = load_site(Path(str(context.node_config[SITE_DIR_KEY])))
     request = message.content.config_records[RECORD]
     if "config" in request:  # AdvertiseKeys is opened by the instance's configuration
         raw_config = _bytes(request, "config")
-        purpose = str(request.get("purpose", ""))
         config = decode_config(raw_config)
         roster_path = Path(str(context.node_config[ROSTER_KEY]))
         index = client_index(config, read_roster(roster_path), site, str(roster_path))
+        purpose = ""
+        if participation is not None:
+            if agreement is None:
+                raise InstanceRefused("a site with a participation log takes an instance only under its own agreement")
+            check_opening(message, context, agreement)
+            purpose = agreement.purpose
         guard = _guard(site, config, purpose, participation)
-        client = Client(
-            config, index, site.identity, _input(site, config, read_input), rounding_generator(None, index), guard
-        )
+        bound = b"" if agreement is None else agreement.context
+        data = _input(site, config, read_input)
+        client = Client(config, index, site.identity, data, rounding_generator(None, index), guard, bound)
         reply = client.advertise_keys()
     else:  # a later stage: the configuration this site accepted at AdvertiseKeys, and its state since
         saved = context.state.config_records[RECORD]
         raw_config, index, purpose = _bytes(saved, "config"), int(_number(saved, "index")), str(saved["purpose"])
+        bound = _bytes(saved, "context")
         config = decode_config(raw_config)
         data = _input(site, config, read_input)
         client = restore_client(
@@ -330,22 +382,25 @@ def answer_stage(
             data,
             rounding_generator(None, index),
             _guard(site, config, purpose, participation),
+            bound,
         )
         reply = client.handle(_bytes(request, "message"))
     context.state[RECORD] = ConfigRecord(
-        {"config": raw_config, "index": index, "purpose": purpose, "client": snapshot_client(client)}
+        {"config": raw_config, "index": index, "purpose": purpose, "context": bound, "client": snapshot_client(client)}
     )
-    answer = ConfigRecord({"message": reply, "seconds": time.perf_counter() - started})
+    own_log = {"purpose": purpose, "stage": int(read_header(reply)[0].stage), "seconds": time.perf_counter() - started}
     if client.report is not None:  # it masked its input in this stage: how many coordinates it clipped
-        answer["clip_events"] = client.report.clip_events
-    return Message(RecordDict({RECORD: answer}), reply_to=message)
+        own_log["clip_events"] = client.report.clip_events
+    with (site.path / SITE_LOG).open("a") as log:
+        log.write(json.dumps(own_log) + "\n")
+    return Message(RecordDict({RECORD: ConfigRecord({"message": reply})}), reply_to=message)
 
 
 def _guard(
     site: Site, config: SessionConfig, purpose: str, participation: Callable[[Site], ParticipationLog] | None
 ) -> UnmaskGuard | None:
     """The site's participation check for this instance; the roster's order is the client ids'."""
-    if participation is None or not purpose:
+    if participation is None:
         return None
     return UnmaskGuard(participation(site), purpose, tuple(range(len(config.roster))))
 

@@ -45,6 +45,7 @@ from fedskill.config import Config, config_to_dict, load_config
 from fedskill.deploy.codec import (
     ROUND_FILES,
     TRAIN_RECORD,
+    MessageError,
     decode_broadcast,
     decode_commit,
     decode_config,
@@ -57,10 +58,12 @@ from fedskill.deploy.roster import position_of, read_roster
 from fedskill.deploy.secagg_app import (
     ROSTER_KEY,
     SITE_DIR_KEY,
+    Agreement,
     InstanceDriver,
     Opening,
     ServerSettings,
     answer_stage,
+    check_opening,
     run_config_path,
     run_config_positive,
     wait_for_nodes,
@@ -88,6 +91,7 @@ FINISH = "query.finish"  # the message after the last round
 FINISH_LOG = "finish.json"  # in RUNTIME_DIR: the finish stage's seconds and failures
 ROUNDS_LOG = "rounds.jsonl"  # in RUNTIME_DIR: one line per round (included sites, seconds per instance)
 COMMIT_FILE = "commit.json"  # in RUNTIME_DIR: the outcome the next message carries, across a server restart
+ROUND_MODEL = "round-model"  # in a site's context.state: the digest of the model it trained this round from
 
 
 # -- the server ---------------------------------------------------------------------------
@@ -120,7 +124,7 @@ class DeployedInstance:
 
     sum: np.ndarray
     included: tuple[int, ...]
-    clip_events: tuple[int, ...]  # as the sites reported them with their masked inputs
+    clip_events: None  # counted by each site in its own log, never sent to the server
     server_view: ServerView
     session_id: bytes
     encoding: FixedPoint
@@ -184,7 +188,7 @@ class FlowerSites:
             self.runtime_dir, self.settings.roster, session.length, self.settings.stage_timeout,
             self.settings.nodes_timeout, params,
         )  # fmt: skip
-        driver = InstanceDriver(self.grid, session, settings)
+        driver = InstanceDriver(self.grid, session, settings, self.broadcast.digest)
         started = time.perf_counter()
         try:
             driver.run(nodes, request.purpose, opening)
@@ -195,11 +199,10 @@ class FlowerSites:
         self.node_of |= driver.node_of
         output = driver.server.output()
         decoded = session.encoding.decode(output.integer_sum)
-        clip_events = {node: n for record in driver.stages.values() for node, n in record.clip_events.items()}
         instance = DeployedInstance(
             sum=decoded,
             included=output.included,
-            clip_events=tuple(clip_events.get(driver.node_of.get(i, -1), 0) for i in range(len(self.keys))),
+            clip_events=None,
             server_view=ServerView(tuple(driver.server.view)),
             session_id=session.session_id,
             encoding=session.encoding,
@@ -336,8 +339,11 @@ def _commit_previous(party: FederationSite, request: ConfigRecord) -> None:
         party.commit(RoundBroadcast(round_index, broadcast.shared, broadcast.centroids), outcome)
 
 
-def _answer_with_upload(message: Message, context: Context, site_dir: Path, vector: np.ndarray) -> Message:
-    """Store the instance's upload in the site's directory and answer its AdvertiseKeys."""
+def _answer_with_upload(
+    message: Message, context: Context, site_dir: Path, vector: np.ndarray, agreement: Agreement
+) -> Message:
+    """Store the instance's upload in the site's directory and answer its AdvertiseKeys,
+    under the site's own ``agreement`` (the purpose it derived, its secagg settings)."""
     upload, participation = site_dir / UPLOAD_FILE, site_dir / SECAGG_PARTICIPATION_FILE
     partial = site_dir / (UPLOAD_FILE + ".tmp")
     with partial.open("wb") as out:
@@ -346,7 +352,11 @@ def _answer_with_upload(message: Message, context: Context, site_dir: Path, vect
     # Where this instance's later stages find the upload and the participation log.
     context.state[ROUND_FILES] = ConfigRecord({"upload": str(upload), "participation": str(participation)})
     return answer_stage(
-        message, context, lambda site: np.load(upload, allow_pickle=False), lambda site: ParticipationLog(participation)
+        message,
+        context,
+        lambda site: np.load(upload, allow_pickle=False),
+        lambda site: ParticipationLog(participation),
+        agreement,
     )
 
 
@@ -355,18 +365,30 @@ def site_train(message: Message, context: Context) -> Message:
     AdvertiseKeys with the upload (no reply to the protocol: nothing to upload)."""
     request = message.content.config_records[TRAIN_RECORD]
     party = open_site(context, request)
+    first, broadcast = decode_request(request), decode_broadcast(request)
+    agreement = Agreement(first.purpose, party.config.secagg.params(), broadcast.digest)
+    check_opening(message, context, agreement)  # before it commits, trains or spends anything
+    previous = decode_commit(request)
+    party.check_order(broadcast.round_index, None if previous is None else previous[0])
+    # Every instance of the round is bound to the model this site trained from.
+    context.state[ROUND_MODEL] = ConfigRecord({"digest": broadcast.digest})
     _commit_previous(party, request)
     party.start()
-    if not party.train(decode_broadcast(request)):
+    if not party.train(broadcast):
         return Message(RecordDict({TRAIN_RECORD: ConfigRecord({})}), reply_to=message)
-    return _answer_with_upload(message, context, party.files.directory, party.upload(decode_request(request)))
+    return _answer_with_upload(message, context, party.files.directory, party.upload(first), agreement)
 
 
 def site_request(message: Message, context: Context) -> Message:
     """Open a later instance of the round: the upload from the site's round in progress (no torch)."""
     site_dir = load_site(Path(str(context.node_config[SITE_DIR_KEY]))).path
-    vector = upload_for(site_dir, decode_request(message.content.config_records[TRAIN_RECORD]))
-    return _answer_with_upload(message, context, site_dir, vector)
+    request = decode_request(message.content.config_records[TRAIN_RECORD])
+    model = context.state.config_records[ROUND_MODEL]["digest"]
+    if not isinstance(model, bytes):
+        raise MessageError("the site's record of its round's model is not a digest")
+    agreement = Agreement(request.purpose, load_config(site_dir / CONFIG_FILE).secagg.params(), model)
+    check_opening(message, context, agreement)  # before its round in progress moves on
+    return _answer_with_upload(message, context, site_dir, upload_for(site_dir, request), agreement)
 
 
 def site_finish(message: Message, context: Context) -> Message:

@@ -12,6 +12,7 @@ Three messages, all from the server and all public (no site's data is in any of 
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -43,6 +44,15 @@ class RoundBroadcast:
     round_index: int  # from 0
     shared: np.ndarray  # W^g
     centroids: np.ndarray | None  # P^g; None: the model has no prototypes
+
+    @property
+    def digest(self) -> bytes:
+        """SHA-256 of the round, W^g and P^g as float64: what every site of a round binds its
+        aggregation instances to, so that sites sent different models do not unmask."""
+        parts = [np.int64(self.round_index).tobytes(), np.asarray(self.shared, np.float64).tobytes()]
+        if self.centroids is not None:
+            parts.append(np.asarray(self.centroids, np.float64).tobytes())
+        return hashlib.sha256(b"".join(parts)).digest()
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,7 @@ class SecureInstance(Protocol):
     @property
     def included(self) -> tuple[int, ...]: ...  # protocol indices
     @property
-    def clip_events(self) -> tuple[int, ...]: ...
+    def clip_events(self) -> tuple[int, ...] | None: ...  # None: counted at the sites only
     @property
     def server_view(self) -> Iterable[bytes]: ...
     @property
@@ -162,7 +162,7 @@ class ServerRecords:
                 bits=result.encoding.bits,
                 clip=result.encoding.clip,
                 frac_bits=result.encoding.frac_bits,
-                clip_events=int(sum(result.clip_events)),
+                clip_events=None if result.clip_events is None else int(sum(result.clip_events)),
                 included=included,
                 completed=True,
                 error=None,
@@ -200,9 +200,10 @@ def write_run_metrics(path: Path, rows: Mapping[str, dict], references: Sequence
 
 
 def record_explanation(
-    ledger: PrivacyLedger, *, client: int, trajectory: int, parts: list[str], fmt: str, file: str, output: str
+    ledger: PrivacyLedger, *, client: int, trajectory: int | None, parts: list[str], fmt: str, file: str, output: str
 ) -> None:
-    """The ledger entry of a site's explanation (``fedskill-secure explain``), read from its finished run."""
+    """The ledger entry of a site's explanation (``fedskill-secure explain``), read from its finished run.
+    ``trajectory``: the id the user gave, None when the default rule chose one from the data."""
     ledger.append_record(
         ExplanationRecord(client=client, trajectory=trajectory, parts=parts, format=fmt, file=file, output=output)
     )

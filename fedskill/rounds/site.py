@@ -42,14 +42,7 @@ from audit.schema import (
 from fedskill.config import Config
 from fedskill.data.types import SourceMetadata
 from fedskill.dp_client import PrivateTrainer
-from fedskill.dp_selftest import (
-    COMPANION_SIZES,
-    TOLERANCE,
-    TRIALS,
-    SelftestError,
-    SelftestResult,
-    decomposability_selftest,
-)
+from fedskill.dp_selftest import TOLERANCE, SelftestError, SelftestResult, decomposability_selftest
 from fedskill.evaluation import evaluate_client
 from fedskill.explain.prototypes import plot_prototype_segments
 from fedskill.local_update import SiteData, local_update
@@ -67,13 +60,17 @@ from fedskill.rounds.pending import (
     upload_for,
 )
 from fedskill.rounds.records import open_ledger
-from fedskill.training_curves import append_curve_point
+from fedskill.training_curves import append_curve_point, read_training_curves
 from fedskill.weights import set_shared_vector
 
 
 class SiteRefusal(ValueError):
     """A site refuses to go on (its DP self-test failed, its accountant state is missing or
     behind its ledger); the CLI reports it and exits with code 2."""
+
+
+class RoundOutOfOrder(SiteRefusal):
+    """A round the site is asked to commit or train is not the next one by its own records."""
 
 
 @dataclass(frozen=True)
@@ -171,11 +168,50 @@ class FederationSite:
 
     # -- the round --------------------------------------------------------------------------
 
+    @property
+    def rounds_committed(self) -> int:
+        """The rounds this site has committed, by its own training curves (a point per commit)."""
+        points = read_training_curves(self.files.directory / TRAINING_CURVES_FILE)
+        return points[-1].round if points else 0
+
+    def rewind(self, rounds_done: int) -> None:
+        """Forget commits after ``rounds_done``: a simulated run whose server's record of a
+        round was lost to a crash re-runs that round, and its sites with it."""
+        path = self.files.directory / TRAINING_CURVES_FILE
+        if self.rounds_committed <= rounds_done:
+            return
+        kept = [line for line in path.read_text().splitlines(keepends=True) if json.loads(line)["round"] <= rounds_done]
+        _write_atomically(path, "".join(kept))
+
+    def check_order(self, round_index: int, commit_round: int | None = None) -> None:
+        """Refuse, before anything changes, a round that is not the next one by the site's
+        own records: after committing ``commit_round`` (given: the message that opens the
+        round reports that round's outcome), the site trains the round after the last one it
+        committed (again, after a crash of its server mid-round: it never committed it);
+        never an older round, never one ahead."""
+        committed = self.rounds_committed
+        if commit_round is not None:
+            if commit_round > committed:
+                raise RoundOutOfOrder(
+                    f"site {self.id} is asked to commit round {commit_round + 1}, but has committed "
+                    f"{committed} rounds; refusing a skipped round"
+                )
+            if commit_round + 1 != round_index:
+                raise RoundOutOfOrder(
+                    f"site {self.id} is sent round {commit_round + 1}'s outcome with round {round_index + 1}; refusing"
+                )
+            committed = max(committed, commit_round + 1)
+        if round_index != committed:
+            raise RoundOutOfOrder(
+                f"site {self.id} has committed {committed} rounds; refusing to train round {round_index + 1}"
+            )
+
     def train(self, broadcast: RoundBroadcast, on_step: Callable[[float], None] = lambda loss: None) -> bool:
         """LocalUpdate from W^g and this site's own prototypes; False: nothing to upload (a
         DP site whose budget would be exceeded). A DP site's steps are in its accountant's
         file and its ledger before any upload can be made from them."""
         r = broadcast.round_index
+        self.check_order(r)
         update = self.local_update(broadcast, on_step)
         if self.private is not None:
             _write_atomically(self.accountant_file, json.dumps(self.private.state_dict()))
@@ -200,7 +236,10 @@ class FederationSite:
         """Commit the round (None: it was skipped): the prototypes after it, their
         checkpoint, and the site's training-curve point under the W^g after it."""
         pending = load_pending(self.files.directory)
-        if outcome is not None and pending is not None and pending.round_index == broadcast.round_index:
+        in_progress = pending is not None and pending.round_index == broadcast.round_index
+        if broadcast.round_index < self.rounds_committed and not in_progress:
+            return  # committed already: the message that reports it came again (a resumed server)
+        if outcome is not None and pending is not None and in_progress:
             self.client.prototypes = pending.committed_prototypes(outcome, self.client.prototypes)
         elif outcome is not None and outcome.broadcast_prototypes and outcome.centroids is not None:
             self.client.prototypes = outcome.centroids.copy()  # averaged prototypes reach every site
@@ -273,8 +312,8 @@ def selftest_record(result: SelftestResult) -> DecomposabilitySelftestRecord:
         passed=result.passed,
         relative_change=result.relative_change,
         tolerance=TOLERANCE,
-        companion_sizes=list(COMPANION_SIZES),
-        units_compared=TRIALS,
+        companion_sizes=list(result.companion_sizes),
+        units_compared=result.units_compared,
         controls_detected=result.controls_detected,
     )
 

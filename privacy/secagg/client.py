@@ -145,12 +145,16 @@ class Client:
         data: np.ndarray,
         rounding: np.random.Generator,
         unmask_guard: Callable[[AbstractSet[int]], None] | None = None,
+        context: bytes = b"",
     ) -> None:
         """``identity`` must match ``config.roster[index]``; ``rounding`` drives stochastic rounding.
 
         ``unmask_guard`` is called with the survivor list just before the client answers
         Unmask, and may refuse by raising (see :class:`participation.UnmaskGuard`).
+        ``context`` is bound into the survivor-list signatures (:func:`survivors_payload`):
+        the client unmasks only if enough peers signed with the same context as its own.
         """
+        self.context = context
         self.config = config
         self.index = index
         self._identity = identity
@@ -185,7 +189,7 @@ class Client:
         self_mask_seed = crypto.random_bytes(KEY_BYTES)
         public = (crypto.public_bytes(cipher_key), crypto.public_bytes(mask_key))
         commitment = crypto.seed_commitment(session, me, self_mask_seed)
-        signature = crypto.sign(self._identity, advertise_payload(session, me, *public, commitment))
+        signature = crypto.sign(self._identity, advertise_payload(session, me, *public, commitment, self.context))
         message = AdvertiseKeys(session, me, SERVER, *public, seed_commitment=commitment, signature=signature)
         self.state = Advertised(cipher_key, mask_key, self_mask_seed, message.entry())
         return message.encode()
@@ -241,7 +245,7 @@ class Client:
         for peer in holders:
             entry = entries[peer]
             payload = advertise_payload(
-                config.session_id, peer, entry.cipher_key, entry.mask_key, entry.seed_commitment
+                config.session_id, peer, entry.cipher_key, entry.mask_key, entry.seed_commitment, self.context
             )
             crypto.verify(config.roster[peer], entry.signature, payload, what=f"keys of client {peer}")
 
@@ -312,7 +316,7 @@ class Client:
         config.require_unmaskable(state.topology.graph, survivors, "are on the survivor list")
         if len(local) < config.threshold:
             raise ThresholdError(f"{len(local)} neighbours survived, threshold is {config.threshold}")
-        payload = survivors_payload(config.session_id, state.topology.key_digest, message.survivors)
+        payload = survivors_payload(config.session_id, state.topology.key_digest, message.survivors, self.context)
         reply = ListSignature(config.session_id, me, SERVER, signature=crypto.sign(self._identity, payload))
         return _Step(ListSigned(state.topology, state.held, survivors, payload), reply)
 

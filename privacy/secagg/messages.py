@@ -89,9 +89,15 @@ class SignatureEntry(NamedTuple):
 
 
 def advertise_payload(
-    session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes, seed_commitment: bytes
+    session_id: bytes, client: int, cipher_key: bytes, mask_key: bytes, seed_commitment: bytes, context: bytes = b""
 ) -> bytes:
-    return LABEL_ADVERTISE + session_id + pack_ids([client]) + cipher_key + mask_key + seed_commitment
+    """What a client signs at AdvertiseKeys: its keys, its seed commitment, and its
+    ``context`` (as in :func:`survivors_payload`): a peer's keys verify only under the same
+    context, so clients given different contexts never share keys."""
+    ids = pack_ids([client])
+    return (
+        LABEL_ADVERTISE + session_id + ids + cipher_key + mask_key + seed_commitment + hashlib.sha256(context).digest()
+    )
 
 
 def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
@@ -104,10 +110,13 @@ def key_set_digest(session_id: bytes, entries: Sequence[KeyEntry]) -> bytes:
     return hashlib.sha256(LABEL_KEY_SET + session_id + keys).digest()
 
 
-def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int]) -> bytes:
-    """What a client signs at ConsistencyCheck: the survivor list and the key set it saw."""
+def survivors_payload(session_id: bytes, key_digest: bytes, survivors: Sequence[int], context: bytes = b"") -> bytes:
+    """What a client signs at ConsistencyCheck: the survivor list, the key set it saw, and
+    its ``context``: what the caller binds the instance to (a training round's model, as
+    each site received it), so that clients given different contexts sign different
+    payloads and none of them unmasks."""
     digest = hashlib.sha256(pack_ids(survivors)).digest()
-    return LABEL_SURVIVORS + session_id + key_digest + digest
+    return LABEL_SURVIVORS + session_id + key_digest + digest + hashlib.sha256(context).digest()
 
 
 def share_associated_data(session_id: bytes, sender: int, recipient: int) -> bytes:

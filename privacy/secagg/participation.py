@@ -33,6 +33,10 @@ class ParticipationLog:
         self.path = Path(path)
         self._survivors = self._load()
 
+    def purposes(self) -> dict[str, tuple[int, ...]]:
+        """Every purpose this client helped unmask, with its survivor set."""
+        return dict(self._survivors)
+
     def survivors(self, purpose: str) -> tuple[int, ...] | None:
         """The survivor set recorded for ``purpose``, if this client unmasked it before."""
         return self._survivors.get(purpose)

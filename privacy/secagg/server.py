@@ -131,8 +131,10 @@ M = TypeVar("M", bound=Message)
 class Server:
     """The aggregation server of one instance."""
 
-    def __init__(self, config: SessionConfig) -> None:
+    def __init__(self, config: SessionConfig, context: bytes = b"") -> None:
+        """``context``: what the clients bind their survivor-list signatures to (:class:`Client`)."""
         self.config = config
+        self.context = context
         self.state: ServerState = CollectingKeys()
         self.inbox: dict[int, Message] = {}
         self.view: list[bytes] = []
@@ -225,7 +227,9 @@ class Server:
 
     def _check_keys(self, message: AdvertiseKeys) -> None:
         session, sender = self.config.session_id, message.sender
-        payload = advertise_payload(session, sender, message.cipher_key, message.mask_key, message.seed_commitment)
+        payload = advertise_payload(
+            session, sender, message.cipher_key, message.mask_key, message.seed_commitment, self.context
+        )
         crypto.verify(self.config.roster[sender], message.signature, payload, what="advertised keys")
 
     def _check_shares(self, state: CollectingShares, message: EncryptedShares) -> None:
@@ -287,7 +291,7 @@ class Server:
         for u in survivors:
             masked_sum += inbox[u].vector
         session = self.config.session_id
-        payload = survivors_payload(session, state.topology.key_digest, survivors)
+        payload = survivors_payload(session, state.topology.key_digest, survivors, self.context)
         outgoing = {u: SurvivorList(session, SERVER, u, survivors=survivors) for u in survivors}
         return (
             CollectingSignatures(state.topology, state.keys, state.shared, survivors, masked_sum, payload),

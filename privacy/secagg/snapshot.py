@@ -167,17 +167,19 @@ def restore_client(
     data: np.ndarray,
     rounding: np.random.Generator,
     unmask_guard: Callable[[AbstractSet[int]], None] | None = None,
+    context: bytes = b"",
 ) -> Client:
-    """A client of ``config`` as :func:`snapshot_client` saved it, with its identity and input put back."""
-    client = Client(config, index, identity, data, rounding, unmask_guard)
+    """A client of ``config`` as :func:`snapshot_client` saved it, with its identity, input
+    and context put back."""
+    client = Client(config, index, identity, data, rounding, unmask_guard, context)
     reader = _open(raw, _CLIENT_MAGIC, "client snapshot")
     accepted = frozenset(digest for (digest,) in reader.records(_DIGEST))
-    client.resume(_read_state(reader, config), accepted)
+    client.resume(_read_state(reader, config, context), accepted)
     reader.finish()
     return client
 
 
-def _read_state(reader: Reader, config: SessionConfig) -> ClientState:
+def _read_state(reader: Reader, config: SessionConfig, context: bytes) -> ClientState:
     tag = reader.u8()
     if tag == _TAGS[Fresh]:
         return Fresh()
@@ -203,7 +205,7 @@ def _read_state(reader: Reader, config: SessionConfig) -> ClientState:
         if tag == _TAGS[InputSent]:
             return InputSent(topology, held)
         survivors = reader.ids()
-        payload = survivors_payload(config.session_id, digest, survivors)
+        payload = survivors_payload(config.session_id, digest, survivors, context)
         return ListSigned(topology, held, frozenset(survivors), payload)
     if tag == _TAGS[Finished]:
         return Finished()

@@ -16,7 +16,8 @@ import pytest
 from audit.checks import check_chain, check_epsilon, check_masking, check_projection, format_line, run_checks
 from audit.epsilon import recompute, spends_by_client, tolerance
 from audit.run_dir import open_run
-from audit.schema import LEDGER_FILE, PROJECTION_FILE, LedgerKind, server_view_name
+from audit.schema import LEDGER_FILE, PROJECTION_FILE, SECAGG_PARTICIPATION_FILE, LedgerKind, server_view_name
+from privacy.secagg.participation import ParticipationLog
 
 from .conftest import CLIENTS, SAMPLE_RATES, cumulative_pld_epsilons, deploy
 
@@ -195,6 +196,35 @@ def test_a_sum_over_the_site_without_its_masked_input_fails_check_4(deployed):
         "how its input reached the server cannot be checked"
     ]
     assert check_masking(open_run(deployed.server, deployed.site(0))).passed  # site 0's inputs are all there
+
+
+def _first_instance(deployed) -> dict:
+    return json.loads((deployed.server / "server_view" / server_view_name(0)).read_text())
+
+
+def test_a_sum_the_site_helped_unmask_that_the_server_did_not_publish_fails_check_4(deployed):
+    """The site's participation log against the server's view: a sum the server keeps to itself."""
+    first = _first_instance(deployed)
+    log = deployed.site(1) / SECAGG_PARTICIPATION_FILE
+    ParticipationLog(log).admit(first["purpose"], first["included"])
+    assert check_masking(open_run(deployed.server, deployed.site(1))).passed  # the view holds that sum
+    ParticipationLog(log).admit(first["purpose"] + " ", first["included"])
+    findings = _findings(check_masking(open_run(deployed.server, deployed.site(1))))
+    unpublished = f"{first['purpose']} "  # the same purpose with a trailing space: another instance
+    assert findings == [
+        f"{log}: the site helped unmask {unpublished} for clients {first['included']}; no sum in the server's view"
+    ]
+
+
+def test_one_purpose_decoded_for_two_survivor_sets_fails_check_4(deployed):
+    first = _first_instance(deployed)
+    again = {**first, "instance": 99, "included": first["included"][:-1]}
+    copy = deployed.server / "server_view" / server_view_name(99)
+    copy.write_text(json.dumps(again))
+    findings = _findings(check_masking(open_run(deployed.server, deployed.site(0))))
+    assert any(
+        f"{first['purpose']} was decoded for 2 survivor sets; their difference reveals uploads" in f for f in findings
+    )
 
 
 # -- a trained run ------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """Flower's grid in this process: each message goes straight to a site's ClientApp handler.
 
 It carries exactly the messages and replies of ``--engine flower`` (the same codec, the
-same handlers, each site's ``context.state`` kept between its messages), without the
-runtime's processes, so that a test can train both engines in seconds."""
+same handlers, each site's ``context.state`` kept between its messages, each site's own
+copy of the roster), without the runtime's processes, so that a test can train both
+engines in seconds. A handler that refuses raises here (over Flower: an error reply)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from flwr.supercore.task_identity import TaskIdentity
 
 from fedskill.deploy import train_app
 from fedskill.deploy.launch import FlowerRun
+from fedskill.deploy.local import site_roster
 from fedskill.deploy.secagg_app import ROSTER_KEY, SITE_DIR_KEY
 from fedskill.deploy.training import TrainingServer, TrainSettings
 
@@ -28,11 +30,12 @@ RUN_ID, SERVER_NODE = 1, 0
 
 class InProcessGrid:
     def __init__(self, site_dirs: list[Path], roster: Path) -> None:
+        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = RUN_ID, SERVER_NODE, 1
         self.contexts = {
             100 + i: Context(
                 run_id=RUN_ID,
                 node_id=100 + i,
-                node_config={SITE_DIR_KEY: str(site), ROSTER_KEY: str(roster)},
+                node_config={SITE_DIR_KEY: str(site), ROSTER_KEY: str(site_roster(site, roster))},
                 state=RecordDict(),
                 run_config={},
             )
@@ -59,7 +62,6 @@ class InProcessGrid:
 
 def train_in_process(run: FlowerRun) -> InProcessGrid:
     """``run`` trained by the Flower engine's ServerApp and ClientApps, in this process."""
-    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = RUN_ID, SERVER_NODE, 1
     grid = InProcessGrid(run.site_dirs, run.roster)
     settings = TrainSettings(run.server_dir, run.roster, train_timeout=60.0, stage_timeout=60.0, nodes_timeout=1.0)
     TrainingServer(grid, settings).run()  # type: ignore[arg-type]
