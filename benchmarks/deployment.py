@@ -29,7 +29,7 @@ import numpy as np
 
 from fedskill.deploy.inputs import create_sites
 from fedskill.deploy.local import LocalFederation
-from fedskill.deploy.secagg_app import SITE_LOG
+from fedskill.deploy.secagg_site import SITE_LOG
 from fedskill.deploy.secaggplus_reference import SECAGGPLUS_APP_DIR
 
 POLL_SECONDS = 3.0  # the SuperNode's polling interval (flwr 1.42)

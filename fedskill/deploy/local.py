@@ -40,7 +40,7 @@ from typing import Mapping, Sequence
 
 import fedskill
 
-from .secagg_app import ROSTER_KEY, SITE_DIR_KEY
+from .secagg_site import ROSTER_KEY, SITE_DIR_KEY
 
 CONNECTION = "local"  # the SuperLink connection's name in FLWR_HOME/config.toml
 APP_DIR = Path(__file__).with_name("app")  # the Flower app of one secure aggregation instance

@@ -19,7 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from privacy.secagg import ParticipationLog
 
 from .codec import ROUND_FILES
-from .secagg_app import answer_stage
+from .secagg_site import answer_stage
 
 server_app = ServerApp()
 client_app = ClientApp()

@@ -56,18 +56,15 @@ from fedskill.deploy.codec import (
 )
 from fedskill.deploy.roster import position_of, read_roster
 from fedskill.deploy.secagg_app import (
-    ROSTER_KEY,
-    SITE_DIR_KEY,
-    Agreement,
     InstanceDriver,
     Opening,
     ServerSettings,
-    answer_stage,
-    check_opening,
     run_config_path,
     run_config_positive,
+    shared_run_config,
     wait_for_nodes,
 )
+from fedskill.deploy.secagg_site import ROSTER_KEY, SITE_DIR_KEY, Agreement, answer_stage, check_opening
 from fedskill.deploy.site_data import read_site_data
 from fedskill.deploy.site_identity import SiteError, load_site
 from fedskill.federation_builder import initial_prototypes, initial_server, make_client, new_model, source_dynamics
@@ -111,10 +108,8 @@ class TrainSettings:
     def from_run_config(cls, run_config: dict[str, Any]) -> "TrainSettings":
         return cls(
             run_dir=run_config_path(run_config, "out-dir"),
-            roster=run_config_path(run_config, "roster"),
             train_timeout=run_config_positive(run_config, "train-timeout"),
-            stage_timeout=run_config_positive(run_config, "stage-timeout"),
-            nodes_timeout=run_config_positive(run_config, "nodes-timeout"),
+            **shared_run_config(run_config),
         )
 
 

@@ -16,7 +16,7 @@ from flwr.supercore.task_identity import TaskIdentity
 from fedskill.deploy import train_app
 from fedskill.deploy.launch import FlowerRun
 from fedskill.deploy.local import site_roster
-from fedskill.deploy.secagg_app import ROSTER_KEY, SITE_DIR_KEY
+from fedskill.deploy.secagg_site import ROSTER_KEY, SITE_DIR_KEY
 from fedskill.deploy.training import TrainingServer, TrainSettings
 
 HANDLERS = {

@@ -25,7 +25,8 @@ from fedskill.deploy.codec import (
 )
 from fedskill.deploy.launch import FlowerRun, prepare_flower_run
 from fedskill.deploy.roster import RosterError, build_roster, write_roster
-from fedskill.deploy.secagg_app import RECORD, InstanceDriver, InstanceRefused, Opening, ServerSettings
+from fedskill.deploy.secagg_app import InstanceDriver, Opening, ServerSettings
+from fedskill.deploy.secagg_site import RECORD, InstanceRefused
 from fedskill.deploy.site_identity import init_site, public_entry_file
 from fedskill.deploy.training import REQUEST, FlowerSites, TrainingServer, TrainSettings, upload_length
 from fedskill.rounds.algorithm import run_round

@@ -12,7 +12,7 @@ import pytest
 
 from fedskill.deploy.inputs import create_sites
 from fedskill.deploy.roster import RosterError, read_roster
-from fedskill.deploy.secagg_app import client_index
+from fedskill.deploy.secagg_site import client_index
 from fedskill.deploy.site_identity import load_site
 from privacy.secagg import SecAggParams, crypto
 from privacy.secagg.simulation import new_session
