@@ -67,14 +67,15 @@ def _per_unit(model: FedSkillModel, objective, batch: UnitBatch) -> tuple[dict[s
 
 
 def _batches(privacy_unit: str) -> tuple[int, np.ndarray, np.ndarray]:
-    """A unit, and two batches that hold it with entirely different companions; for
-    trajectories, the second batch is also padded wider (a longer companion)."""
+    """A unit, and two batches that hold it with entirely different companions, the second
+    more than 8 units (a loss divided by max(U, 8) couples them); for trajectories, the
+    second batch is also padded wider (a longer companion)."""
     if privacy_unit == "trajectory":
         short = np.flatnonzero(LENGTHS == LENGTHS.min())
         longest = int(np.argmax(LENGTHS))
         unit = int(short[0])
-        return unit, np.array([short[1], unit, short[2]]), np.array([longest, 7, 9, unit, 11])
-    return 5, np.array([5, 1, 2]), np.array([30, 31, 5, 40, 50, 60])
+        return unit, np.array([short[1], unit, short[2]]), np.array([longest, 7, 9, unit, 11, 13, 15, 17, 19, 21])
+    return 5, np.array([5, 1, 2]), np.array([30, 31, 5, 40, 50, 60, 70, 80, 90])
 
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
@@ -101,7 +102,8 @@ def test_a_units_gradient_ignores_its_batch_companions(layout, objective):
 def test_coupled_losses_fail_the_same_check_through_the_trainers_path(control):
     """The check can see coupling: through the trainer's own ``unit_gradients``, the
     self-test's negative controls (the paper's batch-minimum L_e, a loss divided by the
-    realised batch size) move a unit's gradient when its companions change."""
+    realised batch size, by the realised number of rows, or by max(U, 8)) move a unit's
+    gradient when its companions change."""
     unit, first, second = _batches("trajectory")
     model = _model()
     grads = []

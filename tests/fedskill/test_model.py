@@ -224,7 +224,9 @@ def test_a_dp_baseline_run_spends_at_most_its_epsilon_and_passes_the_audit(kind,
         assert 0.9 * 8 <= spent["epsilon"] <= 8
     entries = list(read_entries(run / "ledger.jsonl"))
     (selftest,) = [e for e in entries if e["kind"] == "decomposability_selftest"]
-    assert selftest["passed"] and selftest["controls_detected"] == {"divided by the realised batch size": True}
+    assert selftest["passed"] and selftest["controls_detected"] == dict.fromkeys(
+        ("divided by the realised batch size", "divided by the realised number of rows", "divided by max(U, 8)"), True
+    )
     assert {e["client"] for e in entries if e["kind"] == "dp_round" and e["steps"] > 0} == {0, 1, 2}
     audit = run_cli("audit", run)
     assert audit.returncode == 0, audit.stdout

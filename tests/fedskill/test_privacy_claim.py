@@ -3,6 +3,7 @@ unless it is a DP output, the accountant never restarts, delta is small against 
 public size, the start-up self-test can see coupling, and unsound settings are refused."""
 
 import json
+import math
 import re
 from dataclasses import asdict, fields
 
@@ -12,7 +13,8 @@ import pytest
 from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.config import ConfigError, config_from_dict
-from fedskill.dp_selftest import decomposability_selftest
+from fedskill.dp_plan import training_plan
+from fedskill.dp_selftest import TOLERANCE, TRIALS, decomposability_selftest, negative_controls
 from fedskill.federation_builder import build_federation
 from fedskill.rounds.algorithm import RoundReport
 from fedskill.rounds.site import selftest_record
@@ -120,6 +122,72 @@ def test_the_selftest_fails_a_loss_normalised_by_the_realised_batch_size(monkeyp
     result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
     passed = result[0] if isinstance(result, tuple) else result.passed
     assert not passed
+
+
+def _floored_batch_mean(unit_losses):
+    """A loss divided by max(U, 8): coupled only in batches of more than 8 units."""
+
+    def losses(output, batch, config):
+        values = unit_losses(output, batch, config)
+        return values * 8.0 / max(len(values), 8)
+
+    return losses
+
+
+def test_the_selftest_fails_a_loss_divided_by_a_floored_batch_size(monkeypatch, small_dp_raw):
+    """Coupled at the run's batch sizes (32 units expected), not at 2 and 5 units."""
+    config = config_from_dict(small_dp_raw)
+    federation = build_federation(config)
+    import fedskill.dp_client as dp_client
+
+    monkeypatch.setattr(dp_client, "unit_losses", _floored_batch_mean(dp_client.unit_losses))
+    result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+    assert not result.passed and result.relative_change > TOLERANCE
+
+
+def test_the_selftest_catches_the_rows_and_floored_batch_size_controls(small_dp_raw):
+    config = config_from_dict(small_dp_raw)
+    federation = build_federation(config)
+    controls = negative_controls(federation.model)
+    assert {"divided by the realised number of rows", "divided by max(U, 8)"} <= set(controls)
+    result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+    assert result.passed and result.controls_detected == dict.fromkeys(controls, True)
+
+
+def test_the_selftest_compares_batches_of_the_plans_sizes_with_continued_rows(monkeypatch, tmp_path, small_dp_raw):
+    """Its batches hold the plan's expected number of units and a larger one (about one
+    standard deviation of Poisson sampling above it), pairs of them with a trajectory that
+    continues in an extra row where the client has one (with 700 trajectories; with 610 none
+    is longer than a row); the recorded sizes are the plan's, whatever the client holds."""
+    import fedskill.dp_selftest as dp_selftest
+
+    records, real = [], dp_selftest.unit_gradients
+    for n_trajectories in (610, 700):
+        raw = {
+            **small_dp_raw,
+            "data": {"n_trajectories": n_trajectories},
+            "dp": {**small_dp_raw["dp"], "public_units": 150},
+        }
+        config = config_from_dict(raw)
+        federation = build_federation(config)
+        batches = []
+
+        def spy(model, loss_config, batch, losses=None):
+            batches.append(batch)
+            return real(model, loss_config, batch, losses)
+
+        monkeypatch.setattr(dp_selftest, "unit_gradients", spy)
+        result = decomposability_selftest(federation.model, federation.clients[0].train_segments, config)
+        expected = training_plan(config).expected_batch_units  # 32
+        assert {batch.n_units for batch in batches} == {32, 32 + math.ceil(math.sqrt(expected))}
+        segments = federation.clients[0].train_segments
+        if n_trajectories == 700:  # one trajectory longer than the trainer's rows: in both batches of a pair
+            assert np.diff(segments.unit_offsets).max() > segments.typical_row_width
+            pairs = zip(batches[0 : 2 * TRIALS : 2], batches[1 : 2 * TRIALS : 2])  # the DP loss's
+            assert any(len(first.continues) and len(second.continues) for first, second in pairs)
+        records.append(asdict(selftest_record(result)))
+    assert records[0]["companion_sizes"] == records[1]["companion_sizes"] == [31, 37]
+    assert records[0]["units_compared"] == records[1]["units_compared"]
 
 
 def test_the_selftest_passes_the_dp_loss_and_records_no_data_statistic(small_dp_raw):
