@@ -97,7 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     explain.add_argument("--format", choices=EXPLAIN_FORMATS, default="html", help="html (default) or png")
     explain.add_argument(
-        "--out", type=Path, help="the page or the folder to write (default: numbered, in the client's directory)"
+        "--out",
+        type=Path,
+        help="the page or the folder to write, in the client's own explanations folder (default: numbered, "
+        "there); anywhere else is refused",
     )
     site = commands.add_parser("site", help="a site's own identity, and the roster of every site's public key")
     site_commands = site.add_subparsers(dest="site_command", metavar="{init,roster,check}", required=True)

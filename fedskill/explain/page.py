@@ -11,8 +11,13 @@ What is written, all of it client-private, and in this order (nothing at all on 
    output shows (``audit.schema.EXPLANATION_ARRAYS``), so that the audit can check that none
    of them ever appears in the server's view (check 3);
 2. the page (default ``clients/<id>/explanations/NNNN.html``) or the PNGs (default the
-   folder ``clients/<id>/explanations/NNNN/``), or ``--out``;
-3. an ``explanation`` entry in the ledger saying what was produced, never what it shows.
+   folder ``clients/<id>/explanations/NNNN/``), or ``--out``, which must lie in that same
+   folder (:func:`explanations_folder`) once links and ".." are resolved: anywhere else it
+   could overwrite the run's records (the ledger, a checkpoint) or put the site's data
+   where the server's files are;
+3. an ``explanation`` entry in the ledger saying what was produced, never what it shows:
+   not even which trajectory the default rule picked from the site's data (only an id the
+   user gave with ``--trajectory`` is recorded).
 """
 
 from __future__ import annotations
@@ -29,12 +34,7 @@ from matplotlib.figure import Figure as MatplotlibFigure
 from audit.ledger import PrivacyLedger
 from audit.report.document import Block, Facts, Figure, Heading, Paragraph, Table
 from audit.report.render import render_html
-from audit.schema import (
-    CLIENTS_DIR,
-    LEDGER_FILE,
-    SERVER_VIEW_DIR,
-    explanation_file,
-)
+from audit.schema import EXPLANATIONS_DIR, LEDGER_FILE, client_file, explanation_file
 from fedskill.explain import FORMATS
 from fedskill.explain.curves import curves_figure, training_curves
 from fedskill.explain.heatmaps import N_NEIGHBOURS, nearest_segments, prototype_heatmap_figure
@@ -57,7 +57,6 @@ class Part:
     blocks: list[Block]
     windows: list[np.ndarray] = field(default_factory=list)  # (n, m, d) arrays of segment windows shown
     representations: list[np.ndarray] = field(default_factory=list)  # (n, h) arrays of representations shown
-    trajectory: int | None = None  # the id of the trajectory it explains step by step, if any
 
 
 def png(figure: MatplotlibFigure) -> bytes:
@@ -178,7 +177,6 @@ def trajectory_part(site: Site, trajectory_id: int | None) -> Part:
         ],
         windows=[explanation.segment_windows],
         representations=[explanation.representations],
-        trajectory=trajectory.id,
     )
 
 
@@ -302,20 +300,42 @@ class Explanation:
 _NUMBERED = re.compile(r"^(\d{4})\.npz$")
 
 
+def explanations_folder(run_dir: Path, client: int) -> Path:
+    """``clients/<id>/explanations/`` of the run in ``run_dir``: the one folder ``explain``
+    writes in. (A deployed site's directory, whose files are not under ``clients/<id>/``,
+    is not a run directory ``load_site`` reads: it is refused before anything is written.)"""
+    return run_dir / client_file(client, EXPLANATIONS_DIR)
+
+
 def _next_number(run_dir: Path, client: int) -> int:
-    directory = (run_dir / explanation_file(client, 0, ".npz")).parent
+    directory = explanations_folder(run_dir, client)
     taken = [int(match.group(1)) for path in directory.glob("*.npz") if (match := _NUMBERED.match(path.name))]
     return max(taken, default=0) + 1
 
 
 def _check_output(run_dir: Path, client: int, fmt: str, out: Path) -> None:
-    """Refuse an output the server could read or that is not the format's kind of path."""
+    """Refuse an output outside the client's explanations folder (after resolving links and
+    ".."), the folder itself, a data file's name, or a path not of the format's kind."""
+    folder = explanations_folder(run_dir, client)
+    own = run_dir.resolve() / client_file(client, EXPLANATIONS_DIR)  # the folder, no link followed
+    if folder.resolve() != own:
+        raise ExplainError(
+            f"client {client}'s explanations folder {folder} is a link to {folder.resolve()}; "
+            "an explanation is written only in the client's own folder"
+        )
     resolved = out.resolve()
-    for other in [run_dir / SERVER_VIEW_DIR] + [
-        path for path in (run_dir / CLIENTS_DIR).glob("*") if path.name != str(client)
-    ]:
-        if resolved.is_relative_to(other.resolve()):
-            raise ExplainError(f"--out {out} lies in {other}; an explanation is client {client}'s alone")
+    if not resolved.is_relative_to(own):
+        raise ExplainError(
+            f"--out {out} lies in {resolved.parent}, outside client {client}'s explanations folder {folder}; "
+            "an explanation is written only there"
+        )
+    if resolved == own:
+        raise ExplainError(f"--out {out} is client {client}'s explanations folder itself; name a page or folder in it")
+    if resolved.suffix.lower() == ".npz":
+        raise ExplainError(f"--out {out}: an .npz there is an explanation's data, which the audit reads")
+    blocking = next((p for p in resolved.parents if p.is_relative_to(own) and p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ExplainError(f"--out {out} lies under {blocking}, which is a file")
     if fmt == "html" and out.is_dir():
         raise ExplainError(f"--out {out} is a directory; --format html writes one file")
     if fmt == "png" and out.exists() and not out.is_dir():
@@ -353,14 +373,13 @@ def write_explanation(
         for i, figure in enumerate(figures, start=1):
             slug = re.sub(r"[^a-z0-9]+", "-", figure.caption.lower()).strip("-")[:60]
             (output / f"{i}-{slug}.png").write_bytes(figure.png or b"")
-    inside = output.resolve().is_relative_to(run_dir.resolve())
     record_explanation(
         PrivacyLedger(run_dir / LEDGER_FILE),
         client=client,
-        trajectory=next(part.trajectory for part in parts if part.trajectory is not None),
+        trajectory=trajectory,  # the user's choice, or None: the default rule's pick is the data's
         parts=[part.name for part in parts],
         fmt=fmt,
         file=explanation_file(client, number, ".npz"),
-        output=str(output.resolve().relative_to(run_dir.resolve())) if inside else str(output.resolve()),
+        output=str(output.resolve().relative_to(run_dir.resolve())),  # in the explanations folder
     )
     return Explanation(number, data, output)

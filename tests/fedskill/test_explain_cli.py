@@ -20,7 +20,7 @@ import pytest
 
 from audit import open_run, run_checks
 from audit.ledger import read_entries
-from audit.schema import LEDGER_FILE, LedgerKind, explanation_file
+from audit.schema import EXPLANATIONS_DIR, LEDGER_FILE, LedgerKind, client_file, explanation_file
 from fedskill.config import config_from_dict
 from fedskill.explain.curves import training_curves
 from fedskill.explain.site import load_site
@@ -28,6 +28,7 @@ from fedskill.run_dir import prepare_run_dir
 from fedskill.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
+EXPLANATIONS = client_file(0, EXPLANATIONS_DIR)  # client 0's explanations folder, in the run
 PART_TITLES = ("1. Representation space", "2. Prototypes", "3. Trajectory", "4. Prototype usage", "5. Training curves")
 # Grid-world: the representation space, the heat maps, the map, the trajectory, usage, the curves.
 GRIDWORLD_FIGURES = 6
@@ -52,6 +53,20 @@ def trained(tmp_path_factory) -> Path:
 @pytest.fixture
 def run(trained, tmp_path) -> Path:
     return Path(shutil.copytree(trained, tmp_path / "run"))
+
+
+def _tree(top: Path) -> dict[str, str]:
+    """Every path under ``top``: a file's hash, a link's target, "dir" for a folder."""
+    return {
+        str(path.relative_to(top)): (
+            f"link to {os.readlink(path)}"
+            if path.is_symlink()
+            else "dir"
+            if path.is_dir()
+            else hashlib.sha256(path.read_bytes()).hexdigest()
+        )
+        for path in sorted(top.rglob("*"))
+    }
 
 
 def _hashes(top: Path) -> dict[str, str]:
@@ -123,7 +138,8 @@ def test_the_page_has_the_five_parts_and_its_images_decode(run, run_cli):
     assert entry["kind"] == LedgerKind.EXPLANATION and entry["client"] == 1
     assert entry["parts"] == ["representation space", "prototypes", "trajectory", "usage", "training curves"]
     assert entry["file"] == explanation_file(1, 1, ".npz") and entry["output"] == explanation_file(1, 1, ".html")
-    assert entry["format"] == "html" and f"Trajectory {entry['trajectory']}" in titles[2]
+    # The page names the trajectory the default rule chose from the site's data; the ledger does not.
+    assert entry["format"] == "html" and entry["trajectory"] is None and titles[2].startswith("3. Trajectory ")
     # Every check passes with the entry after run_end, the data searched for in the server's view.
     results = run_checks(open_run(run))
     assert all(r.passed for r in results), [r.verdict.reason for r in results if not r.passed]
@@ -140,8 +156,8 @@ def test_the_page_has_the_five_parts_and_its_images_decode(run, run_cli):
 
 
 @pytest.mark.slow
-def test_png_format_writes_the_figures_to_out_and_numbers_explanations(run, run_cli, tmp_path):
-    out = tmp_path / "figures"
+def test_png_format_writes_the_figures_to_out_and_numbers_explanations(run, run_cli):
+    out = run / EXPLANATIONS / "figures"
     result = run_cli("explain", run, "--client", 0, "--format", "png", "--out", out, "--trajectory", 5)
     assert result.returncode == 0, result.stderr
     pngs = sorted(out.glob("*.png"))
@@ -155,7 +171,7 @@ def test_png_format_writes_the_figures_to_out_and_numbers_explanations(run, run_
         explanation_file(0, 1, ".npz"),
         5,
     )
-    assert entries[0]["output"] == str(out.resolve()) and entries[1]["file"] == explanation_file(0, 2, ".npz")
+    assert entries[0]["output"] == f"{EXPLANATIONS}/figures" and entries[1]["file"] == explanation_file(0, 2, ".npz")
 
 
 @pytest.mark.slow
@@ -166,14 +182,87 @@ def test_png_format_writes_the_figures_to_out_and_numbers_explanations(run, run_
         (("--client", "0", "--trajectory", "99999"), "error: client 0 has no trajectory 99999 (its test trajectories"),
         (("--client", "0", "--out", "{run}/server_view/page.html"), "error: --out {run}/server_view/page.html lies in"),
         (("--client", "0", "--out", "{run}/clients/2/page.html"), "error: --out {run}/clients/2/page.html lies in"),
+        # Anywhere but the client's own explanations folder: the ledger, the server's files,
+        # the client's other files, outside the run, or out of the folder by "..".
+        (("--client", "0", "--out", "{run}/ledger.jsonl"), "error: --out {run}/ledger.jsonl lies in {run}, outside"),
+        (("--client", "0", "--out", "{run}/checkpoints/x.html"), "error: --out {run}/checkpoints/x.html lies in"),
+        (("--client", "0", "--out", "{run}/clients/0/projection.npz"), "error: --out {run}/clients/0/projection.npz"),
+        (("--client", "0", "--out", "{run}/../page.html"), "error: --out {run}/../page.html lies in"),
+        (
+            ("--client", "0", "--out", "{run}/clients/0/explanations/../../../ledger.jsonl"),
+            "error: --out {run}/clients/0/explanations/../../../ledger.jsonl lies in {run}, outside",
+        ),
+        (("--client", "0", "--format", "png", "--out", "{run}/checkpoints/f"), "error: --out {run}/checkpoints/f"),
+        # In the folder, but not a page or a folder of its own: the folder itself, or the data's name.
+        (
+            ("--client", "0", "--format", "png", "--out", "{run}/clients/0/explanations"),
+            "error: --out {run}/clients/0/explanations is client 0's explanations folder itself",
+        ),
+        (
+            ("--client", "0", "--out", "{run}/clients/0/explanations/0001.npz"),
+            "error: --out {run}/clients/0/explanations/0001.npz: an .npz there",
+        ),
     ],
 )
 def test_a_refusal_is_one_line_with_exit_code_2_and_writes_nothing(run, run_cli, args, message):
-    before = _hashes(run)
+    # The run's parent too: an --out outside the run writes nothing there either.
+    before, ledger = _tree(run.parent), (run / LEDGER_FILE).read_bytes()
     result = run_cli("explain", run, *(arg.format(run=run) for arg in args))
     assert result.returncode == 2 and result.stdout == ""
     assert result.stderr.startswith(message.format(run=run)) and result.stderr.count("\n") == 1
-    assert _hashes(run) == before
+    assert _tree(run.parent) == before and (run / LEDGER_FILE).read_bytes() == ledger
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("link", ["page", "folder"])
+def test_a_link_out_of_the_explanations_folder_is_refused(run, run_cli, link):
+    """A page that is a link to the ledger, or an explanations folder that is a link into
+    the server's checkpoints: refused after resolving the link, nothing written through it."""
+    folder = run / EXPLANATIONS
+    if link == "page":
+        folder.mkdir()
+        (folder / "page.html").symlink_to(Path("..", "..", "..", LEDGER_FILE))
+        args: tuple[object, ...] = ("--out", folder / "page.html")
+        message = f"error: --out {folder / 'page.html'} lies in {run.resolve()}, outside"
+    else:
+        folder.symlink_to(Path("..", "..", "checkpoints"), target_is_directory=True)
+        args = ()
+        message = f"error: client 0's explanations folder {folder} is a link to {(run / 'checkpoints').resolve()}"
+    before, ledger = _tree(run.parent), (run / LEDGER_FILE).read_bytes()
+    result = run_cli("explain", run, "--client", 0, *args)
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.startswith(message) and result.stderr.count("\n") == 1
+    assert _tree(run.parent) == before and (run / LEDGER_FILE).read_bytes() == ledger
+
+
+@pytest.mark.slow
+def test_an_out_under_a_file_is_refused(run, run_cli):
+    folder = run / EXPLANATIONS
+    folder.mkdir()
+    (folder / "notes.txt").write_text("the site's own notes")
+    before = _tree(run.parent)
+    result = run_cli("explain", run, "--client", 0, "--out", folder / "notes.txt" / "page.html")
+    assert (result.returncode, result.stdout) == (2, "")
+    assert (
+        result.stderr
+        == f"error: --out {folder / 'notes.txt' / 'page.html'} lies under {folder / 'notes.txt'}, which is a file\n"
+    )
+    assert _tree(run.parent) == before
+
+
+@pytest.mark.slow
+def test_the_ledger_records_a_given_trajectory_and_never_the_one_the_data_chose(run, run_cli):
+    """The default trajectory is picked from the site's data: its id stays off the ledger,
+    which says only that the default rule chose it; an id given with --trajectory is the
+    user's choice and is recorded."""
+    assert run_cli("explain", run, "--client", 2).returncode == 0
+    page = _Page()
+    page.feed((run / explanation_file(2, 1, ".html")).read_text())
+    titles = [text for tag, text in page.headings if tag == "h2"]
+    chosen = int(titles[2].split()[2])  # "3. Trajectory N": the one the rule chose
+    assert run_cli("explain", run, "--client", 2, "--trajectory", chosen).returncode == 0
+    entries = [e for e in read_entries(run / LEDGER_FILE) if e["kind"] == LedgerKind.EXPLANATION]
+    assert [e["trajectory"] for e in entries] == [None, chosen]
 
 
 def test_a_directory_that_is_not_a_run_is_refused(run_cli, tmp_path):
