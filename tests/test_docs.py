@@ -100,3 +100,28 @@ def test_every_repository_path_a_document_names_exists(path: Path) -> None:
             if not (ROOT / name.rstrip(".,;")).exists():
                 missing.append(f"{path.relative_to(ROOT)}:{number}: {name}")
     assert not missing, "\n".join(missing)
+
+
+def _layout_table(readme: str) -> str:
+    section = readme.split("\n## Layout\n", 1)[1]
+    return section.split("\n## ", 1)[0]
+
+
+def test_the_readmes_layout_names_every_package() -> None:
+    """Each package of fedskill/, privacy/ and audit/ (the engines' included) has its row or its name in the table."""
+    table = _layout_table((ROOT / "README.md").read_text(encoding="utf-8"))
+    packages = sorted(
+        init.parent.relative_to(ROOT).as_posix()
+        for top in ("fedskill", "privacy", "audit")
+        for init in (ROOT / top).rglob("__init__.py")
+    )
+    assert len(packages) >= 10, packages
+    assert [package for package in packages if f"`{package}/`" not in table] == []
+    assert "fedskill/train.py" in table and "fedskill/deploy/" in table  # the two engines
+
+
+def test_the_layout_check_finds_a_package_the_table_does_not_name() -> None:
+    table = _layout_table(
+        "# x\n\n## Layout\n\n| `fedskill/` | all |\n\n## Next\n\n| `fedskill/rounds/` | not the layout |\n"
+    )
+    assert "`fedskill/rounds/`" not in table and "`fedskill/`" in table
