@@ -41,9 +41,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from fedskill.config import Config, LossConfig, dp_loss_settings
+from fedskill.config import Config, ConfigError, LossConfig, dp_loss_settings
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.dp_plan import run_delta, training_plan
+from fedskill.dp_plan import run_delta, site_delta_problem, training_plan
 from fedskill.gail_acil import (
     Rollouts,
     discriminator_inputs,
@@ -197,6 +197,8 @@ class PrivateTrainer:
         self.unit = PRIVACY_UNITS[dp.privacy_unit]
         # The units this client actually holds: only its Poisson sampler reads the count.
         self.n_units = self.unit.count(client.train_segments)
+        if (problem := site_delta_problem(config, client.id, self.n_units)) is not None:
+            raise ConfigError(problem)  # before anything is trained; the message names no size
         self.engine = PrivacyEngine(
             target_epsilon=dp.epsilon,
             delta=run_delta(config),

@@ -3,7 +3,8 @@ client is held to, and the DP-SGD steps each client will take.
 
 None of these figures reads a site's data, so none of them reveals anything about it.
 ``fedskill.config`` checks a DP run's figures with them before anything runs, and
-``fedskill.dp_client.PrivateTrainer`` trains to them.
+``fedskill.dp_client.PrivateTrainer`` trains to them. One check reads a site's own count,
+at the site only: ``site_delta_problem``, whether the delta suits the units it truly holds.
 """
 
 from __future__ import annotations
@@ -46,3 +47,25 @@ def run_delta(config: Config) -> float:
     """The delta every client of the run is held to: ``dp.delta``, or the default for the
     public size (``default_delta``)."""
     return config.dp.delta if config.dp.delta is not None else default_delta(public_units(config))
+
+
+# delta x N above this lets a mechanism publish one of a site's N units outright with
+# probability delta x N (docs/dp.md, "Accepted epsilon and delta"); the default delta keeps
+# it at 0.1 for a site of the public size.
+MAX_DELTA_TIMES_UNITS = 0.1
+
+
+def site_delta_problem(config: Config, client: int, n_units: int) -> str | None:
+    """Why a site holding ``n_units`` privacy units must not train under the run's delta,
+    or None: delta x n_units above MAX_DELTA_TIMES_UNITS. A site whose true size is above
+    the public one (``federation.partition: dirichlet``, or a declared size too small) can
+    hold that many. The site checks this itself, before it trains; the message names no
+    size (a deployed site's error reply reaches the server), only the fix."""
+    delta = run_delta(config)
+    if delta * n_units <= MAX_DELTA_TIMES_UNITS:
+        return None
+    return (
+        f"client {client} holds more privacy units than delta {delta:g} allows (delta x units must be at most "
+        f"{MAX_DELTA_TIMES_UNITS:g}); declare a dp.public_units of at least its size, or set dp.delta to at most "
+        f"{MAX_DELTA_TIMES_UNITS:g} over its size"
+    )

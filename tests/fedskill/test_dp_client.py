@@ -144,7 +144,9 @@ def test_empty_poisson_samples_are_noise_only_steps(monkeypatch, any_noise):
 
 
 def test_segment_units_are_recorded_as_the_weaker_adjacency(any_noise):
-    config, federation, client = _setup(dp={"privacy_unit": "segment", "expected_batch_units": 40, "public_units": 800})
+    # delta 1e-4: RAW's 1e-3 is too large for the 225 segments client 0 holds (delta x units > 0.1).
+    segment = {"privacy_unit": "segment", "expected_batch_units": 40, "public_units": 800, "delta": 1e-4}
+    config, federation, client = _setup(dp=segment)
     trainer = _trainer(config, client)
     assert trainer.n_units == client.train_segments.n_segments and trainer.engine.plan.public_units == 800
     _, fields = _run(trainer, federation, [0])[0]

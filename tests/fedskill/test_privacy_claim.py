@@ -13,7 +13,8 @@ import pytest
 from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.config import ConfigError, config_from_dict
-from fedskill.dp_plan import training_plan
+from fedskill.dp_client import PrivateTrainer
+from fedskill.dp_plan import run_delta, training_plan
 from fedskill.dp_selftest import TOLERANCE, TRIALS, decomposability_selftest, negative_controls
 from fedskill.federation_builder import build_federation
 from fedskill.rounds.algorithm import RoundReport
@@ -95,6 +96,34 @@ def test_a_resume_without_a_clients_accountant_state_is_refused(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "client 0" in err[0] and "accountant" in err[0], err
     assert (run / "ledger.jsonl").read_bytes() == ledger_before
+
+
+def test_a_site_holding_more_units_than_its_delta_allows_refuses_without_telling_its_size(
+    tmp_path, capsys, small_dp_raw
+):
+    """A Dirichlet partition gives client 2 286 training trajectories against a public size
+    of 130, whose default delta 7e-4 gives 7e-4 x 286 = 0.2 > 0.1 there: the site refuses,
+    in one line that names no size, and nothing it wrote holds its size."""
+    raw = {**small_dp_raw, "federation": {**small_dp_raw["federation"], "partition": "dirichlet", "rounds": 1}}
+    config = config_from_dict(raw)
+    sizes = [len(c.train_trajectories) for c in build_federation(config).clients]
+    assert sizes == [58, 22, 286] and run_delta(config) == 7e-4
+    path = tmp_path / "run.yaml"
+    path.write_text(json.dumps(raw))
+    run = tmp_path / "run"
+    capsys.readouterr()
+    assert main(["train", "--config", str(path), "--out", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "error: client 2 holds more privacy units than delta 0.0007 allows (delta x units must be at most 0.1); "
+        "declare a dp.public_units of at least its size, or set dp.delta to at most 0.1 over its size"
+    ]
+    for ledger in run.rglob("ledger.jsonl"):
+        for entry in read_entries(ledger):
+            assert 286.0 not in set(_numbers(entry)), f"ledger entry {entry['kind']} holds client 2's size"
+    assert not list(run.rglob("server_view/*.json"))  # nothing was uploaded
+    trainers = [PrivateTrainer(c, config) for c in build_federation(config).clients[:2]]  # 58 and 22 units: fine
+    assert [t.n_units for t in trainers] == [58, 22]
 
 
 @pytest.mark.parametrize("n", [10, 122, 999, 1000, 2839, 2900, 9999, 10_000, 123_456])
