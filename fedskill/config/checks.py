@@ -102,6 +102,12 @@ def check_consistency(config: Config, origin: SettingsOrigin) -> None:
             f"{origin}: data.source files with dp.epsilon needs dp.public_units (the number of training "
             "trajectories each site declares public): the files' own counts are not public"
         )
+    if dp.epsilon is not None and config.data.source == "files" and config.data.actions is None:
+        raise ConfigError(
+            f"{origin}: data.source files with dp.epsilon needs {origin.name('data.actions')} (the action labels "
+            "in id order, agreed by the sites): labels read from the files would make the model's size, the "
+            "uploads' length and data.json depend on a site's data"
+        )
     alpha = "federation.dirichlet_alpha"
     if config.federation.partition != "dirichlet" and (
         alpha in origin.given or config.federation.dirichlet_alpha != FederationConfig().dirichlet_alpha

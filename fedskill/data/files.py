@@ -214,11 +214,11 @@ class FilesSource:
         steps = trajectory_steps(file)
         states = np.empty((file.table.num_rows, len(features)), dtype=np.float32)
         for j, name in enumerate(features):  # one column at a time: one float64 copy at most
-            values = file.numbers(name)
+            raw = values = file.numbers(name)
             if self.scaling is not None and name in self.scaling:
                 mean, std = self.scaling[name]
                 values = (values - mean) / std
-            states[:, j] = values[steps.order]
+            states[:, j] = _training_type(file, name, raw, values)[steps.order]
         site_labels = None
         if file.has(SITE):
             labels = file.labels(SITE)
@@ -250,6 +250,23 @@ class FilesSource:
                 )
             ids.append(ids_of[part.steps.order])
         return tuple(str(name) for name in vocabulary.to_pylist()), ids
+
+
+def _training_type(file: DataFile, name: str, raw: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """A feature column (``values``: ``raw`` as scaled, both float64 in file row order) as
+    float32, the type the model trains in: a value beyond its range is refused, not inf."""
+    with np.errstate(over="ignore"):
+        single = values.astype(np.float32)
+    if not np.isfinite(single).all():
+        row = int(np.flatnonzero(~np.isfinite(single))[0])
+        scaled = f" is {values[row]:.3g} once scaled by data.scaling, not" if values is not raw else " is not"
+        raise file.error(
+            row,
+            name,
+            f"{raw[row]}{scaled} a finite float32 (the type the model trains in, at most "
+            f"{float(np.finfo(np.float32).max):.2g} in size); fix the value or scale the column (data.scaling)",
+        )
+    return single
 
 
 def _sites(parts: Sequence[_Part]) -> tuple[np.ndarray | None, tuple[str, ...]]:

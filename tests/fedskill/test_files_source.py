@@ -202,6 +202,18 @@ MALFORMED = {
         {},
         "{path}: line 2, column 'lactate': inf is not a finite number",
     ),
+    "feature beyond float32": (
+        [HEADER, "1,0,0,5,1", "1,1,0,5,1e39"],
+        {},
+        "{path}: line 3, column 'lactate': 1e+39 is not a finite float32 (the type the model trains in, "
+        "at most 3.4e+38 in size); fix the value or scale the column (data.scaling)",
+    ),
+    "feature beyond float32 once scaled": (
+        [HEADER, "1,0,0,5,1", "1,1,0,-5e30,1"],
+        {"scaling": {"hr": [0.0, 1e-9]}},
+        "{path}: line 3, column 'hr': -5e+30 is -5e+39 once scaled by data.scaling, not a finite float32 "
+        "(the type the model trains in, at most 3.4e+38 in size); fix the value or scale the column (data.scaling)",
+    ),
     "gap in step": (
         [HEADER, "1,0,0,5,1", "1,1,0,5,1", "1,3,0,5,1"],
         {},
@@ -311,6 +323,21 @@ def test_a_parquet_nan_is_named_by_its_row(tmp_path):
     path = _parquet(tmp_path / "s.parquet", trajectory_id=[1, 1], step=[0, 1], action=[0, 1], hr=[1.0, float("nan")])
     with pytest.raises(DataFileError, match=r"^.*s\.parquet: row 1, column 'hr': missing \(empty or NaN\)$"):
         load(path).load(0)
+
+
+def test_a_parquet_value_beyond_float32_is_named_by_its_row(tmp_path):
+    """A float64 column may hold what float32, the training's type, cannot: refused, not inf."""
+    path = _parquet(tmp_path / "s.parquet", trajectory_id=[1, 1], step=[0, 1], action=[0, 1], hr=[1.0, 1e39])
+    with pytest.raises(DataFileError) as refused:
+        load(path).load(0)
+    assert str(refused.value) == (
+        f"{path}: row 1, column 'hr': 1e+39 is not a finite float32 (the type the model trains in, at most "
+        "3.4e+38 in size); fix the value or scale the column (data.scaling)"
+    )
+    largest = float(np.finfo(np.float32).max)
+    path = _parquet(tmp_path / "t.parquet", trajectory_id=[1, 1], step=[0, 1], action=[0, 1], hr=[1.0, largest])
+    (trajectory,) = load(path).load(0).trajectories
+    assert np.isfinite(trajectory.states).all() and trajectory.states[1, 0] == largest
 
 
 def test_an_empty_site_file_is_refused(tmp_path):
@@ -507,6 +534,43 @@ def test_train_on_a_malformed_file_exits_2_in_one_line_and_writes_nothing(tmp_pa
         f"error: {bad}: trajectory 1 (line 3), column 'step': step 1 is missing (step 0 is followed by step 2)\n",
     )
     assert sorted(tmp_path.iterdir()) == [bad]
+
+
+# --- DP runs: the action vocabulary is declared, never read from the files ------------------
+
+DP = {"epsilon": 8.0, "public_units": 100}
+
+
+def test_a_dp_run_on_files_needs_the_action_labels_declared(tmp_path, run_cli):
+    """Labels read from the files would make the model's output layer, hence the upload's
+    length, and data.json depend on a site's data: one trajectory with a new label changes them."""
+    data = csv(tmp_path, HEADER, "1,0,0,5,1")
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps({"data": {"source": "files", "paths": [str(data)]}, "dp": DP}))
+    result = run_cli("train", "--config", config, "--out", tmp_path / "run", "--no-progress")
+    assert (result.returncode, result.stderr) == (
+        2,
+        f"error: {config}: data.source files with dp.epsilon needs 'data.actions' (the action labels in id "
+        "order, agreed by the sites): labels read from the files would make the model's size, the uploads' "
+        "length and data.json depend on a site's data\n",
+    )
+    assert sorted(tmp_path.iterdir()) == sorted([data, config])
+    declared = {"source": "files", "paths": [str(data)], "actions": ["0", "1"]}
+    assert config_from_dict({"data": declared, "dp": DP}).data.actions == ["0", "1"]
+    config_from_dict({"data": {"source": "files", "paths": [str(data)]}})  # without DP: the files' labels
+
+
+def test_a_dp_run_refuses_a_file_with_an_action_outside_the_declared_ones(tmp_path, run_cli):
+    data = csv(tmp_path, "trajectory_id,step,action,hr", "1,0,up,5", "2,0,down,6", "3,0,left,7")
+    config = tmp_path / "run.yaml"
+    declared = {"source": "files", "paths": [str(data)], "actions": ["up", "down"]}
+    config.write_text(json.dumps({"data": declared, "dp": DP}))
+    result = run_cli("train", "--config", config, "--out", tmp_path / "run", "--no-progress")
+    assert (result.returncode, result.stderr) == (
+        2,
+        f"error: {data}: line 4, column 'action': 'left' is not an action of the run (data.actions)\n",
+    )
+    assert sorted(tmp_path.iterdir()) == sorted([data, config])
 
 
 # --- the round trip through training ----------------------------------------------------------
