@@ -388,7 +388,7 @@ def llr_distribution(mechanism: Mechanism, points: int = FFT_POINTS) -> tuple[np
     f = log_likelihood_ratio(torch.from_numpy(y).view(-1, 1), mechanism).numpy()
     width = max((f.max() - f.min()) * steps / (points - 1), 1e-4)
     bins = np.round((f - f.min()) / width).astype(np.int64)
-    p0 = np.bincount(bins, weights=weight)
+    p0 = np.bincount(bins, weights=weight).astype(np.float64)
     p0 /= p0.sum()
     grid = f.min() + width * np.arange(len(p0))
     log_p1 = np.where(p0 > 0, np.log(np.maximum(p0, 1e-300)) + grid, -np.inf)
@@ -851,7 +851,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dp_audit: error: {err}", file=sys.stderr)
         return 2
     half = args.trials // 2
-    result = {
+    result: dict[str, object] = {
         "audit": "white-box canary, exact likelihood-ratio test, the trainer's CSPRNG sampling and noise",
         "run_dir": None if args.run_dir is None else str(args.run_dir),
         "threshold_selection": (
