@@ -220,8 +220,8 @@ def decomposability_selftest(model: ImitationModel, segments: SegmentSet, config
     n_units = PRIVACY_UNITS[config.dp.privacy_unit].count(segments)
     if n_units < sizes[1]:
         raise SelftestError(
-            f"the DP self-test needs at least {sizes[1]} units on the first client (a batch of the run's "
-            "expected size and one standard deviation more), it has fewer"
+            f"the DP self-test needs at least {sizes[1]} {config.dp.privacy_unit}s at a site (a batch of the run's "
+            "expected size and one standard deviation more), and this one holds fewer: lower dp.expected_batch_units"
         )
     trials = _trials(n_units, sizes, _continued_units(segments, config.dp.privacy_unit), config.seed)
     change = _relative_change(model, segments, config, None, trials[:TRIALS])

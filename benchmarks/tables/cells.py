@@ -44,6 +44,8 @@ QUICK_SETTINGS: dict[str, dict[str, Any]] = {
     "gridworld": {"data.n_trajectories": 120, **QUICK_RUN},
 }
 QUICK_DP_CELLS = ("gridworld-fedskill-eps8",)  # the one epsilon-8 cell --quick trains
+# A DP cell's expected batch with --quick: a tiny site's units must hold the self-test's batches.
+QUICK_DP_BATCH_UNITS = 8.0
 
 # --- the paper's figures (Jaccard, MI-AUC, MA-AUC), read from the file they are copied into ---
 
@@ -222,7 +224,9 @@ def resolve(cell: Cell, seed: int, quick: bool) -> Config:
     if not quick:
         return config
     prototypes = min(config.model.prototypes, QUICK_PROTOTYPES)
-    quick_changes = {"model.prototypes": prototypes, "federation.clusters": prototypes}
+    quick_changes: dict[str, Any] = {"model.prototypes": prototypes, "federation.clusters": prototypes}
+    if config.dp.epsilon is not None:
+        quick_changes["dp.expected_batch_units"] = QUICK_DP_BATCH_UNITS
     return override(config, {**QUICK_SETTINGS[cell.dataset], **quick_changes})
 
 
