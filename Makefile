@@ -53,8 +53,9 @@ train: $(STAMP)
 	$(BIN)/fedskill-secure train --epsilon 8
 
 # One test worker per core (pytest-xdist); a file's tests stay on one worker, so that its
-# module fixtures (trained runs) are built once.
-PYTEST := $(BIN)/python -m pytest -n auto --dist loadfile
+# module fixtures (trained runs) are built once. One torch thread per worker: two workers of
+# torch's default two threads each on two cores made the suite 1.4x slower (464 s against 327 s).
+PYTEST := OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n auto --dist loadfile
 
 test: $(STAMP)
 	$(PYTEST)
