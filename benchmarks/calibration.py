@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from fedskill.config import load_config
-from fedskill.dp_plan import public_units, run_delta
+from fedskill.config.dp_plan import public_units, run_delta
 from privacy.dp import accountant
 from privacy.dp.calibration import (
     GUARD,

@@ -68,7 +68,7 @@ labelled as resting on an assumption the mechanism does not meet exactly, a Gaus
 estimate: mu from S's means and pooled standard deviation, converted to epsilon at delta.
 
 With no RUN_DIR and no explicit settings the audited mechanism is the project's plan
-(``fedskill.dp_plan.training_plan`` of the default grid-world configuration with
+(``fedskill.config.dp_plan.training_plan`` of the default grid-world configuration with
 ``federation.rounds`` = ``--rounds``, 2 by default: 72 steps; sigma from
 ``privacy.dp.calibration.calibrate_noise_multiplier`` at ``--target-epsilon`` 8).
 """
@@ -768,9 +768,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def plan_claim(target_epsilon: float, rounds: int) -> tuple[Claim, dict]:
     """The mechanism of the default grid-world configuration at ``target_epsilon`` with
-    ``rounds`` rounds, as a DP run would calibrate it (``fedskill.dp_plan``)."""
+    ``rounds`` rounds, as a DP run would calibrate it (``fedskill.config.dp_plan``)."""
     from fedskill.config import load_config, override
-    from fedskill.dp_plan import run_delta, training_plan
+    from fedskill.config.dp_plan import run_delta, training_plan
     from privacy.dp.accountant import epsilon_of
     from privacy.dp.calibration import calibrate_noise_multiplier
 
@@ -781,7 +781,7 @@ def plan_claim(target_epsilon: float, rounds: int) -> tuple[Claim, dict]:
     epsilon = epsilon_of([(sigma, plan.sample_rate, plan.total_steps)], delta)
     source = {
         "source": (
-            f"fedskill.dp_plan.training_plan of the default grid-world config with federation.rounds={rounds}, "
+            f"fedskill.config.dp_plan.training_plan of the default grid-world config with federation.rounds={rounds}, "
             f"sigma from privacy.dp.calibration.calibrate_noise_multiplier({target_epsilon}, delta)"
         ),
         "public_units": plan.public_units,

@@ -16,12 +16,12 @@ from pathlib import Path
 from audit import NotARunDir, format_line, open_run, run_checks, write_report
 from fedskill.cli_parser import build_parser
 from fedskill.config import Config, ConfigError, load_config, override
+from fedskill.config.dp_plan import public_units
 from fedskill.data.files import DataFileError, new_file_format, random_sites, trajectory_table, write_table
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
 from fedskill.deploy.roster import RosterError, build_roster, position_of, read_roster, write_roster
 from fedskill.deploy.site_identity import IDENTITY_FILE, PUBLIC_FILE, SiteError, init_site, load_site, public_entry_file
-from fedskill.dp_plan import public_units
 from fedskill.federation_builder import build_federation
 from fedskill.rounds.checkpoints import CheckpointError
 from fedskill.rounds.site import SiteRefusal

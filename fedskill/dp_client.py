@@ -42,8 +42,8 @@ import torch
 from tqdm import tqdm
 
 from fedskill.config import Config, ConfigError, LossConfig, dp_loss_settings
+from fedskill.config.dp_plan import run_delta, site_delta_problem, training_plan
 from fedskill.data.segments import SegmentSet, UnitBatch, segment_batch, trajectory_batch
-from fedskill.dp_plan import run_delta, site_delta_problem, training_plan
 from fedskill.gail_acil import (
     Rollouts,
     discriminator_inputs,

@@ -37,9 +37,9 @@ import numpy as np
 import torch
 
 from fedskill.config import Config, LossConfig, dp_loss_settings
+from fedskill.config.dp_plan import training_plan
 from fedskill.data.segments import SegmentSet, UnitBatch
 from fedskill.dp_client import PRIVACY_UNITS, UnitLosses, unit_gradients, unit_losses
-from fedskill.dp_plan import training_plan
 from fedskill.losses import evidence_loss, last_step
 from fedskill.model import ImitationModel, ModelOutput
 from privacy.dp.calibration import TrainingPlan

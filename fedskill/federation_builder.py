@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from fedskill.config import Config, ConfigError, dp_model_settings
+from fedskill.config.dp_plan import public_units
 from fedskill.data.segments import segment_trajectories
 from fedskill.data.source import SOURCES
 from fedskill.data.splits import (
@@ -20,10 +21,9 @@ from fedskill.data.splits import (
     split_trajectories,
 )
 from fedskill.data.types import Dynamics, SourceData, SourceMetadata, Trajectory
-from fedskill.dp_plan import public_units
 from fedskill.local_update import SiteData
 from fedskill.model import ImitationModel, build_model
-from fedskill.rounds.server import ServerState
+from fedskill.rounds.server_state import ServerState
 from fedskill.weights import get_shared_vector
 
 

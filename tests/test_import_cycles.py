@@ -8,8 +8,9 @@ or inside a function or method, where it runs later but still ties the two modul
 ``pkg``. An edge goes to the module named only, not to its parent packages, which any
 import of a submodule runs first: a package importing its own submodules is no cycle.
 
-Imports under ``if TYPE_CHECKING:`` are left out: they never run, so they cannot make an
-import fail or depend on import order. A module importing itself is no cycle either.
+Imports under ``if TYPE_CHECKING:`` count too: a cycle that only type hints close is still
+two modules that cannot be read, or moved, one without the other. A module importing itself
+is no cycle.
 
 A cycle is a strongly connected component of two or more modules (Tarjan's algorithm). A
 second test counts each subpackage (``fedskill.explain``, ``privacy.dp``, ...) as one unit,
@@ -40,19 +41,11 @@ def tree_modules(root: Path, packages: Sequence[str]) -> dict[str, Path]:
     return modules
 
 
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
-    )
-
-
 def _import_nodes(nodes: Iterable[ast.AST]) -> Iterator[ast.Import | ast.ImportFrom]:
-    """Every import statement in or under ``nodes``, but those in the body of ``if TYPE_CHECKING:``."""
+    """Every import statement in or under ``nodes``."""
     for node in nodes:
         if isinstance(node, ast.Import | ast.ImportFrom):
             yield node
-        elif isinstance(node, ast.If) and _is_type_checking(node.test):
-            yield from _import_nodes(node.orelse)
         else:
             yield from _import_nodes(ast.iter_child_nodes(node))
 
@@ -227,19 +220,20 @@ def test_relative_imports_and_imports_across_packages_are_resolved(tmp_path):
     assert import_cycles(tmp_path, ["one", "two"]) == [["two.mod", "two.other"]]
 
 
-def test_type_checking_imports_and_self_imports_are_no_cycle(tmp_path):
+def test_type_checking_imports_count_and_self_imports_are_no_cycle(tmp_path):
     _write(
         tmp_path,
         {
             "pkg/__init__.py": "",
-            "pkg/a.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.b import B\n",
+            "pkg/a.py": "import pkg.a\n",
             "pkg/b.py": "import typing\nimport pkg.b\nif typing.TYPE_CHECKING:\n    pass\nelse:\n    import pkg.c\n",
-            "pkg/c.py": "from pkg import a\n",
+            "pkg/c.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg import d\n",
+            "pkg/d.py": "",
         },
     )
     assert import_cycles(tmp_path, ["pkg"]) == []
-    (tmp_path / "pkg/a.py").write_text("import pkg.b\n")  # the else branch runs: b -> c -> a -> b
-    assert import_cycles(tmp_path, ["pkg"]) == [["pkg.a", "pkg.b", "pkg.c"]]
+    (tmp_path / "pkg/d.py").write_text("from pkg import b\n")  # c's hint-only import closes b -> c -> d -> b
+    assert import_cycles(tmp_path, ["pkg"]) == [["pkg.b", "pkg.c", "pkg.d"]]
 
 
 def test_a_planted_cycle_through_a_subpackage_is_found_between_units_only(tmp_path):

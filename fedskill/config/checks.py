@@ -4,11 +4,12 @@ Each refuses a configuration whose settings contradict one another or that would
 claim the run does not keep: a setting the selected data source or algorithm does not
 read, a model kind the source cannot serve, DP settings without DP, a DP run whose
 figures (delta, the least certifiable epsilon) cannot hold. The DP figures come from
-``fedskill.dp_plan``, as the trainer will compute them.
+``fedskill.config.dp_plan``, as the trainer will compute them.
 """
 
 from __future__ import annotations
 
+from fedskill.config.dp_plan import public_units, run_delta, training_plan
 from fedskill.config.errors import ConfigError, SettingsOrigin
 from fedskill.config.schema import (
     MISSING_OFFER,
@@ -21,7 +22,6 @@ from fedskill.config.schema import (
 )
 from fedskill.data.source import SOURCES
 from fedskill.data.types import SourceUnavailable
-from fedskill.dp_plan import public_units, run_delta, training_plan
 from privacy.dp.calibration import SIGMA_MAX, default_delta, least_epsilon
 
 # The DP settings that make up the privacy guarantee, and what there is none of without DP:

@@ -208,7 +208,7 @@ class DPConfig:
     # Each site's size in privacy units, declared public: it sets the FedAvg weight, the
     # Poisson rate, the steps per epoch and the default delta, so that none of them is
     # computed from a site's data. None: derived from the configuration alone (trajectory
-    # units only; see fedskill.dp_plan.public_units).
+    # units only; see fedskill.config.dp_plan.public_units).
     public_units: int | None = checked(None, at_least(1))
     expected_batch_units: float = checked(256.0, at_least(1))  # Poisson sampling rate = this / public_units
     # Where DP-SGD wants other values than non-private training (measured sweep in

@@ -13,7 +13,7 @@ import pickle
 import sys
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, Sequence
+from typing import Protocol, Sequence
 
 import numpy as np
 import torch
@@ -30,9 +30,7 @@ from audit.schema import (
     site_checkpoint_file,
 )
 from fedskill.local_update import SiteData
-
-if TYPE_CHECKING:  # the server imports this module to checkpoint itself
-    from fedskill.rounds.server import ServerState
+from fedskill.rounds.server_state import ServerState
 
 
 class CheckpointError(ValueError):

@@ -30,7 +30,7 @@ from audit.schema import (
     server_view_name,
 )
 from fedskill.config import Config, config_to_dict
-from fedskill.dp_plan import public_units, run_delta
+from fedskill.config.dp_plan import public_units, run_delta
 from fedskill.evaluation import summarize_metrics
 from fedskill.provenance import git_commit, software_version
 from privacy.aggregation import AggregateResult

@@ -8,23 +8,14 @@ records.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from audit.schema import RoundRecord, RunEndRecord
 from fedskill.config import Config
 from fedskill.rounds.checkpoints import save_server_checkpoint
 from fedskill.rounds.messages import RoundBroadcast, RoundOutcome
 from fedskill.rounds.records import ServerRecords, open_ledger
-
-
-@dataclass
-class ServerState:
-    rounds_done: int
-    shared: np.ndarray  # flat encoder + policy weights W^g
-    centroids: np.ndarray | None  # (K, h): last alignment's centroids, or the averaged prototypes; None: no prototypes
+from fedskill.rounds.server_state import ServerState
 
 
 class FederationServer:

@@ -11,10 +11,10 @@ from dp_accounting import pld, rdp
 from torch import nn
 
 from fedskill.config import Config, DataConfig, DPConfig, SepsisDataConfig, config_from_dict
+from fedskill.config.dp_plan import public_units
 from fedskill.data.splits import partition, split_trajectories
 from fedskill.data.types import Trajectory
 from fedskill.dp_client import PrivateTrainer
-from fedskill.dp_plan import public_units
 from fedskill.federation_builder import build_federation
 from privacy.dp import SecureRandom
 

@@ -8,7 +8,7 @@ import pytest
 from audit import open_run, run_checks, write_report
 from audit.ledger import read_entries
 from fedskill.cli import main
-from fedskill.dp_plan import run_delta
+from fedskill.config.dp_plan import run_delta
 from fedskill.run_dir import prepare_run_dir
 
 

@@ -13,8 +13,8 @@ import pytest
 from audit.ledger import read_entries
 from fedskill.cli import main
 from fedskill.config import ConfigError, config_from_dict
+from fedskill.config.dp_plan import run_delta, training_plan
 from fedskill.dp_client import PrivateTrainer
-from fedskill.dp_plan import run_delta, training_plan
 from fedskill.dp_selftest import TOLERANCE, TRIALS, decomposability_selftest, negative_controls
 from fedskill.federation_builder import build_federation
 from fedskill.rounds.algorithm import RoundReport

@@ -10,13 +10,10 @@ at the site only: ``site_delta_problem``, whether the delta suits the units it t
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
+from fedskill.config.schema import Config
 from fedskill.data.splits import SPLIT_FRACTIONS
 from privacy.dp.calibration import TrainingPlan, default_delta
-
-if TYPE_CHECKING:  # only for the hints: fedskill.config imports this module to check DP runs
-    from fedskill.config import Config
 
 
 def public_units(config: Config) -> int:
