@@ -26,6 +26,8 @@ import ast
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from .test_import_cycles import tree_modules
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("fedskill", "privacy", "audit")
 ROUND_CORE = ("fedskill.rounds", "audit")  # these modules and the modules under them may write a run's records
@@ -36,16 +38,6 @@ PROJECTION_WRITERS = frozenset({"write_projection", "write_projection_files"})
 FILE_KINDS = {"PROJECTION_FILE": "projection file", "METRICS_FILE": "metrics.json"}
 WRITE_CALLS = frozenset({"write_text", "write_bytes", "save", "savez", "savez_compressed", "dump", "write_table"})
 MODE_LETTERS = frozenset("rwxabt+")
-
-
-def tree_modules(root: Path, packages: Sequence[str]) -> dict[str, Path]:
-    """Every module of the packages under ``root``, by dotted name."""
-    modules = {}
-    for package in packages:
-        for path in sorted((root / package).rglob("*.py")):
-            parts = path.relative_to(root).with_suffix("").parts
-            modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
-    return modules
 
 
 def _bindings(tree: ast.Module, module: str, is_package: bool) -> dict[str, str]:

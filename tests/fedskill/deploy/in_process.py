@@ -17,7 +17,7 @@ from fedskill.deploy import train_app
 from fedskill.deploy.launch import FlowerRun
 from fedskill.deploy.local import site_roster
 from fedskill.deploy.secagg_site import ROSTER_KEY, SITE_DIR_KEY
-from fedskill.deploy.training import TrainingServer, TrainSettings
+from fedskill.deploy.training import FlowerSites, TrainingServer, TrainSettings
 
 HANDLERS = {
     "query.train": train_app.site_train,
@@ -60,9 +60,22 @@ class InProcessGrid:
         return replies
 
 
+def settings_for(run: FlowerRun) -> TrainSettings:
+    """The ServerApp's settings for ``run`` (no message here waits for a timeout)."""
+    return TrainSettings(run.server_dir, run.roster, train_timeout=60.0, stage_timeout=60.0, nodes_timeout=1.0)
+
+
 def train_in_process(run: FlowerRun) -> InProcessGrid:
     """``run`` trained by the Flower engine's ServerApp and ClientApps, in this process."""
     grid = InProcessGrid(run.site_dirs, run.roster)
-    settings = TrainSettings(run.server_dir, run.roster, train_timeout=60.0, stage_timeout=60.0, nodes_timeout=1.0)
-    TrainingServer(grid, settings).run()  # type: ignore[arg-type]
+    TrainingServer(grid, settings_for(run)).run()  # type: ignore[arg-type]
     return grid
+
+
+def opened_sites(run: FlowerRun, grid: InProcessGrid) -> FlowerSites:
+    """What the ServerApp of ``run`` holds before its first round: its party, its ledger
+    opened, and its channel to the sites over ``grid``."""
+    settings = settings_for(run)
+    server = TrainingServer(grid, settings).server  # type: ignore[arg-type]
+    server.start()
+    return FlowerSites(grid, grid.get_node_ids(), settings, server)  # type: ignore[arg-type]

@@ -28,14 +28,14 @@ from fedskill.deploy.roster import RosterError, build_roster, write_roster
 from fedskill.deploy.secagg_app import InstanceDriver, Opening, ServerSettings
 from fedskill.deploy.secagg_site import RECORD, InstanceRefused
 from fedskill.deploy.site_identity import init_site, public_entry_file
-from fedskill.deploy.training import REQUEST, FlowerSites, TrainingServer, TrainSettings, upload_length
+from fedskill.deploy.training import REQUEST, FlowerSites, upload_length
 from fedskill.rounds.algorithm import run_round
 from fedskill.rounds.messages import RoundBroadcast, Upload, UploadRequest
 from fedskill.rounds.pending import PENDING_FILE
 from fedskill.rounds.site import RoundOutOfOrder
 from privacy.secagg.simulation import new_session
 
-from .in_process import InProcessGrid, train_in_process
+from .in_process import InProcessGrid, opened_sites, train_in_process
 
 TINY = {
     "data": {"n_trajectories": 90},
@@ -60,12 +60,8 @@ def _files(run: FlowerRun) -> dict[Path, bytes]:
 def after_round_1(tmp_path, one_thread):
     """Round 1 of TINY run honestly over the apps' messages; its outcome not yet sent to the sites."""
     run = prepare_flower_run(config_from_dict(TINY), tmp_path / "flower")
-    grid = InProcessGrid(run.site_dirs, run.roster)
-    settings = TrainSettings(run.server_dir, run.roster, train_timeout=60.0, stage_timeout=60.0, nodes_timeout=1.0)
-    server = TrainingServer(grid, settings).server  # type: ignore[arg-type]
-    server.start()
-    sites = FlowerSites(grid, grid.get_node_ids(), settings, server)  # type: ignore[arg-type]
-    run_round(server, sites, 0)
+    sites = opened_sites(run, InProcessGrid(run.site_dirs, run.roster))
+    run_round(sites.server, sites, 0)
     return run, sites
 
 
@@ -177,12 +173,8 @@ def test_a_site_sent_another_model_is_never_in_a_sum_with_the_others(tmp_path, o
     """Each site binds its keys and its survivor-list signature to the digest of the model
     it received: a site given another model cannot share keys with the others."""
     run = prepare_flower_run(config_from_dict(TINY), tmp_path / "flower")
-    grid = OneSiteAnotherModel(run.site_dirs, run.roster)
-    settings = TrainSettings(run.server_dir, run.roster, train_timeout=60.0, stage_timeout=60.0, nodes_timeout=1.0)
-    server = TrainingServer(grid, settings).server  # type: ignore[arg-type]
-    server.start()
-    sites = FlowerSites(grid, grid.get_node_ids(), settings, server)  # type: ignore[arg-type]
-    report = run_round(server, sites, 0)
+    sites = opened_sites(run, OneSiteAnotherModel(run.site_dirs, run.roster))
+    report = run_round(sites.server, sites, 0)
     assert 0 not in report.included and report.skipped is None
     views = [e for e in read_entries(run.server_dir / LEDGER_FILE) if e["kind"] == LedgerKind.SECAGG_INSTANCE]
     assert views[0]["participants"]["advertise"] == [1, 2]  # the server refused site 0's keys
