@@ -151,12 +151,15 @@ def load_pending(directory: Path) -> PendingRound | None:
         )
 
 
-def upload_for(directory: Path, request: UploadRequest) -> np.ndarray:
+def upload_for(directory: Path, request: UploadRequest, site: str | None = None) -> np.ndarray:
     """The site's vector for ``request``, from its round in progress in ``directory``, whose
-    state moves on with it: the one way every engine asks a site for an upload."""
+    state moves on with it: the one way every engine asks a site for an upload. ``site``
+    names it in the refusal (default: its directory)."""
     pending = load_pending(directory)
     if pending is None:
-        raise PendingRoundError(f"{directory} has no round in progress; nothing to upload for {request.purpose}")
+        raise PendingRoundError(
+            f"{site or directory} has no update to upload: it has no round in progress ({request.purpose})"
+        )
     vector, after = pending.upload(request)
     if after is not pending:
         save_pending(directory, after)

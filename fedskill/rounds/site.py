@@ -53,7 +53,6 @@ from fedskill.rounds.messages import RoundBroadcast, RoundOutcome, UploadRequest
 from fedskill.rounds.pending import (
     LocalUpdate,
     PendingRound,
-    PendingRoundError,
     clear_pending,
     load_pending,
     save_pending,
@@ -228,9 +227,7 @@ class FederationSite:
         return self.private.local_update(self.model, broadcast.shared, r, on_step)
 
     def upload(self, request: UploadRequest) -> np.ndarray:
-        if load_pending(self.files.directory) is None:
-            raise PendingRoundError(f"site {self.id} has no update to upload: it has no round in progress")
-        return upload_for(self.files.directory, request)
+        return upload_for(self.files.directory, request, f"site {self.id}")
 
     def commit(self, broadcast: RoundBroadcast, outcome: RoundOutcome | None) -> None:
         """Commit the round (None: it was skipped): the prototypes after it, their
