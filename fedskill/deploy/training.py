@@ -325,12 +325,12 @@ def open_site(context: Context, request: ConfigRecord) -> FederationSite:
     return party
 
 
-def _commit_previous(party: FederationSite, request: ConfigRecord) -> None:
-    """Commit the round the message reports the outcome of, under the W^g it broadcasts."""
-    previous = decode_commit(request)
+def _commit_previous(
+    party: FederationSite, previous: tuple[int, RoundOutcome | None] | None, broadcast: RoundBroadcast
+) -> None:
+    """Commit the round a message reports the outcome of (``previous``), under the W^g it broadcasts."""
     if previous is not None:
         round_index, outcome = previous
-        broadcast = decode_broadcast(request)
         party.commit(RoundBroadcast(round_index, broadcast.shared, broadcast.centroids), outcome)
 
 
@@ -367,7 +367,7 @@ def site_train(message: Message, context: Context) -> Message:
     party.check_order(broadcast.round_index, None if previous is None else previous[0])
     # Every instance of the round is bound to the model this site trained from.
     context.state[ROUND_MODEL] = ConfigRecord({"digest": broadcast.digest})
-    _commit_previous(party, request)
+    _commit_previous(party, previous, broadcast)
     party.start()
     if not party.train(broadcast):
         return Message(RecordDict({TRAIN_RECORD: ConfigRecord({})}), reply_to=message)
@@ -389,7 +389,7 @@ def site_request(message: Message, context: Context) -> Message:
 def site_finish(message: Message, context: Context) -> Message:
     """Commit the last round, project, evaluate; the metrics stay in the site's directory."""
     request = message.content.config_records[TRAIN_RECORD]
-    party = open_site(context, request)
-    _commit_previous(party, request)
-    party.finish(decode_broadcast(request).shared)
+    party, broadcast = open_site(context, request), decode_broadcast(request)
+    _commit_previous(party, decode_commit(request), broadcast)
+    party.finish(broadcast.shared)
     return Message(RecordDict({TRAIN_RECORD: ConfigRecord({})}), reply_to=message)

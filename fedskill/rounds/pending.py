@@ -94,15 +94,22 @@ class PendingRound:
             vector = pack(self.fedavg_weight * self._trained().shared, self.fedavg_weight, vector)
         return vector, replace(self, clustering=clustering, assignment=client.assignment)
 
-    def committed_prototypes(self, outcome: RoundOutcome, current: np.ndarray | None) -> np.ndarray | None:
-        """The site's prototypes after the round: the averaged ones; its own matched to the
-        final clusters if its statistics were in every sum of the clustering run; otherwise
-        its pre-round ``current`` ones (it dropped out, or had nothing to upload)."""
-        if outcome.broadcast_prototypes and outcome.centroids is not None:
-            return outcome.centroids.copy()
-        if self.clustering and self.site in outcome.included and outcome.match_to is not None:
-            return self.clustering_client(self.clustering).match(outcome.match_to)
+
+def prototypes_after(
+    outcome: RoundOutcome | None, pending: PendingRound | None, current: np.ndarray | None
+) -> np.ndarray | None:
+    """A site's prototypes after a round (``outcome`` None: it was skipped; ``pending``
+    None: the site has nothing of that round in progress): the averaged ones, which reach
+    every site; its own matched to the final clusters if its statistics were in every sum
+    of the clustering run; otherwise its pre-round ``current`` ones (it dropped out, or had
+    nothing to upload)."""
+    if outcome is None:
         return current
+    if outcome.broadcast_prototypes and outcome.centroids is not None:
+        return outcome.centroids.copy()
+    if pending is not None and pending.clustering and pending.site in outcome.included and outcome.match_to is not None:
+        return pending.clustering_client(pending.clustering).match(outcome.match_to)
+    return current
 
 
 def _given(value, request: UploadRequest):

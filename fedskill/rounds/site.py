@@ -55,6 +55,7 @@ from fedskill.rounds.pending import (
     PendingRound,
     clear_pending,
     load_pending,
+    prototypes_after,
     save_pending,
     upload_for,
 )
@@ -236,10 +237,7 @@ class FederationSite:
         in_progress = pending is not None and pending.round_index == broadcast.round_index
         if broadcast.round_index < self.rounds_committed and not in_progress:
             return  # committed already: the message that reports it came again (a resumed server)
-        if outcome is not None and pending is not None and in_progress:
-            self.client.prototypes = pending.committed_prototypes(outcome, self.client.prototypes)
-        elif outcome is not None and outcome.broadcast_prototypes and outcome.centroids is not None:
-            self.client.prototypes = outcome.centroids.copy()  # averaged prototypes reach every site
+        self.client.prototypes = prototypes_after(outcome, pending if in_progress else None, self.client.prototypes)
         rounds = broadcast.round_index + 1
         if self.client.prototypes is not None:
             checkpoint = self.files.directory / CHECKPOINTS_DIR / checkpoint_name(rounds)
